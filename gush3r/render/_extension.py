@@ -1,0 +1,98 @@
+"""Builds (once, cached) and loads the C++ CPU rasterizer with torch.utils.cpp_extension."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import platform
+import sys
+from pathlib import Path
+from types import ModuleType
+
+import torch
+
+_SRC_DIR = Path(__file__).resolve().parent / "csrc"
+_SOURCES = ("bindings.cpp", "projection.cpp", "rasterize.cpp")
+_HEADERS = ("common.h", "ops.h")
+_module: ModuleType | None = None
+
+
+def cache_dir() -> Path:
+    """Folder of compiled extensions: ``$GUSH3R_CACHE_DIR/torch_extensions`` if set, else
+    ``~/.cache/gush3r/torch_extensions``."""
+    root = os.environ.get("GUSH3R_CACHE_DIR")
+    base = Path(root) if root else Path.home() / ".cache" / "gush3r"
+    return base / "torch_extensions"
+
+
+def _cpu_signature() -> str:
+    """Identifies the processor, so a -march=native build is never reused on another CPU."""
+    text = platform.machine() + platform.processor()
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as fh:
+            for line in fh:
+                if line.startswith(("model name", "flags", "Features", "CPU part")):
+                    text += line
+                    if line.startswith(("flags", "Features")):
+                        break
+    except OSError:
+        pass
+    return text
+
+
+def _arch_flags() -> list[str]:
+    """``-march=native`` unless GUSH3R_CPU_ARCH names another target ("" for none)."""
+    arch = os.environ.get("GUSH3R_CPU_ARCH")
+    if arch is None:
+        arch = "native" if sys.platform.startswith("linux") else ""
+    return [f"-march={arch}"] if arch else []
+
+
+def build_flags() -> list[str]:
+    return ["-O3", "-DNDEBUG", "-fopenmp-simd", *_arch_flags()]
+
+
+def _build_name(flags: list[str]) -> str:
+    h = hashlib.sha256()
+    for name in (*_SOURCES, *_HEADERS):
+        h.update((_SRC_DIR / name).read_bytes())
+    h.update(" ".join(flags).encode())
+    h.update(torch.__version__.encode())
+    h.update(_cpu_signature().encode())
+    return "gush3r_cpu_" + h.hexdigest()[:16]
+
+
+def load_extension(verbose: bool = False) -> ModuleType:
+    """Returns the compiled extension, compiling it on first use (about a minute)."""
+    global _module
+    if _module is not None:
+        return _module
+    from torch.utils import cpp_extension
+
+    flags = build_flags()
+    name = _build_name(flags)
+    build_dir = cache_dir() / name
+    build_dir.mkdir(parents=True, exist_ok=True)
+    fresh = not any(build_dir.glob(f"{name}*.so")) and not any(build_dir.glob(f"{name}*.pyd"))
+    if fresh:
+        print(
+            f"gush3r: compiling the CPU rasterizer into {build_dir} (first use, about a minute)",
+            file=sys.stderr,
+            flush=True,
+        )
+    try:
+        _module = cpp_extension.load(
+            name=name,
+            sources=[str(_SRC_DIR / s) for s in _SOURCES],
+            extra_cflags=flags,
+            build_directory=str(build_dir),
+            verbose=verbose,
+        )
+    except Exception as exc:  # compiler missing, bad flags, ...
+        raise RuntimeError(
+            "gush3r could not build its CPU rasterizer (a C++17 compiler such as g++ and the "
+            "`ninja` package are needed; set GUSH3R_CPU_ARCH='' if your compiler rejects "
+            f"-march=native). Cause: {exc}. The pure-torch backend='reference' works without it "
+            "for small scenes."
+        ) from exc
+    return _module

@@ -1,0 +1,126 @@
+// Shared constants and small math for the CPU 3DGS rasterizer.
+#pragma once
+
+#include <cmath>
+#include <cstdint>
+#include <cstring>
+
+namespace gush3r {
+
+constexpr int TILE = 16;             // tile side in pixels
+constexpr int TILE_PIX = TILE * TILE;  // pixels per tile
+
+// Real spherical-harmonics constants (degree 0..3), the 3DGS basis.
+constexpr float SH_C0 = 0.28209479177387814f;
+constexpr float SH_C1 = 0.4886025119029199f;
+constexpr float SH_C2[5] = {1.0925484305920792f, -1.0925484305920792f, 0.31539156525252005f,
+                            -1.0925484305920792f, 0.5462742152960396f};
+constexpr float SH_C3[7] = {-0.5900435899266435f, 2.890611442640554f, -0.4570457994644658f,
+                            0.3731763325901154f, -0.4570457994644658f, 1.445305721320277f,
+                            -0.5900435899266435f};
+
+// exp(-s) for the Gaussian falloff. Range reduction to [-ln2/2, ln2/2] and a degree-6
+// polynomial (Cephes expf coefficients): relative error ~1e-7. Branch-free so the pixel
+// loops vectorise, and bit-identical wherever it is inlined, so the backward pass
+// recomputes exactly the alphas of the forward pass.
+inline float exp_neg(float s) {
+  float x = -s;
+  x = x < -87.0f ? -87.0f : x;
+  x = x > 0.0f ? 0.0f : x;
+  const float t = x * 1.44269504088896341f;
+  const int n = static_cast<int>(t - 0.5f);  // round to nearest (t <= 0)
+  const float nf = static_cast<float>(n);
+  float r = x - nf * 0.693359375f;
+  r = r + nf * 2.12194440e-4f;
+  float p = 1.9875691500e-4f;
+  p = p * r + 1.3981999507e-3f;
+  p = p * r + 8.3334519073e-3f;
+  p = p * r + 4.1665795894e-2f;
+  p = p * r + 1.6666665459e-1f;
+  p = p * r + 5.0000001201e-1f;
+  const float e = p * r * r + r + 1.0f;
+  const int32_t bits = (n + 127) << 23;
+  float scale;
+  std::memcpy(&scale, &bits, sizeof(float));
+  return e * scale;
+}
+
+// Rotation matrix (row-major 3x3) of the normalised quaternion (w, x, y, z).
+inline void quat_to_rotmat(float w, float x, float y, float z, float R[9]) {
+  R[0] = 1.f - 2.f * (y * y + z * z);
+  R[1] = 2.f * (x * y - w * z);
+  R[2] = 2.f * (x * z + w * y);
+  R[3] = 2.f * (x * y + w * z);
+  R[4] = 1.f - 2.f * (x * x + z * z);
+  R[5] = 2.f * (y * z - w * x);
+  R[6] = 2.f * (x * z - w * y);
+  R[7] = 2.f * (y * z + w * x);
+  R[8] = 1.f - 2.f * (x * x + y * y);
+}
+
+// Gradient of a loss w.r.t. (w, x, y, z) given its gradient G w.r.t. R = quat_to_rotmat(q).
+inline void quat_to_rotmat_vjp(float w, float x, float y, float z, const float G[9], float out[4]) {
+  out[0] = 2.f * (-z * G[1] + y * G[2] + z * G[3] - x * G[5] - y * G[6] + x * G[7]);
+  out[1] = 2.f * (y * G[1] + z * G[2] + y * G[3] - 2.f * x * G[4] - w * G[5] + z * G[6] +
+                  w * G[7] - 2.f * x * G[8]);
+  out[2] = 2.f * (-2.f * y * G[0] + x * G[1] + w * G[2] + x * G[3] + z * G[5] - w * G[6] +
+                  z * G[7] - 2.f * y * G[8]);
+  out[3] = 2.f * (-2.f * z * G[0] - w * G[1] + x * G[2] + w * G[3] - 2.f * z * G[4] + y * G[5] +
+                  x * G[6] + y * G[7]);
+}
+
+// SH basis values b[k] and their partial derivatives d[k][0..2] w.r.t. the (unit) direction
+// components, for k < (degree+1)^2. d may be null.
+inline void sh_basis(int degree, float x, float y, float z, float b[16], float (*d)[3]) {
+  b[0] = SH_C0;
+  if (d) { d[0][0] = d[0][1] = d[0][2] = 0.f; }
+  if (degree < 1) return;
+  b[1] = -SH_C1 * y;
+  b[2] = SH_C1 * z;
+  b[3] = -SH_C1 * x;
+  if (d) {
+    d[1][0] = 0.f; d[1][1] = -SH_C1; d[1][2] = 0.f;
+    d[2][0] = 0.f; d[2][1] = 0.f; d[2][2] = SH_C1;
+    d[3][0] = -SH_C1; d[3][1] = 0.f; d[3][2] = 0.f;
+  }
+  if (degree < 2) return;
+  const float xx = x * x, yy = y * y, zz = z * z, xy = x * y, yz = y * z, xz = x * z;
+  b[4] = SH_C2[0] * xy;
+  b[5] = SH_C2[1] * yz;
+  b[6] = SH_C2[2] * (2.f * zz - xx - yy);
+  b[7] = SH_C2[3] * xz;
+  b[8] = SH_C2[4] * (xx - yy);
+  if (d) {
+    d[4][0] = SH_C2[0] * y; d[4][1] = SH_C2[0] * x; d[4][2] = 0.f;
+    d[5][0] = 0.f; d[5][1] = SH_C2[1] * z; d[5][2] = SH_C2[1] * y;
+    d[6][0] = -2.f * SH_C2[2] * x; d[6][1] = -2.f * SH_C2[2] * y; d[6][2] = 4.f * SH_C2[2] * z;
+    d[7][0] = SH_C2[3] * z; d[7][1] = 0.f; d[7][2] = SH_C2[3] * x;
+    d[8][0] = 2.f * SH_C2[4] * x; d[8][1] = -2.f * SH_C2[4] * y; d[8][2] = 0.f;
+  }
+  if (degree < 3) return;
+  b[9] = SH_C3[0] * y * (3.f * xx - yy);
+  b[10] = SH_C3[1] * xy * z;
+  b[11] = SH_C3[2] * y * (4.f * zz - xx - yy);
+  b[12] = SH_C3[3] * z * (2.f * zz - 3.f * xx - 3.f * yy);
+  b[13] = SH_C3[4] * x * (4.f * zz - xx - yy);
+  b[14] = SH_C3[5] * z * (xx - yy);
+  b[15] = SH_C3[6] * x * (xx - 3.f * yy);
+  if (d) {
+    d[9][0] = 6.f * SH_C3[0] * xy; d[9][1] = SH_C3[0] * (3.f * xx - 3.f * yy); d[9][2] = 0.f;
+    d[10][0] = SH_C3[1] * yz; d[10][1] = SH_C3[1] * xz; d[10][2] = SH_C3[1] * xy;
+    d[11][0] = -2.f * SH_C3[2] * xy;
+    d[11][1] = SH_C3[2] * (4.f * zz - xx - 3.f * yy);
+    d[11][2] = 8.f * SH_C3[2] * yz;
+    d[12][0] = -6.f * SH_C3[3] * xz;
+    d[12][1] = -6.f * SH_C3[3] * yz;
+    d[12][2] = SH_C3[3] * (6.f * zz - 3.f * xx - 3.f * yy);
+    d[13][0] = SH_C3[4] * (4.f * zz - 3.f * xx - yy);
+    d[13][1] = -2.f * SH_C3[4] * xy;
+    d[13][2] = 8.f * SH_C3[4] * xz;
+    d[14][0] = 2.f * SH_C3[5] * xz; d[14][1] = -2.f * SH_C3[5] * yz;
+    d[14][2] = SH_C3[5] * (xx - yy);
+    d[15][0] = SH_C3[6] * (3.f * xx - 3.f * yy); d[15][1] = -6.f * SH_C3[6] * xy; d[15][2] = 0.f;
+  }
+}
+
+}  // namespace gush3r

@@ -1,0 +1,451 @@
+// Tile binning, front-to-back alpha compositing and its reverse-order backward pass, on the CPU.
+//
+// Semantics (gsplat classic mode): a Gaussian reaches the pixels of every 16x16 tile its
+// screen-space box (mean +- radius) touches; per tile, Gaussians are composited in increasing
+// camera depth; alpha = min(alpha_max, opacity * exp(-0.5 d^T conic d)); a Gaussian with
+// alpha < alpha_min (or negative exponent) is skipped; a pixel stops before the Gaussian that
+// would bring its transmittance to T_min or below.
+//
+// The pixel loops are written lane-wise over the 256 pixels of a tile so that the compiler
+// vectorises them; each tile is one task and threads take tiles dynamically.
+#include <torch/extension.h>
+#include <ATen/Parallel.h>
+
+#include <algorithm>
+#include <atomic>
+#include <cmath>
+#include <cstdint>
+#include <vector>
+
+#include "common.h"
+#include "ops.h"
+
+namespace gush3r {
+namespace {
+
+struct Grid {
+  int width, height, tiles_x, tiles_y, n_tiles;
+};
+
+Grid make_grid(int64_t width, int64_t height) {
+  Grid g;
+  g.width = static_cast<int>(width);
+  g.height = static_cast<int>(height);
+  g.tiles_x = (g.width + TILE - 1) / TILE;
+  g.tiles_y = (g.height + TILE - 1) / TILE;
+  g.n_tiles = g.tiles_x * g.tiles_y;
+  return g;
+}
+
+struct Rect {
+  int x0, x1, y0, y1;  // tiles [x0, x1) x [y0, y1)
+};
+
+inline Rect tile_rect(const Grid& grid, float mx, float my, int rx, int ry) {
+  Rect r;
+  const float inv = 1.f / TILE;
+  r.x0 = std::min(std::max(0, static_cast<int>(std::floor((mx - rx) * inv))), grid.tiles_x);
+  r.x1 = std::min(std::max(0, static_cast<int>(std::ceil((mx + rx) * inv))), grid.tiles_x);
+  r.y0 = std::min(std::max(0, static_cast<int>(std::floor((my - ry) * inv))), grid.tiles_y);
+  r.y1 = std::min(std::max(0, static_cast<int>(std::ceil((my + ry) * inv))), grid.tiles_y);
+  return r;
+}
+
+// Runs fn(task) for task in [0, n) with threads taking tasks one at a time (tiles differ a
+// lot in cost, so a static split would leave threads idle).
+template <typename Fn>
+void dynamic_for(int64_t n, Fn fn) {
+  std::atomic<int64_t> next{0};
+  const int64_t workers = std::max<int64_t>(1, std::min<int64_t>(at::get_num_threads(), n));
+  at::parallel_for(0, workers, 1, [&](int64_t, int64_t) {
+    for (int64_t t = next.fetch_add(1); t < n; t = next.fetch_add(1)) fn(t);
+  });
+}
+
+// LSD radix sort of indices by non-negative float keys (their bit patterns order like the
+// values). Stable, so equal depths keep index order.
+void radix_sort_by_key(std::vector<uint32_t>& keys, std::vector<int32_t>& vals) {
+  const size_t n = keys.size();
+  std::vector<uint32_t> k2(n);
+  std::vector<int32_t> v2(n);
+  for (int pass = 0; pass < 4; ++pass) {
+    const int shift = pass * 8;
+    size_t count[257] = {0};
+    for (size_t i = 0; i < n; ++i) ++count[((keys[i] >> shift) & 0xFF) + 1];
+    if (count[1] == n && pass > 0) continue;  // all in one bucket at this digit
+    for (int b = 0; b < 256; ++b) count[b + 1] += count[b];
+    for (size_t i = 0; i < n; ++i) {
+      const size_t pos = count[(keys[i] >> shift) & 0xFF]++;
+      k2[pos] = keys[i];
+      v2[pos] = vals[i];
+    }
+    keys.swap(k2);
+    vals.swap(v2);
+  }
+}
+
+struct Splat {
+  float x, y, a, b, c, o;
+};
+
+}  // namespace
+
+// Bins Gaussians into tiles. radii (N,2) int32 (0,0 = culled), means2d (N,2), depths (N,).
+// Returns tile_offsets (n_tiles+1) int32, tile_list (M) int32 of Gaussian ids sorted by tile
+// then depth, pair_src (M) int32 (slot of each pair in Gaussian-major order), gauss_offsets
+// (N+1) int32 (the Gaussian-major slots of Gaussian g are [off[g], off[g+1])).
+std::vector<torch::Tensor> bin_gaussians(torch::Tensor means2d, torch::Tensor depths,
+                                         torch::Tensor radii, int64_t width, int64_t height) {
+  means2d = means2d.contiguous();
+  depths = depths.contiguous();
+  radii = radii.contiguous();
+  const Grid grid = make_grid(width, height);
+  const int64_t N = means2d.size(0);
+  const float* m2 = means2d.data_ptr<float>();
+  const float* dp = depths.data_ptr<float>();
+  const int32_t* rad = radii.data_ptr<int32_t>();
+  auto i32 = torch::TensorOptions().dtype(torch::kInt32);
+
+  auto goff_t = torch::zeros({N + 1}, i32);
+  int32_t* goff = goff_t.data_ptr<int32_t>();
+  // tiles per Gaussian
+  at::parallel_for(0, N, 4096, [&](int64_t b, int64_t e) {
+    for (int64_t g = b; g < e; ++g) {
+      if (rad[2 * g] <= 0 && rad[2 * g + 1] <= 0) continue;
+      const Rect r = tile_rect(grid, m2[2 * g], m2[2 * g + 1], rad[2 * g], rad[2 * g + 1]);
+      goff[g + 1] = (r.x1 - r.x0) * (r.y1 - r.y0);
+    }
+  });
+  int64_t total = 0;
+  std::vector<int32_t> valid;
+  valid.reserve(N);
+  for (int64_t g = 0; g < N; ++g) {
+    const int64_t c = goff[g + 1];
+    if (c > 0) valid.push_back(static_cast<int32_t>(g));
+    goff[g + 1] = static_cast<int32_t>(total + c);
+    total += c;
+    TORCH_CHECK(total < INT32_MAX, "gush3r cpu rasterizer: more than 2^31 tile intersections");
+  }
+  goff[0] = 0;
+  const int64_t M = total;
+
+  // depth order of the Gaussians that touch a tile
+  std::vector<uint32_t> keys(valid.size());
+  for (size_t i = 0; i < valid.size(); ++i) {
+    float d = dp[valid[i]];
+    uint32_t bits;
+    std::memcpy(&bits, &d, sizeof(float));
+    keys[i] = bits;
+  }
+  radix_sort_by_key(keys, valid);
+
+  // counting sort by tile, in parallel over chunks of the depth-sorted list; each chunk writes
+  // its pairs after the earlier chunks' pairs of the same tile, so tiles stay depth-sorted.
+  const int64_t nv = static_cast<int64_t>(valid.size());
+  const int64_t nchunks = std::max<int64_t>(1, std::min<int64_t>(at::get_num_threads(), nv / 1024 + 1));
+  const int64_t T = grid.n_tiles;
+  std::vector<int32_t> counts(static_cast<size_t>(nchunks * T), 0);
+  auto chunk_range = [&](int64_t c, int64_t& b, int64_t& e) {
+    b = nv * c / nchunks;
+    e = nv * (c + 1) / nchunks;
+  };
+  at::parallel_for(0, nchunks, 1, [&](int64_t cb, int64_t ce) {
+    for (int64_t c = cb; c < ce; ++c) {
+      int64_t b, e;
+      chunk_range(c, b, e);
+      int32_t* cnt = counts.data() + c * T;
+      for (int64_t i = b; i < e; ++i) {
+        const int32_t g = valid[i];
+        const Rect r = tile_rect(grid, m2[2 * g], m2[2 * g + 1], rad[2 * g], rad[2 * g + 1]);
+        for (int ty = r.y0; ty < r.y1; ++ty)
+          for (int tx = r.x0; tx < r.x1; ++tx) ++cnt[ty * grid.tiles_x + tx];
+      }
+    }
+  });
+  auto toff_t = torch::zeros({T + 1}, i32);
+  int32_t* toff = toff_t.data_ptr<int32_t>();
+  {
+    int64_t run = 0;
+    for (int64_t t = 0; t < T; ++t) {
+      toff[t] = static_cast<int32_t>(run);
+      for (int64_t c = 0; c < nchunks; ++c) {
+        const int32_t n = counts[c * T + t];
+        counts[c * T + t] = static_cast<int32_t>(run);  // becomes the write cursor
+        run += n;
+      }
+    }
+    toff[T] = static_cast<int32_t>(run);
+  }
+  auto list_t = torch::empty({M}, i32);
+  auto src_t = torch::empty({M}, i32);
+  int32_t* list = list_t.data_ptr<int32_t>();
+  int32_t* src = src_t.data_ptr<int32_t>();
+  at::parallel_for(0, nchunks, 1, [&](int64_t cb, int64_t ce) {
+    for (int64_t c = cb; c < ce; ++c) {
+      int64_t b, e;
+      chunk_range(c, b, e);
+      int32_t* cur = counts.data() + c * T;
+      for (int64_t i = b; i < e; ++i) {
+        const int32_t g = valid[i];
+        const Rect r = tile_rect(grid, m2[2 * g], m2[2 * g + 1], rad[2 * g], rad[2 * g + 1]);
+        int32_t slot = goff[g];
+        for (int ty = r.y0; ty < r.y1; ++ty)
+          for (int tx = r.x0; tx < r.x1; ++tx) {
+            const int32_t pos = cur[ty * grid.tiles_x + tx]++;
+            list[pos] = g;
+            src[pos] = slot++;
+          }
+      }
+    }
+  });
+  return {toff_t, list_t, src_t, goff_t};
+}
+
+namespace {
+
+template <int F>
+void forward_tiles(const Grid& grid, const float* m2, const float* con, const float* opa,
+                   const float* feat, const int32_t* toff, const int32_t* list, float amin,
+                   float amax, float tmin, float* out_feat, float* out_T, int32_t* out_last) {
+  dynamic_for(grid.n_tiles, [&](int64_t tile) {
+    const int tx = static_cast<int>(tile % grid.tiles_x), ty = static_cast<int>(tile / grid.tiles_x);
+    const int x0 = tx * TILE, y0 = ty * TILE;
+    alignas(64) float px[TILE_PIX], py[TILE_PIX], T[TILE_PIX], act[TILE_PIX];
+    alignas(64) float acc[F][TILE_PIX];
+    alignas(64) int32_t last[TILE_PIX];
+    int n_active = 0;
+    for (int p = 0; p < TILE_PIX; ++p) {
+      const int x = x0 + (p % TILE), y = y0 + (p / TILE);
+      px[p] = x + 0.5f;
+      py[p] = y + 0.5f;
+      T[p] = 1.f;
+      const bool inside = x < grid.width && y < grid.height;
+      act[p] = inside ? 1.f : 0.f;
+      n_active += inside;
+      last[p] = -1;
+      for (int f = 0; f < F; ++f) acc[f][p] = 0.f;
+    }
+    const int32_t beg = toff[tile], end = toff[tile + 1];
+    for (int32_t i = beg; i < end && n_active > 0; ++i) {
+      const int32_t g = list[i];
+      const float gx = m2[2 * g], gy = m2[2 * g + 1];
+      const float ca = con[3 * g], cb = con[3 * g + 1], cc = con[3 * g + 2];
+      const float op = opa[g];
+      float fv[F];
+      for (int f = 0; f < F; ++f) fv[f] = feat[g * F + f];
+      const int32_t idx = i - beg;
+      int done_now = 0;
+#pragma omp simd reduction(+ : done_now)
+      for (int p = 0; p < TILE_PIX; ++p) {
+        const float dx = gx - px[p], dy = gy - py[p];
+        const float sigma = 0.5f * (ca * dx * dx + cc * dy * dy) + cb * dx * dy;
+        const float alpha = std::min(amax, op * exp_neg(sigma));
+        const bool ok = (sigma >= 0.f) && (alpha >= amin) && (act[p] > 0.f);
+        const float nT = T[p] * (1.f - alpha);
+        const bool fin = ok && (nT <= tmin);
+        const bool con_ = ok && !fin;
+        const float w = con_ ? alpha * T[p] : 0.f;
+        for (int f = 0; f < F; ++f) acc[f][p] += w * fv[f];
+        T[p] = con_ ? nT : T[p];
+        act[p] = fin ? 0.f : act[p];
+        last[p] = con_ ? idx : last[p];
+        done_now += fin ? 1 : 0;
+      }
+      n_active -= done_now;
+    }
+    for (int p = 0; p < TILE_PIX; ++p) {
+      const int x = x0 + (p % TILE), y = y0 + (p / TILE);
+      if (x >= grid.width || y >= grid.height) continue;
+      const int64_t pix = static_cast<int64_t>(y) * grid.width + x;
+      for (int f = 0; f < F; ++f) out_feat[pix * F + f] = acc[f][p];
+      out_T[pix] = T[p];
+      out_last[pix] = last[p];
+    }
+  });
+}
+
+template <int F>
+void backward_tiles(const Grid& grid, const float* m2, const float* con, const float* opa,
+                    const float* feat, const int32_t* toff, const int32_t* list,
+                    const int32_t* src, const float* T_final, const int32_t* last_idx,
+                    const float* g_feat, const float* g_alpha, float amin, float amax,
+                    float* pair_grad) {
+  constexpr int G = 6 + F;  // mean2d (2), conic (3), opacity (1), features (F)
+  dynamic_for(grid.n_tiles, [&](int64_t tile) {
+    const int32_t beg = toff[tile], end = toff[tile + 1];
+    if (end <= beg) return;
+    const int tx = static_cast<int>(tile % grid.tiles_x), ty = static_cast<int>(tile / grid.tiles_x);
+    const int x0 = tx * TILE, y0 = ty * TILE;
+    alignas(64) float px[TILE_PIX], py[TILE_PIX], T[TILE_PIX], TN[TILE_PIX], gA[TILE_PIX];
+    alignas(64) float gF[F][TILE_PIX], S[F][TILE_PIX];
+    alignas(64) int32_t last[TILE_PIX];
+    int32_t max_last = -1;
+    for (int p = 0; p < TILE_PIX; ++p) {
+      const int x = x0 + (p % TILE), y = y0 + (p / TILE);
+      px[p] = x + 0.5f;
+      py[p] = y + 0.5f;
+      const bool inside = x < grid.width && y < grid.height;
+      const int64_t pix = static_cast<int64_t>(y) * grid.width + x;
+      T[p] = inside ? T_final[pix] : 1.f;
+      TN[p] = T[p];
+      last[p] = inside ? last_idx[pix] : -1;
+      gA[p] = inside ? g_alpha[pix] : 0.f;
+      for (int f = 0; f < F; ++f) {
+        gF[f][p] = inside ? g_feat[pix * F + f] : 0.f;
+        S[f][p] = 0.f;
+      }
+      max_last = std::max(max_last, last[p]);
+    }
+    // Pairs behind every pixel's last contributor got no gradient: zero their slots.
+    for (int32_t idx = max_last + 1; idx < end - beg; ++idx) {
+      float* out = pair_grad + static_cast<int64_t>(src[beg + idx]) * G;
+      for (int k = 0; k < G; ++k) out[k] = 0.f;
+    }
+    for (int32_t idx = max_last; idx >= 0; --idx) {
+      const int32_t g = list[beg + idx];
+      const float gx = m2[2 * g], gy = m2[2 * g + 1];
+      const float ca = con[3 * g], cb = con[3 * g + 1], cc = con[3 * g + 2];
+      const float op = opa[g];
+      float fv[F];
+      for (int f = 0; f < F; ++f) fv[f] = feat[g * F + f];
+      float r_mx = 0.f, r_my = 0.f, r_ca = 0.f, r_cb = 0.f, r_cc = 0.f, r_op = 0.f;
+      float r_f[F];
+      for (int f = 0; f < F; ++f) r_f[f] = 0.f;
+#pragma omp simd reduction(+ : r_mx, r_my, r_ca, r_cb, r_cc, r_op, r_f)
+      for (int p = 0; p < TILE_PIX; ++p) {
+        const float dx = gx - px[p], dy = gy - py[p];
+        const float sigma = 0.5f * (ca * dx * dx + cc * dy * dy) + cb * dx * dy;
+        const float G_ = exp_neg(sigma);
+        const float raw = op * G_;
+        const float alpha = std::min(amax, raw);
+        const bool ok = (sigma >= 0.f) && (alpha >= amin) && (idx <= last[p]);
+        const float ra = 1.f / (1.f - alpha);
+        const float Ti = ok ? T[p] * ra : T[p];
+        const float w = ok ? alpha * Ti : 0.f;
+        float v_alpha = gA[p] * TN[p] * ra;
+        for (int f = 0; f < F; ++f) {
+          r_f[f] += w * gF[f][p];
+          v_alpha += gF[f][p] * (fv[f] * Ti - S[f][p] * ra);
+          S[f][p] += ok ? fv[f] * w : 0.f;
+        }
+        T[p] = Ti;
+        const bool pass = ok && (raw < amax);
+        const float v_op = pass ? G_ * v_alpha : 0.f;
+        const float v_sig = pass ? -op * G_ * v_alpha : 0.f;
+        r_op += v_op;
+        r_mx += v_sig * (ca * dx + cb * dy);
+        r_my += v_sig * (cc * dy + cb * dx);
+        r_ca += 0.5f * v_sig * dx * dx;
+        r_cb += v_sig * dx * dy;
+        r_cc += 0.5f * v_sig * dy * dy;
+      }
+      float* out = pair_grad + static_cast<int64_t>(src[beg + idx]) * G;
+      out[0] = r_mx;
+      out[1] = r_my;
+      out[2] = r_ca;
+      out[3] = r_cb;
+      out[4] = r_cc;
+      out[5] = r_op;
+      for (int f = 0; f < F; ++f) out[6 + f] = r_f[f];
+    }
+  });
+}
+
+#define GUSH3R_DISPATCH_F(F_VAL, ...)                                   \
+  switch (F_VAL) {                                                      \
+    case 1: { constexpr int F = 1; __VA_ARGS__; break; }                \
+    case 2: { constexpr int F = 2; __VA_ARGS__; break; }                \
+    case 3: { constexpr int F = 3; __VA_ARGS__; break; }                \
+    case 4: { constexpr int F = 4; __VA_ARGS__; break; }                \
+    default: TORCH_CHECK(false, "gush3r cpu rasterizer: 1 to 4 feature channels, got ", F_VAL); \
+  }
+
+}  // namespace
+
+// Composites features (N,F) front to back. Returns out_feat (H,W,F), T_final (H,W) and
+// last (H,W) int32: the index, within its tile's list, of the last Gaussian that contributed
+// to the pixel (-1 if none).
+std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tensor conics,
+                                             torch::Tensor opacities, torch::Tensor feats,
+                                             torch::Tensor tile_offsets, torch::Tensor tile_list,
+                                             int64_t width, int64_t height, double alpha_min,
+                                             double alpha_max, double T_min) {
+  means2d = means2d.contiguous();
+  conics = conics.contiguous();
+  opacities = opacities.contiguous();
+  feats = feats.contiguous();
+  const Grid grid = make_grid(width, height);
+  const int64_t F = feats.size(1);
+  auto f32 = means2d.options();
+  auto out_feat = torch::zeros({height, width, F}, f32);
+  auto out_T = torch::ones({height, width}, f32);
+  auto out_last = torch::full({height, width}, -1, f32.dtype(torch::kInt32));
+  GUSH3R_DISPATCH_F(F, forward_tiles<F>(grid, means2d.data_ptr<float>(), conics.data_ptr<float>(),
+                                        opacities.data_ptr<float>(), feats.data_ptr<float>(),
+                                        tile_offsets.data_ptr<int32_t>(),
+                                        tile_list.data_ptr<int32_t>(),
+                                        static_cast<float>(alpha_min),
+                                        static_cast<float>(alpha_max), static_cast<float>(T_min),
+                                        out_feat.data_ptr<float>(), out_T.data_ptr<float>(),
+                                        out_last.data_ptr<int32_t>()));
+  return {out_feat, out_T, out_last};
+}
+
+// Backward of rasterize_forward given dL/d out_feat (H,W,F) and dL/d alpha (H,W), alpha = 1 - T.
+// Returns gradients w.r.t. means2d (N,2), conics (N,3), opacities (N,), feats (N,F).
+std::vector<torch::Tensor> rasterize_backward(
+    torch::Tensor means2d, torch::Tensor conics, torch::Tensor opacities, torch::Tensor feats,
+    torch::Tensor tile_offsets, torch::Tensor tile_list, torch::Tensor pair_src,
+    torch::Tensor gauss_offsets, torch::Tensor T_final, torch::Tensor last, torch::Tensor g_feat,
+    torch::Tensor g_alpha, int64_t width, int64_t height, double alpha_min, double alpha_max) {
+  means2d = means2d.contiguous();
+  conics = conics.contiguous();
+  opacities = opacities.contiguous();
+  feats = feats.contiguous();
+  g_feat = g_feat.contiguous();
+  g_alpha = g_alpha.contiguous();
+  const Grid grid = make_grid(width, height);
+  const int64_t N = means2d.size(0);
+  const int64_t F = feats.size(1);
+  const int64_t G = 6 + F;
+  const int64_t M = tile_list.size(0);
+  auto f32 = means2d.options();
+  auto pair_grad = torch::empty({M, G}, f32);
+  GUSH3R_DISPATCH_F(F, backward_tiles<F>(grid, means2d.data_ptr<float>(), conics.data_ptr<float>(),
+                                         opacities.data_ptr<float>(), feats.data_ptr<float>(),
+                                         tile_offsets.data_ptr<int32_t>(),
+                                         tile_list.data_ptr<int32_t>(), pair_src.data_ptr<int32_t>(),
+                                         T_final.data_ptr<float>(), last.data_ptr<int32_t>(),
+                                         g_feat.data_ptr<float>(), g_alpha.data_ptr<float>(),
+                                         static_cast<float>(alpha_min),
+                                         static_cast<float>(alpha_max),
+                                         pair_grad.data_ptr<float>()));
+  auto v_m2 = torch::zeros({N, 2}, f32);
+  auto v_con = torch::zeros({N, 3}, f32);
+  auto v_op = torch::zeros({N}, f32);
+  auto v_feat = torch::zeros({N, F}, f32);
+  const float* pg = pair_grad.data_ptr<float>();
+  const int32_t* goff = gauss_offsets.data_ptr<int32_t>();
+  float* o2 = v_m2.data_ptr<float>();
+  float* oc = v_con.data_ptr<float>();
+  float* oo = v_op.data_ptr<float>();
+  float* of = v_feat.data_ptr<float>();
+  // deterministic reduction: each Gaussian sums its own contiguous slots
+  at::parallel_for(0, N, 4096, [&](int64_t b, int64_t e) {
+    for (int64_t g = b; g < e; ++g) {
+      float acc[10] = {0.f};
+      for (int32_t s = goff[g]; s < goff[g + 1]; ++s)
+        for (int64_t k = 0; k < G; ++k) acc[k] += pg[static_cast<int64_t>(s) * G + k];
+      o2[2 * g] = acc[0];
+      o2[2 * g + 1] = acc[1];
+      oc[3 * g] = acc[2];
+      oc[3 * g + 1] = acc[3];
+      oc[3 * g + 2] = acc[4];
+      oo[g] = acc[5];
+      for (int64_t f = 0; f < F; ++f) of[g * F + f] = acc[6 + f];
+    }
+  });
+  return {v_m2, v_con, v_op, v_feat};
+}
+
+}  // namespace gush3r
