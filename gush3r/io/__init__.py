@@ -1,0 +1,6 @@
+"""File formats: Gaussian splat files (:mod:`gush3r.io.ply`) and atomic writes."""
+
+from gush3r.io.atomic import atomic_write_bytes
+from gush3r.io.ply import load_ply, load_splat, save_ply, save_splat
+
+__all__ = ["atomic_write_bytes", "load_ply", "load_splat", "save_ply", "save_splat"]
