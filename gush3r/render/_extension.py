@@ -13,7 +13,7 @@ import torch
 
 _SRC_DIR = Path(__file__).resolve().parent / "csrc"
 _SOURCES = ("bindings.cpp", "projection.cpp", "rasterize.cpp")
-_HEADERS = ("common.h", "ops.h")
+_HEADERS = ("common.h", "ops.h", "simd.h")
 _module: ModuleType | None = None
 
 
@@ -48,8 +48,13 @@ def _arch_flags() -> list[str]:
     return [f"-march={arch}"] if arch else []
 
 
+def _openmp_flags() -> list[str]:
+    """OpenMP drives at::parallel_for inside the extension (as in torch's own Linux builds)."""
+    return ["-fopenmp"] if sys.platform.startswith("linux") else ["-fopenmp-simd"]
+
+
 def build_flags() -> list[str]:
-    return ["-O3", "-DNDEBUG", "-fopenmp-simd", *_arch_flags()]
+    return ["-O3", "-DNDEBUG", *_openmp_flags(), *_arch_flags()]
 
 
 def _build_name(flags: list[str]) -> str:
@@ -85,6 +90,7 @@ def load_extension(verbose: bool = False) -> ModuleType:
             name=name,
             sources=[str(_SRC_DIR / s) for s in _SOURCES],
             extra_cflags=flags,
+            extra_ldflags=[f for f in _openmp_flags() if f == "-fopenmp"],
             build_directory=str(build_dir),
             verbose=verbose,
         )

@@ -19,32 +19,6 @@ constexpr float SH_C3[7] = {-0.5900435899266435f, 2.890611442640554f, -0.4570457
                             0.3731763325901154f, -0.4570457994644658f, 1.445305721320277f,
                             -0.5900435899266435f};
 
-// exp(-s) for the Gaussian falloff. Range reduction to [-ln2/2, ln2/2] and a degree-6
-// polynomial (Cephes expf coefficients): relative error ~1e-7. Branch-free so the pixel
-// loops vectorise, and bit-identical wherever it is inlined, so the backward pass
-// recomputes exactly the alphas of the forward pass.
-inline float exp_neg(float s) {
-  float x = -s;
-  x = x < -87.0f ? -87.0f : x;
-  x = x > 0.0f ? 0.0f : x;
-  const float t = x * 1.44269504088896341f;
-  const int n = static_cast<int>(t - 0.5f);  // round to nearest (t <= 0)
-  const float nf = static_cast<float>(n);
-  float r = x - nf * 0.693359375f;
-  r = r + nf * 2.12194440e-4f;
-  float p = 1.9875691500e-4f;
-  p = p * r + 1.3981999507e-3f;
-  p = p * r + 8.3334519073e-3f;
-  p = p * r + 4.1665795894e-2f;
-  p = p * r + 1.6666665459e-1f;
-  p = p * r + 5.0000001201e-1f;
-  const float e = p * r * r + r + 1.0f;
-  const int32_t bits = (n + 127) << 23;
-  float scale;
-  std::memcpy(&scale, &bits, sizeof(float));
-  return e * scale;
-}
-
 // Rotation matrix (row-major 3x3) of the normalised quaternion (w, x, y, z).
 inline void quat_to_rotmat(float w, float x, float y, float z, float R[9]) {
   R[0] = 1.f - 2.f * (y * y + z * z);

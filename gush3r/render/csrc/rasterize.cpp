@@ -19,6 +19,7 @@
 
 #include "common.h"
 #include "ops.h"
+#include "simd.h"
 
 namespace gush3r {
 namespace {
@@ -203,6 +204,19 @@ std::vector<torch::Tensor> bin_gaussians(torch::Tensor means2d, torch::Tensor de
 
 namespace {
 
+constexpr int NV = TILE_PIX / LANES;  // vectors per tile
+
+// Pixel centres of a tile, as NV vectors of x and y.
+inline void tile_pixels(int x0, int y0, vf* px, vf* py) {
+  for (int v = 0; v < NV; ++v) {
+    const int p0 = v * LANES;
+    for (int l = 0; l < LANES; ++l) {
+      px[v][l] = x0 + ((p0 + l) % TILE) + 0.5f;
+      py[v][l] = y0 + ((p0 + l) / TILE) + 0.5f;
+    }
+  }
+}
+
 template <int F>
 void forward_tiles(const Grid& grid, const float* m2, const float* con, const float* opa,
                    const float* feat, const int32_t* toff, const int32_t* list, float amin,
@@ -210,56 +224,53 @@ void forward_tiles(const Grid& grid, const float* m2, const float* con, const fl
   dynamic_for(grid.n_tiles, [&](int64_t tile) {
     const int tx = static_cast<int>(tile % grid.tiles_x), ty = static_cast<int>(tile / grid.tiles_x);
     const int x0 = tx * TILE, y0 = ty * TILE;
-    alignas(64) float px[TILE_PIX], py[TILE_PIX], T[TILE_PIX], act[TILE_PIX];
-    alignas(64) float acc[F][TILE_PIX];
-    alignas(64) int32_t last[TILE_PIX];
+    vf px[NV], py[NV], T[NV], acc[F][NV];
+    vi act[NV], last[NV];
+    tile_pixels(x0, y0, px, py);
     int n_active = 0;
-    for (int p = 0; p < TILE_PIX; ++p) {
-      const int x = x0 + (p % TILE), y = y0 + (p / TILE);
-      px[p] = x + 0.5f;
-      py[p] = y + 0.5f;
-      T[p] = 1.f;
-      const bool inside = x < grid.width && y < grid.height;
-      act[p] = inside ? 1.f : 0.f;
-      n_active += inside;
-      last[p] = -1;
-      for (int f = 0; f < F; ++f) acc[f][p] = 0.f;
+    for (int v = 0; v < NV; ++v) {
+      act[v] = (px[v] < static_cast<float>(grid.width)) & (py[v] < static_cast<float>(grid.height));
+      for (int l = 0; l < LANES; ++l) n_active += act[v][l] ? 1 : 0;
+      T[v] = splat(1.f);
+      last[v] = splati(-1);
+      for (int f = 0; f < F; ++f) acc[f][v] = splat(0.f);
     }
     const int32_t beg = toff[tile], end = toff[tile + 1];
+    const vf vamin = splat(amin), vamax = splat(amax), vtmin = splat(tmin), zero = splat(0.f);
     for (int32_t i = beg; i < end && n_active > 0; ++i) {
       const int32_t g = list[i];
       const float gx = m2[2 * g], gy = m2[2 * g + 1];
-      const float ca = con[3 * g], cb = con[3 * g + 1], cc = con[3 * g + 2];
+      const float ca = 0.5f * con[3 * g], cb = con[3 * g + 1], cc = 0.5f * con[3 * g + 2];
       const float op = opa[g];
       float fv[F];
       for (int f = 0; f < F; ++f) fv[f] = feat[g * F + f];
-      const int32_t idx = i - beg;
-      int done_now = 0;
-#pragma omp simd reduction(+ : done_now)
-      for (int p = 0; p < TILE_PIX; ++p) {
-        const float dx = gx - px[p], dy = gy - py[p];
-        const float sigma = 0.5f * (ca * dx * dx + cc * dy * dy) + cb * dx * dy;
-        const float alpha = std::min(amax, op * exp_neg(sigma));
-        const bool ok = (sigma >= 0.f) && (alpha >= amin) && (act[p] > 0.f);
-        const float nT = T[p] * (1.f - alpha);
-        const bool fin = ok && (nT <= tmin);
-        const bool con_ = ok && !fin;
-        const float w = con_ ? alpha * T[p] : 0.f;
-        for (int f = 0; f < F; ++f) acc[f][p] += w * fv[f];
-        T[p] = con_ ? nT : T[p];
-        act[p] = fin ? 0.f : act[p];
-        last[p] = con_ ? idx : last[p];
-        done_now += fin ? 1 : 0;
+      const vi vidx = splati(i - beg);
+      vi done = splati(0);
+      for (int v = 0; v < NV; ++v) {
+        const vf dx = gx - px[v], dy = gy - py[v];
+        const vf sigma = (ca * dx * dx + cc * dy * dy) + cb * dx * dy;
+        const vf alpha = vmin(op * exp_neg(sigma), vamax);
+        const vf nT = T[v] * (1.f - alpha);
+        const vi ok = (sigma >= 0.f) & (alpha >= vamin) & act[v];
+        const vi fin = ok & (nT <= vtmin);
+        const vi take = ok & (nT > vtmin);
+        const vf w = select(take, alpha * T[v], zero);
+        for (int f = 0; f < F; ++f) acc[f][v] += w * fv[f];
+        T[v] = select(take, nT, T[v]);
+        act[v] = act[v] & ~fin;
+        last[v] = selecti(take, vidx, last[v]);
+        done -= fin;  // fin lanes are -1
       }
-      n_active -= done_now;
+      for (int l = 0; l < LANES; ++l) n_active -= done[l];
     }
     for (int p = 0; p < TILE_PIX; ++p) {
       const int x = x0 + (p % TILE), y = y0 + (p / TILE);
       if (x >= grid.width || y >= grid.height) continue;
+      const int v = p / LANES, l = p % LANES;
       const int64_t pix = static_cast<int64_t>(y) * grid.width + x;
-      for (int f = 0; f < F; ++f) out_feat[pix * F + f] = acc[f][p];
-      out_T[pix] = T[p];
-      out_last[pix] = last[p];
+      for (int f = 0; f < F; ++f) out_feat[pix * F + f] = acc[f][v][l];
+      out_T[pix] = T[v][l];
+      out_last[pix] = last[v][l];
     }
   });
 }
@@ -276,77 +287,75 @@ void backward_tiles(const Grid& grid, const float* m2, const float* con, const f
     if (end <= beg) return;
     const int tx = static_cast<int>(tile % grid.tiles_x), ty = static_cast<int>(tile / grid.tiles_x);
     const int x0 = tx * TILE, y0 = ty * TILE;
-    alignas(64) float px[TILE_PIX], py[TILE_PIX], T[TILE_PIX], TN[TILE_PIX], gA[TILE_PIX];
-    alignas(64) float gF[F][TILE_PIX], S[F][TILE_PIX];
-    alignas(64) int32_t last[TILE_PIX];
+    vf px[NV], py[NV], T[NV], gAT[NV], gF[F][NV], S[F][NV];
+    vi last[NV];
+    tile_pixels(x0, y0, px, py);
     int32_t max_last = -1;
     for (int p = 0; p < TILE_PIX; ++p) {
       const int x = x0 + (p % TILE), y = y0 + (p / TILE);
-      px[p] = x + 0.5f;
-      py[p] = y + 0.5f;
+      const int v = p / LANES, l = p % LANES;
       const bool inside = x < grid.width && y < grid.height;
       const int64_t pix = static_cast<int64_t>(y) * grid.width + x;
-      T[p] = inside ? T_final[pix] : 1.f;
-      TN[p] = T[p];
-      last[p] = inside ? last_idx[pix] : -1;
-      gA[p] = inside ? g_alpha[pix] : 0.f;
+      T[v][l] = inside ? T_final[pix] : 1.f;
+      last[v][l] = inside ? last_idx[pix] : -1;
+      gAT[v][l] = inside ? g_alpha[pix] * T_final[pix] : 0.f;  // dL/dalpha_out * T_N
       for (int f = 0; f < F; ++f) {
-        gF[f][p] = inside ? g_feat[pix * F + f] : 0.f;
-        S[f][p] = 0.f;
+        gF[f][v][l] = inside ? g_feat[pix * F + f] : 0.f;
+        S[f][v][l] = 0.f;
       }
-      max_last = std::max(max_last, last[p]);
+      max_last = std::max(max_last, last[v][l]);
     }
     // Pairs behind every pixel's last contributor got no gradient: zero their slots.
     for (int32_t idx = max_last + 1; idx < end - beg; ++idx) {
       float* out = pair_grad + static_cast<int64_t>(src[beg + idx]) * G;
       for (int k = 0; k < G; ++k) out[k] = 0.f;
     }
+    const vf vamin = splat(amin), vamax = splat(amax), zero = splat(0.f);
     for (int32_t idx = max_last; idx >= 0; --idx) {
       const int32_t g = list[beg + idx];
       const float gx = m2[2 * g], gy = m2[2 * g + 1];
-      const float ca = con[3 * g], cb = con[3 * g + 1], cc = con[3 * g + 2];
+      const float ca = 0.5f * con[3 * g], cb = con[3 * g + 1], cc = 0.5f * con[3 * g + 2];
       const float op = opa[g];
       float fv[F];
       for (int f = 0; f < F; ++f) fv[f] = feat[g * F + f];
-      float r_mx = 0.f, r_my = 0.f, r_ca = 0.f, r_cb = 0.f, r_cc = 0.f, r_op = 0.f;
-      float r_f[F];
-      for (int f = 0; f < F; ++f) r_f[f] = 0.f;
-#pragma omp simd reduction(+ : r_mx, r_my, r_ca, r_cb, r_cc, r_op, r_f)
-      for (int p = 0; p < TILE_PIX; ++p) {
-        const float dx = gx - px[p], dy = gy - py[p];
-        const float sigma = 0.5f * (ca * dx * dx + cc * dy * dy) + cb * dx * dy;
-        const float G_ = exp_neg(sigma);
-        const float raw = op * G_;
-        const float alpha = std::min(amax, raw);
-        const bool ok = (sigma >= 0.f) && (alpha >= amin) && (idx <= last[p]);
-        const float ra = 1.f / (1.f - alpha);
-        const float Ti = ok ? T[p] * ra : T[p];
-        const float w = ok ? alpha * Ti : 0.f;
-        float v_alpha = gA[p] * TN[p] * ra;
+      const vi vidx = splati(idx);
+      vf r_mx = zero, r_my = zero, r_ca = zero, r_cb = zero, r_cc = zero, r_op = zero;
+      vf r_f[F];
+      for (int f = 0; f < F; ++f) r_f[f] = zero;
+      for (int v = 0; v < NV; ++v) {
+        const vf dx = gx - px[v], dy = gy - py[v];
+        const vf sigma = (ca * dx * dx + cc * dy * dy) + cb * dx * dy;
+        const vf G_ = exp_neg(sigma);
+        const vf raw = op * G_;
+        const vf alpha = vmin(raw, vamax);
+        const vi ok = (sigma >= 0.f) & (alpha >= vamin) & (vidx <= last[v]);
+        const vf ra = 1.f / (1.f - alpha);
+        const vf Ti = select(ok, T[v] * ra, T[v]);
+        const vf w = select(ok, alpha * Ti, zero);
+        vf v_alpha = gAT[v] * ra;
         for (int f = 0; f < F; ++f) {
-          r_f[f] += w * gF[f][p];
-          v_alpha += gF[f][p] * (fv[f] * Ti - S[f][p] * ra);
-          S[f][p] += ok ? fv[f] * w : 0.f;
+          r_f[f] += w * gF[f][v];
+          v_alpha += gF[f][v] * (fv[f] * Ti - S[f][v] * ra);
+          S[f][v] += fv[f] * w;
         }
-        T[p] = Ti;
-        const bool pass = ok && (raw < amax);
-        const float v_op = pass ? G_ * v_alpha : 0.f;
-        const float v_sig = pass ? -op * G_ * v_alpha : 0.f;
-        r_op += v_op;
-        r_mx += v_sig * (ca * dx + cb * dy);
-        r_my += v_sig * (cc * dy + cb * dx);
-        r_ca += 0.5f * v_sig * dx * dx;
+        T[v] = Ti;
+        const vi pass = ok & (raw < vamax);
+        const vf v_sig = select(pass, -op * G_ * v_alpha, zero);  // dL/d(sigma)
+        r_op += select(pass, G_ * v_alpha, zero);
+        r_mx += v_sig * (2.f * ca * dx + cb * dy);
+        r_my += v_sig * (2.f * cc * dy + cb * dx);
+        r_ca += v_sig * dx * dx;
         r_cb += v_sig * dx * dy;
-        r_cc += 0.5f * v_sig * dy * dy;
+        r_cc += v_sig * dy * dy;
       }
       float* out = pair_grad + static_cast<int64_t>(src[beg + idx]) * G;
-      out[0] = r_mx;
-      out[1] = r_my;
-      out[2] = r_ca;
-      out[3] = r_cb;
-      out[4] = r_cc;
-      out[5] = r_op;
-      for (int f = 0; f < F; ++f) out[6 + f] = r_f[f];
+      out[0] = hsum(r_mx);
+      out[1] = hsum(r_my);
+      out[2] = 0.5f * hsum(r_ca);
+      out[3] = hsum(r_cb);
+      out[4] = 0.5f * hsum(r_cc);
+      out[5] = hsum(r_op);
+      for (int f = 0; f < F; ++f) out[6 + f] = hsum(r_f[f]);
     }
   });
 }

@@ -1,0 +1,45 @@
+// Portable 8-lane float vectors (GCC/Clang vector extensions): the compiler lowers them to
+// AVX, SSE or NEON, so the pixel loops are vectorised whatever the auto-vectoriser decides.
+#pragma once
+
+#include <cstdint>
+
+namespace gush3r {
+
+constexpr int LANES = 8;
+typedef float vf __attribute__((vector_size(32)));
+typedef int32_t vi __attribute__((vector_size(32)));
+
+inline vf splat(float v) { return vf{v, v, v, v, v, v, v, v}; }
+inline vi splati(int32_t v) { return vi{v, v, v, v, v, v, v, v}; }
+inline vf select(vi mask, vf a, vf b) { return mask ? a : b; }
+inline vi selecti(vi mask, vi a, vi b) { return mask ? a : b; }
+inline float hsum(vf v) {
+  return ((v[0] + v[1]) + (v[2] + v[3])) + ((v[4] + v[5]) + (v[6] + v[7]));
+}
+inline vf vmin(vf a, vf b) { return a < b ? a : b; }
+inline vf vmax(vf a, vf b) { return a > b ? a : b; }
+
+// exp(-s), s clamped to [0, 60] (exp(-60) ~ 1e-26 is far below any alpha threshold, and the
+// clamp keeps every product away from slow denormal floats). Range reduction to
+// [-ln2/2, ln2/2] and a degree-6 polynomial (Cephes expf coefficients): relative error ~1e-7.
+// The forward and backward passes both call this, so they see bit-identical alphas.
+inline vf exp_neg(vf s) {
+  vf x = vmax(vmin(-s, splat(0.f)), splat(-60.f));
+  const vf t = x * 1.44269504088896341f;
+  const vi n = __builtin_convertvector(t - 0.5f, vi);  // round to nearest (t <= 0)
+  const vf nf = __builtin_convertvector(n, vf);
+  vf r = x - nf * 0.693359375f;
+  r = r + nf * 2.12194440e-4f;
+  vf p = splat(1.9875691500e-4f);
+  p = p * r + 1.3981999507e-3f;
+  p = p * r + 8.3334519073e-3f;
+  p = p * r + 4.1665795894e-2f;
+  p = p * r + 1.6666665459e-1f;
+  p = p * r + 5.0000001201e-1f;
+  const vf e = p * r * r + r + 1.0f;
+  const vi bits = (n + 127) << 23;
+  return e * reinterpret_cast<const vf&>(bits);
+}
+
+}  // namespace gush3r
