@@ -1,0 +1,250 @@
+"""The cpu rasterizer against the dense float64 reference: images, gradients, edge cases."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from render_scenes import orbit_cameras, random_scene, rotated_camera
+
+from gush3r import Camera, Gaussians
+from gush3r.render import RasterSettings, rasterize
+
+FIELDS = ("means", "quats", "scales", "opacities", "sh")
+
+
+def leaf_copy(g: Gaussians, dtype=None) -> Gaussians:
+    return Gaussians(*[getattr(g, f).detach().clone().to(dtype or getattr(g, f).dtype)
+                       .requires_grad_(True) for f in FIELDS])
+
+
+def loss_weights(h: int, w: int, seed: int, batch: tuple[int, ...] = ()):
+    gen = torch.Generator().manual_seed(seed)
+    return (torch.randn(*batch, h, w, 3, generator=gen, dtype=torch.float64),
+            torch.randn(*batch, h, w, generator=gen, dtype=torch.float64),
+            torch.randn(*batch, h, w, generator=gen, dtype=torch.float64))
+
+
+def render_and_grad(g: Gaussians, cam: Camera, backend: str, weights, background, sh_degree=None):
+    dtype = torch.float64 if backend == "reference" else torch.float32
+    leaves = leaf_copy(g, dtype)
+    bg = background.clone().to(dtype).requires_grad_(True)
+    out = rasterize(leaves, cam, background=bg, backend=backend, sh_degree=sh_degree)
+    wr, wd, wa = (x.to(dtype) for x in weights)
+    loss = (out.rgb * wr).sum() + (out.depth * wd).sum() + (out.alpha * wa).sum()
+    loss.backward()
+    grads = {f: getattr(leaves, f).grad for f in FIELDS}
+    grads["background"] = bg.grad
+    return out, grads
+
+
+def assert_images_close(a, b, atol=1e-4):
+    for name in ("rgb", "depth", "alpha"):
+        x, y = getattr(a, name), getattr(b, name)
+        err = (x.double() - y.double()).abs().max().item()
+        assert err <= atol, f"{name}: max abs error {err:.3g} > {atol}"
+
+
+def assert_grads_close(ga, gb, rtol=1e-3):
+    for name, ref in gb.items():
+        got = ga[name].double()
+        scale = ref.norm().item()
+        assert scale > 0, f"reference gradient of {name} is zero: the test scene is degenerate"
+        rel = (got - ref).norm().item() / scale
+        assert rel <= rtol, f"gradient of {name}: relative error {rel:.3g} > {rtol}"
+        worst = (got - ref).abs().max().item() / ref.abs().max().item()
+        assert worst <= 10 * rtol, f"gradient of {name}: worst element error {worst:.3g}"
+
+
+@pytest.mark.parametrize("seed,n,sh_degree", [(0, 500, 0), (1, 1200, 1), (2, 2000, 3),
+                                              (3, 900, 2)])
+def test_cpu_matches_reference_forward_and_gradients(seed, n, sh_degree):
+    cam = rotated_camera(64, 48, seed)
+    g = random_scene(n, seed, sh_degree, world_c2w=cam.c2w)
+    bg = torch.tensor([0.2, 0.5, 0.9])
+    weights = loss_weights(48, 64, seed)
+    out_c, g_c = render_and_grad(g, cam, "cpu", weights, bg)
+    out_r, g_r = render_and_grad(g, cam, "reference", weights, bg)
+    assert out_c.rgb.dtype == torch.float32 and out_r.rgb.dtype == torch.float64
+    assert out_r.alpha.max() > 0.999  # some pixels reach the early stop
+    assert out_r.rgb.std() > 0.05  # a structured image
+    assert_images_close(out_c, out_r)
+    assert_grads_close(g_c, g_r)
+
+
+def test_lower_sh_degree_than_stored():
+    cam = rotated_camera(40, 32, 5)
+    g = random_scene(600, 5, 3, world_c2w=cam.c2w)
+    bg = torch.tensor([0.0, 0.1, 0.3])
+    weights = loss_weights(32, 40, 5)
+    out_c, g_c = render_and_grad(g, cam, "cpu", weights, bg, sh_degree=1)
+    out_r, g_r = render_and_grad(g, cam, "reference", weights, bg, sh_degree=1)
+    assert_images_close(out_c, out_r)
+    assert g_c["sh"][:, 4:].abs().max() == 0  # bands above degree 1 are unused
+    assert_grads_close(g_c, g_r)
+
+
+@pytest.mark.parametrize("size", [(1, 1), (37, 23), (16, 80), (81, 7)])
+def test_odd_image_sizes(size):
+    w, h = size
+    cam = rotated_camera(w, h, 7)
+    g = random_scene(400, 7, 1, world_c2w=cam.c2w)
+    out_c = rasterize(g, cam, backend="cpu")
+    out_r = rasterize(g, cam, backend="reference")
+    assert out_c.rgb.shape == (h, w, 3) and out_c.depth.shape == (h, w)
+    assert out_c.alpha.shape == (h, w)
+    assert_images_close(out_c, out_r)
+
+
+def test_huge_gaussians_cover_the_image():
+    cam = rotated_camera(48, 40, 8)
+    gen = torch.Generator().manual_seed(8)
+    n = 12
+    means = torch.randn(n, 3, generator=gen) * 0.3 + torch.tensor([0.0, 0.0, 4.0])
+    means = means @ cam.c2w[:3, :3].T + cam.c2w[:3, 3]
+    quats = torch.nn.functional.normalize(torch.randn(n, 4, generator=gen), dim=-1)
+    scales = torch.exp(torch.randn(n, 3, generator=gen) * 0.3) * 3.0  # metres: beyond the view
+    g = Gaussians(means, quats, scales, torch.rand(n, generator=gen) * 0.3 + 0.05,
+                  torch.randn(n, 4, 3, generator=gen) * 0.3)
+    weights = loss_weights(40, 48, 8)
+    bg = torch.tensor([1.0, 1.0, 1.0])
+    out_c, g_c = render_and_grad(g, cam, "cpu", weights, bg)
+    out_r, g_r = render_and_grad(g, cam, "reference", weights, bg)
+    assert out_r.alpha.min() > 0.2
+    assert_images_close(out_c, out_r)
+    assert_grads_close(g_c, g_r)
+
+
+def test_batched_cameras_equal_single_calls():
+    cams = orbit_cameras(3, 40, 30)
+    g = random_scene(800, 9, 2, world_c2w=None)
+    bgs = torch.rand(3, 3, generator=torch.Generator().manual_seed(9))
+    batched = rasterize(g, cams, backend="cpu", background=bgs)
+    assert batched.rgb.shape == (3, 30, 40, 3) and batched.alpha.shape == (3, 30, 40)
+    for c in range(3):
+        single = rasterize(g, cams[c], backend="cpu", background=bgs[c])
+        for name in ("rgb", "depth", "alpha"):
+            torch.testing.assert_close(getattr(batched, name)[c], getattr(single, name),
+                                       rtol=0, atol=1e-5)  # batched viewmat rounding
+    assert (batched.alpha[0] - batched.alpha[2]).abs().max() > 0.1  # the views differ
+    ref = rasterize(g, cams, backend="reference")
+    assert_images_close(rasterize(g, cams, backend="cpu"), ref)
+
+
+def test_modes_return_what_was_asked():
+    cam = rotated_camera(32, 24, 10)
+    g = random_scene(300, 10, 0, world_c2w=cam.c2w)
+    full = rasterize(g, cam, backend="cpu")
+    rgb = rasterize(g, cam, backend="cpu", mode="rgb")
+    dep = rasterize(g, cam, backend="cpu", mode="depth")
+    alp = rasterize(g, cam, backend="cpu", mode="alpha")
+    assert rgb.depth is None and dep.rgb is None and alp.rgb is None and alp.depth is None
+    torch.testing.assert_close(rgb.rgb, full.rgb, rtol=0, atol=1e-6)
+    torch.testing.assert_close(dep.depth, full.depth, rtol=0, atol=1e-6)
+    torch.testing.assert_close(alp.alpha, full.alpha, rtol=0, atol=0)
+
+
+def test_expected_depth_of_one_opaque_splat():
+    cam = Camera(torch.tensor([[50.0, 0, 16], [0, 50.0, 16], [0, 0, 1]]), torch.eye(4), 32, 32)
+    g = Gaussians(torch.tensor([[0.0, 0.0, 2.5]]), torch.tensor([[1.0, 0, 0, 0]]),
+                  torch.full((1, 3), 0.3), torch.tensor([0.9]), torch.zeros(1, 1, 3) + 0.4)
+    out = rasterize(g, cam, backend="cpu")
+    covered = out.alpha > 0
+    assert covered.sum() > 100
+    torch.testing.assert_close(out.depth[covered], torch.full_like(out.depth[covered], 2.5),
+                               rtol=1e-5, atol=0)
+    assert (out.depth[~covered] == 0).all()
+    # pixel centres (15.5, 15.5).. are 0.5 px from the mean in x and y; the 2D variance is
+    # (0.3 m * 50 px / 2.5 m)^2 + eps2d
+    var = (0.3 * 50 / 2.5) ** 2 + 0.3
+    expected = 0.9 * math.exp(-0.5 * (0.25 + 0.25) / var)
+    torch.testing.assert_close(out.alpha[15:17, 15:17], torch.full((2, 2), expected),
+                               rtol=1e-5, atol=0)
+
+
+def test_empty_scene_gives_background():
+    cam = rotated_camera(20, 10, 11)
+    g = Gaussians.empty(sh_degree=2)
+    g = leaf_copy(g)
+    bg = torch.tensor([0.3, 0.6, 0.1], requires_grad=True)
+    out = rasterize(g, cam, background=bg, backend="cpu")
+    assert (out.alpha == 0).all() and (out.depth == 0).all()
+    torch.testing.assert_close(out.rgb, bg.detach().expand(10, 20, 3))
+    out.rgb.sum().backward()
+    torch.testing.assert_close(bg.grad, torch.full((3,), 200.0))
+    assert g.means.grad.shape == (0, 3)
+
+
+def test_everything_culled():
+    cam = Camera(torch.tensor([[30.0, 0, 10], [0, 30.0, 10], [0, 0, 1]]), torch.eye(4), 20, 20)
+    gen = torch.Generator().manual_seed(12)
+    n = 50
+    means = torch.randn(n, 3, generator=gen)
+    means[:, 2] = -means[:, 2].abs() - 0.1  # behind the camera
+    g = Gaussians(means, torch.tensor([[1.0, 0, 0, 0]]).expand(n, 4).contiguous(),
+                  torch.full((n, 3), 0.1), torch.full((n,), 0.5), torch.rand(n, 1, 3))
+    g = leaf_copy(g)
+    out = rasterize(g, cam, backend="cpu")
+    assert (out.alpha == 0).all()
+    (out.rgb.sum() + out.alpha.sum()).backward()
+    assert (g.means.grad == 0).all() and (g.opacities.grad == 0).all()
+
+
+def test_gradients_are_deterministic():
+    cam = rotated_camera(64, 48, 13)
+    g = random_scene(1500, 13, 3, world_c2w=cam.c2w)
+    weights = loss_weights(48, 64, 13)
+    bg = torch.tensor([0.1, 0.2, 0.3])
+    _, a = render_and_grad(g, cam, "cpu", weights, bg)
+    _, b = render_and_grad(g, cam, "cpu", weights, bg)
+    for name in a:
+        assert torch.equal(a[name], b[name]), name
+
+
+def test_float64_inputs_render_on_cpu_backend():
+    cam = rotated_camera(24, 24, 14, dtype=torch.float64)
+    g = random_scene(200, 14, 1, world_c2w=cam.c2w).to(dtype=torch.float64)
+    out = rasterize(g, cam, backend="cpu")
+    assert out.rgb.dtype == torch.float32
+    assert_images_close(out, rasterize(g, cam, backend="reference"))
+
+
+def test_settings_change_the_rules():
+    cam = rotated_camera(32, 32, 15)
+    g = random_scene(500, 15, 0, world_c2w=cam.c2w)
+    s = RasterSettings(eps2d=0.1, alpha_max=0.999, near_plane=0.5, transmittance_min=1e-3)
+    a = rasterize(g, cam, backend="cpu", settings=s)
+    b = rasterize(g, cam, backend="reference", settings=s)
+    assert_images_close(a, b)
+    assert (a.alpha - rasterize(g, cam, backend="cpu").alpha).abs().max() > 1e-3
+
+
+def test_settings_validation():
+    with pytest.raises(ValueError, match="near_plane"):
+        RasterSettings(near_plane=0.0)
+    with pytest.raises(ValueError, match="alpha_max"):
+        RasterSettings(alpha_max=1.0)
+    with pytest.raises(ValueError, match="transmittance_min"):
+        RasterSettings(transmittance_min=0.0)
+    with pytest.raises(ValueError, match="eps2d"):
+        RasterSettings(eps2d=-1.0)
+
+
+def test_bad_arguments_get_clear_errors():
+    cam = rotated_camera(8, 8, 16)
+    g = random_scene(10, 16, 1)
+    with pytest.raises(ValueError, match="backend must be one of"):
+        rasterize(g, cam, backend="opengl")
+    with pytest.raises(ValueError, match="needs CUDA tensors"):
+        rasterize(g, cam, backend="gsplat")
+    with pytest.raises(ValueError, match="sh_degree must be in"):
+        rasterize(g, cam, sh_degree=2)
+    with pytest.raises(ValueError, match="background must have shape"):
+        rasterize(g, cam, background=torch.zeros(4))
+    with pytest.raises(ValueError, match="mode must be one of"):
+        rasterize(g, cam, mode="normals")
+    with pytest.raises(TypeError, match="must be a Gaussians"):
+        rasterize(g.means, cam)
+    with pytest.raises(TypeError, match="must be a Camera"):
+        rasterize(g, cam.K)
