@@ -248,3 +248,57 @@ def test_bad_arguments_get_clear_errors():
         rasterize(g.means, cam)
     with pytest.raises(TypeError, match="must be a Camera"):
         rasterize(g, cam.K)
+
+
+def tiny_scene(dtype=torch.float64) -> tuple[Gaussians, Camera]:
+    """Three overlapping Gaussians well inside a 12x10 view (no culling boundary nearby)."""
+    gen = torch.Generator().manual_seed(21)
+    means = torch.tensor([[0.05, 0.02, 2.0], [-0.1, 0.05, 2.4], [0.12, -0.06, 2.9]])
+    quats = torch.nn.functional.normalize(torch.randn(3, 4, generator=gen), dim=-1)
+    scales = torch.tensor([[0.12, 0.2, 0.08], [0.25, 0.1, 0.15], [0.18, 0.3, 0.2]])
+    opac = torch.tensor([0.55, 0.7, 0.8])
+    sh = torch.randn(3, 4, 3, generator=gen) * 0.3
+    g = Gaussians(means, quats, scales, opac, sh).to(dtype=dtype)
+    K = torch.tensor([[14.0, 0, 6.2], [0, 13.0, 4.9], [0, 0, 1]], dtype=dtype)
+    return g, Camera(K, torch.eye(4, dtype=dtype), 12, 10)
+
+
+def test_reference_gradients_pass_gradcheck():
+    from gush3r.render.reference import render_reference
+    from gush3r.render.settings import DEFAULT_SETTINGS
+
+    g, cam = tiny_scene()
+    inputs = [getattr(g, f).clone().requires_grad_(True) for f in FIELDS]
+
+    def fn(means, quats, scales, opac, sh):
+        rgb, dep, alpha = render_reference(means, quats, scales, opac, sh, cam.viewmat, cam.K,
+                                           12, 10, 1, DEFAULT_SETTINGS)
+        return rgb, dep, alpha
+
+    assert torch.autograd.gradcheck(fn, inputs, eps=1e-6, atol=1e-6, rtol=1e-4)
+
+
+def test_cpu_gradients_match_finite_differences():
+    g, cam = tiny_scene()
+    weights = loss_weights(10, 12, 22)
+    bg = torch.tensor([0.3, 0.2, 0.1], dtype=torch.float64)
+
+    def loss_of(gs: Gaussians, backend: str) -> torch.Tensor:
+        out = rasterize(gs, cam, background=bg, backend=backend)
+        wr, wd, wa = (w.to(out.rgb.dtype) for w in weights)
+        return (out.rgb * wr).sum() + (out.depth * wd).sum() + (out.alpha * wa).sum()
+
+    _, grads = render_and_grad(g, cam, "cpu", weights, bg)
+    eps = 1e-6
+    for name in FIELDS:
+        base = getattr(g, name)
+        fd = torch.zeros_like(base)
+        for i in range(base.numel()):
+            plus, minus = base.clone(), base.clone()
+            plus.view(-1)[i] += eps
+            minus.view(-1)[i] -= eps
+            lp = loss_of(g.replace(**{name: plus}), "reference")
+            lm = loss_of(g.replace(**{name: minus}), "reference")
+            fd.view(-1)[i] = (lp - lm) / (2 * eps)
+        err = (grads[name].double() - fd).abs().max().item()
+        assert err <= 1e-3 * fd.abs().max().item() + 1e-5, f"{name}: {err:.3g} vs finite differences"
