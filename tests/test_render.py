@@ -301,4 +301,4 @@ def test_cpu_gradients_match_finite_differences():
             lm = loss_of(g.replace(**{name: minus}), "reference")
             fd.view(-1)[i] = (lp - lm) / (2 * eps)
         err = (grads[name].double() - fd).abs().max().item()
-        assert err <= 1e-3 * fd.abs().max().item() + 1e-5, f"{name}: {err:.3g} vs finite differences"
+        assert err <= 1e-3 * fd.abs().max().item() + 1e-5, f"{name}: {err:.3g} vs finite diff."
