@@ -250,6 +250,21 @@ def test_bad_arguments_get_clear_errors():
         rasterize(g, cam.K)
 
 
+@pytest.mark.parametrize("field,value,message", [
+    ("means", float("nan"), "means is not finite .first at index 3"),
+    ("sh", float("inf"), "sh is not finite"),
+    ("scales", -0.1, "scales must be > 0 .index 3"),
+    ("opacities", 1.5, "opacities must be in .0, 1. .index 3"),
+])
+def test_bad_values_are_named(field, value, message):
+    cam = rotated_camera(8, 8, 17)
+    g = random_scene(10, 17, 1)
+    bad = getattr(g, field).clone()
+    bad[3] = value
+    with pytest.raises(ValueError, match=message):
+        rasterize(g.replace(**{field: bad}), cam)
+
+
 def tiny_scene(dtype=torch.float64) -> tuple[Gaussians, Camera]:
     """Three overlapping Gaussians well inside a 12x10 view (no culling boundary nearby)."""
     gen = torch.Generator().manual_seed(21)
@@ -302,3 +317,18 @@ def test_cpu_gradients_match_finite_differences():
             fd.view(-1)[i] = (lp - lm) / (2 * eps)
         err = (grads[name].double() - fd).abs().max().item()
         assert err <= 1e-3 * fd.abs().max().item() + 1e-5, f"{name}: {err:.3g} vs finite diff."
+
+
+def test_gsplat_backend_matches_cpu():
+    """Parity with gsplat on a GPU machine (alpha_max 0.999 on both sides, gsplat's clamp)."""
+    if not torch.cuda.is_available():
+        pytest.skip("no CUDA device: the gsplat backend is checked on GPU machines only")
+    pytest.importorskip("gsplat", reason="gsplat is not installed (pip install 'gush3r[gpu]')")
+    s = RasterSettings(alpha_max=0.999)
+    cam = rotated_camera(128, 96, 18)
+    g = random_scene(5000, 18, 3, world_c2w=cam.c2w)
+    a = rasterize(g, cam, backend="cpu", settings=s)
+    b = rasterize(g.to(device="cuda"), cam.to(device="cuda"), backend="gsplat", settings=s)
+    for name in ("rgb", "depth", "alpha"):
+        err = (getattr(a, name) - getattr(b, name).cpu()).abs()
+        assert err.mean() < 1e-4 and err.max() < 2e-2, name

@@ -73,6 +73,26 @@ def _background(background, num_cams: int, dtype, device) -> Tensor:
     )
 
 
+def _check_values(g: Gaussians) -> None:
+    with torch.no_grad():
+        for name in ("means", "quats", "scales", "opacities", "sh"):
+            value = getattr(g, name)
+            if value.numel() and not torch.isfinite(value).all():
+                bad = int((~torch.isfinite(value)).reshape(value.shape[0], -1).any(-1)
+                          .nonzero()[0, 0])
+                raise ValueError(
+                    f"rasterize: gaussians.{name} is not finite (first at index {bad})"
+                )
+        if g.num and not (g.scales > 0).all():
+            bad = int((g.scales <= 0).any(-1).nonzero()[0, 0])
+            raise ValueError(f"rasterize: gaussians.scales must be > 0 (index {bad}: "
+                             f"{g.scales[bad].tolist()})")
+        if g.num and not ((g.opacities >= 0) & (g.opacities <= 1)).all():
+            bad = int(((g.opacities < 0) | (g.opacities > 1)).nonzero()[0, 0])
+            raise ValueError(f"rasterize: gaussians.opacities must be in [0, 1] (index {bad}: "
+                             f"{g.opacities[bad].item()})")
+
+
 def rasterize(
     gaussians: Gaussians,
     camera: Camera,
@@ -82,6 +102,7 @@ def rasterize(
     backend: str = "auto",
     mode: str = "rgb+depth",
     settings: RasterSettings = DEFAULT_SETTINGS,
+    check_inputs: bool = True,
 ) -> RenderOutput:
     """Renders Gaussians from one camera or a batch of cameras.
 
@@ -95,6 +116,9 @@ def rasterize(
         backend: "auto" (gsplat for CUDA tensors, else cpu), "cpu", "gsplat" or "reference".
         mode: "rgb+depth", "rgb", "depth" or "alpha".
         settings: projection and compositing constants (defaults: gsplat classic mode).
+        check_inputs: raise a ValueError naming the field when an attribute holds NaN/inf,
+            a non-positive scale or an opacity outside [0, 1] (one cheap pass over the data;
+            turn off in tight loops whose inputs are known good).
 
     Returns:
         :class:`RenderOutput` with rgb (H,W,3) = sum_i w_i c_i + (1 - alpha) background,
@@ -114,6 +138,8 @@ def rasterize(
         raise ValueError(
             f"rasterize: sh_degree must be in [0, {own}] (the Gaussians' SH degree), got {deg}"
         )
+    if check_inputs:
+        _check_values(gaussians)
     device = gaussians.means.device
     if camera.K.device != device:
         camera = camera.to(device)
