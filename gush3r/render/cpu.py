@@ -67,10 +67,10 @@ class RasterizeSplats(torch.autograd.Function):
         ext = load_extension()
         toff, tlist, psrc, goff = ext.bin_gaussians(means2d, depths, radii, width, height)
         out, t_final, last = ext.rasterize_forward(
-            means2d, conics, opacities, feats, toff, tlist, width, height,
+            means2d, conics, opacities, feats, radii, toff, tlist, width, height,
             settings.alpha_min, settings.alpha_max, settings.transmittance_min,
         )
-        ctx.save_for_backward(means2d, conics, opacities, feats, toff, tlist, psrc, goff,
+        ctx.save_for_backward(means2d, conics, opacities, feats, radii, toff, tlist, psrc, goff,
                               t_final, last)
         ctx.cfg = (width, height, settings)
         return out, 1.0 - t_final
@@ -78,7 +78,7 @@ class RasterizeSplats(torch.autograd.Function):
     @staticmethod
     @once_differentiable
     def backward(ctx, g_out, g_alpha):
-        means2d, conics, opacities, feats, toff, tlist, psrc, goff, t_final, last = (
+        means2d, conics, opacities, feats, radii, toff, tlist, psrc, goff, t_final, last = (
             ctx.saved_tensors
         )
         width, height, settings = ctx.cfg
@@ -86,7 +86,7 @@ class RasterizeSplats(torch.autograd.Function):
             if g_out is None else g_out
         g_alpha = torch.zeros_like(t_final) if g_alpha is None else g_alpha
         v_m2, v_con, v_op, v_feat = load_extension().rasterize_backward(
-            means2d, conics, opacities, feats, toff, tlist, psrc, goff, t_final, last,
+            means2d, conics, opacities, feats, radii, toff, tlist, psrc, goff, t_final, last,
             g_out.float(), g_alpha.float(), width, height, settings.alpha_min, settings.alpha_max,
         )
         return v_m2, v_con, v_op, v_feat, None, None, None, None, None

@@ -28,14 +28,16 @@ std::vector<torch::Tensor> bin_gaussians(torch::Tensor means2d, torch::Tensor de
 
 std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tensor conics,
                                              torch::Tensor opacities, torch::Tensor feats,
-                                             torch::Tensor tile_offsets, torch::Tensor tile_list,
+                                             torch::Tensor radii, torch::Tensor tile_offsets,
+                                             torch::Tensor tile_list,
                                              int64_t width, int64_t height, double alpha_min,
                                              double alpha_max, double T_min);
 
 std::vector<torch::Tensor> rasterize_backward(
     torch::Tensor means2d, torch::Tensor conics, torch::Tensor opacities, torch::Tensor feats,
-    torch::Tensor tile_offsets, torch::Tensor tile_list, torch::Tensor pair_src,
-    torch::Tensor gauss_offsets, torch::Tensor T_final, torch::Tensor last, torch::Tensor g_feat,
-    torch::Tensor g_alpha, int64_t width, int64_t height, double alpha_min, double alpha_max);
+    torch::Tensor radii, torch::Tensor tile_offsets, torch::Tensor tile_list,
+    torch::Tensor pair_src, torch::Tensor gauss_offsets, torch::Tensor T_final,
+    torch::Tensor last, torch::Tensor g_feat, torch::Tensor g_alpha, int64_t width,
+    int64_t height, double alpha_min, double alpha_max);
 
 }  // namespace gush3r

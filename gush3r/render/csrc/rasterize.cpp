@@ -217,9 +217,29 @@ inline void tile_pixels(int x0, int y0, vf* px, vf* py) {
   }
 }
 
+// The vectors of a tile that a Gaussian's screen box (mean +- radius, plus one pixel of
+// margin against rounding) overlaps: rows [r0, r1] and halves [h0, h1] (vector = 2 row + half).
+// Outside its box a Gaussian's alpha is below alpha_min (the opacity-aware radius is where
+// opacity * exp(-0.5 d^T conic d) = alpha_min along each axis), so skipping them is exact.
+struct Span {
+  int r0, r1, h0, h1;
+};
+
+inline Span box_span(int x0, int y0, float mx, float my, int rx, int ry) {
+  Span s;
+  const float xl = mx - rx - 1.f - x0 - 0.5f, xh = mx + rx + 1.f - x0 - 0.5f;  // lane coords
+  const float yl = my - ry - 1.f - y0 - 0.5f, yh = my + ry + 1.f - y0 - 0.5f;
+  s.r0 = std::max(0, static_cast<int>(std::ceil(yl)));
+  s.r1 = std::min(TILE - 1, static_cast<int>(std::floor(yh)));
+  s.h0 = xl > LANES - 1 ? 1 : 0;
+  s.h1 = xh < LANES ? 0 : 1;
+  return s;
+}
+
 template <int F>
 void forward_tiles(const Grid& grid, const float* m2, const float* con, const float* opa,
-                   const float* feat, const int32_t* toff, const int32_t* list, float amin,
+                   const float* feat, const int32_t* rad, const int32_t* toff,
+                   const int32_t* list, float amin,
                    float amax, float tmin, float* out_feat, float* out_T, int32_t* out_last) {
   dynamic_for(grid.n_tiles, [&](int64_t tile) {
     const int tx = static_cast<int>(tile % grid.tiles_x), ty = static_cast<int>(tile / grid.tiles_x);
@@ -246,7 +266,9 @@ void forward_tiles(const Grid& grid, const float* m2, const float* con, const fl
       for (int f = 0; f < F; ++f) fv[f] = feat[g * F + f];
       const vi vidx = splati(i - beg);
       vi done = splati(0);
-      for (int v = 0; v < NV; ++v) {
+      const Span sp = box_span(x0, y0, gx, gy, rad[2 * g], rad[2 * g + 1]);
+      for (int r = sp.r0; r <= sp.r1; ++r)
+      for (int v = 2 * r + sp.h0; v <= 2 * r + sp.h1; ++v) {
         const vf dx = gx - px[v], dy = gy - py[v];
         const vf sigma = (ca * dx * dx + cc * dy * dy) + cb * dx * dy;
         const vf alpha = vmin(op * exp_neg(sigma), vamax);
@@ -277,7 +299,8 @@ void forward_tiles(const Grid& grid, const float* m2, const float* con, const fl
 
 template <int F>
 void backward_tiles(const Grid& grid, const float* m2, const float* con, const float* opa,
-                    const float* feat, const int32_t* toff, const int32_t* list,
+                    const float* feat, const int32_t* rad, const int32_t* toff,
+                    const int32_t* list,
                     const int32_t* src, const float* T_final, const int32_t* last_idx,
                     const float* g_feat, const float* g_alpha, float amin, float amax,
                     float* pair_grad) {
@@ -322,7 +345,9 @@ void backward_tiles(const Grid& grid, const float* m2, const float* con, const f
       vf r_mx = zero, r_my = zero, r_ca = zero, r_cb = zero, r_cc = zero, r_op = zero;
       vf r_f[F];
       for (int f = 0; f < F; ++f) r_f[f] = zero;
-      for (int v = 0; v < NV; ++v) {
+      const Span sp = box_span(x0, y0, gx, gy, rad[2 * g], rad[2 * g + 1]);
+      for (int r = sp.r0; r <= sp.r1; ++r)
+      for (int v = 2 * r + sp.h0; v <= 2 * r + sp.h1; ++v) {
         const vf dx = gx - px[v], dy = gy - py[v];
         const vf sigma = (ca * dx * dx + cc * dy * dy) + cb * dx * dy;
         const vf G_ = exp_neg(sigma);
@@ -376,7 +401,8 @@ void backward_tiles(const Grid& grid, const float* m2, const float* con, const f
 // to the pixel (-1 if none).
 std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tensor conics,
                                              torch::Tensor opacities, torch::Tensor feats,
-                                             torch::Tensor tile_offsets, torch::Tensor tile_list,
+                                             torch::Tensor radii, torch::Tensor tile_offsets,
+                                             torch::Tensor tile_list,
                                              int64_t width, int64_t height, double alpha_min,
                                              double alpha_max, double T_min) {
   means2d = means2d.contiguous();
@@ -391,6 +417,7 @@ std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tenso
   auto out_last = torch::full({height, width}, -1, f32.dtype(torch::kInt32));
   GUSH3R_DISPATCH_F(F, forward_tiles<F>(grid, means2d.data_ptr<float>(), conics.data_ptr<float>(),
                                         opacities.data_ptr<float>(), feats.data_ptr<float>(),
+                                        radii.data_ptr<int32_t>(),
                                         tile_offsets.data_ptr<int32_t>(),
                                         tile_list.data_ptr<int32_t>(),
                                         static_cast<float>(alpha_min),
@@ -404,9 +431,10 @@ std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tenso
 // Returns gradients w.r.t. means2d (N,2), conics (N,3), opacities (N,), feats (N,F).
 std::vector<torch::Tensor> rasterize_backward(
     torch::Tensor means2d, torch::Tensor conics, torch::Tensor opacities, torch::Tensor feats,
-    torch::Tensor tile_offsets, torch::Tensor tile_list, torch::Tensor pair_src,
-    torch::Tensor gauss_offsets, torch::Tensor T_final, torch::Tensor last, torch::Tensor g_feat,
-    torch::Tensor g_alpha, int64_t width, int64_t height, double alpha_min, double alpha_max) {
+    torch::Tensor radii, torch::Tensor tile_offsets, torch::Tensor tile_list,
+    torch::Tensor pair_src, torch::Tensor gauss_offsets, torch::Tensor T_final,
+    torch::Tensor last, torch::Tensor g_feat, torch::Tensor g_alpha, int64_t width,
+    int64_t height, double alpha_min, double alpha_max) {
   means2d = means2d.contiguous();
   conics = conics.contiguous();
   opacities = opacities.contiguous();
@@ -422,6 +450,7 @@ std::vector<torch::Tensor> rasterize_backward(
   auto pair_grad = torch::empty({M, G}, f32);
   GUSH3R_DISPATCH_F(F, backward_tiles<F>(grid, means2d.data_ptr<float>(), conics.data_ptr<float>(),
                                          opacities.data_ptr<float>(), feats.data_ptr<float>(),
+                                         radii.data_ptr<int32_t>(),
                                          tile_offsets.data_ptr<int32_t>(),
                                          tile_list.data_ptr<int32_t>(), pair_src.data_ptr<int32_t>(),
                                          T_final.data_ptr<float>(), last.data_ptr<int32_t>(),
