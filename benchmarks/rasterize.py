@@ -473,6 +473,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                     help="counts 10000 100000, size 256, 2 repeats")
     ap.add_argument("--threads", type=int, default=None, help="torch.set_num_threads(N)")
     ap.add_argument("--no-garden", action="store_true", help="skip the garden scene")
+    ap.add_argument("--small", type=int, nargs=2, default=[2000, 96], metavar=("N", "SIZE"),
+                    help="one small random scene where the float64 reference fits too "
+                         "(default 2000 Gaussians at 96x96; N=0 to skip)")
     args = ap.parse_args(argv)
     if args.quick:
         args.counts, args.sizes, args.repeats = [10000, 100000], [256], 2
@@ -491,6 +494,10 @@ def main(argv: list[str] | None = None) -> int:
           + ", ".join(f"{k} {v:.1e}" for k, v in diffs.items()))
 
     rows: list[Row] = []
+    if args.small[0] > 0:
+        g, cam = random_scene(args.small[0], args.small[1], seed=0)
+        rows.append(measure("small", g, cam, args.repeats))
+        print(f"  done small N={args.small[0]} {args.small[1]}x{args.small[1]}", flush=True)
     for n in args.counts:
         for size in args.sizes:
             g, cam = random_scene(n, size, seed=0)
