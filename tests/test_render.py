@@ -251,10 +251,10 @@ def test_bad_arguments_get_clear_errors():
 
 
 @pytest.mark.parametrize("field,value,message", [
-    ("means", float("nan"), "means is not finite .first at index 3"),
-    ("sh", float("inf"), "sh is not finite"),
-    ("scales", -0.1, "scales must be > 0 .index 3"),
-    ("opacities", 1.5, "opacities must be in .0, 1. .index 3"),
+    ("means", float("nan"), "rasterize: Gaussians.means has non-finite.*first at index 3"),
+    ("sh", float("inf"), "rasterize: Gaussians.sh has non-finite"),
+    ("scales", -0.1, "rasterize: Gaussians.scales must be > 0.*first at index 3"),
+    ("opacities", 1.5, r"rasterize: Gaussians.opacities must be in \[0, 1\].*first at index 3"),
 ])
 def test_bad_values_are_named(field, value, message):
     cam = rotated_camera(8, 8, 17)

@@ -74,23 +74,11 @@ def _background(background, num_cams: int, dtype, device) -> Tensor:
 
 
 def _check_values(g: Gaussians) -> None:
-    with torch.no_grad():
-        for name in ("means", "quats", "scales", "opacities", "sh"):
-            value = getattr(g, name)
-            if value.numel() and not torch.isfinite(value).all():
-                bad = int((~torch.isfinite(value)).reshape(value.shape[0], -1).any(-1)
-                          .nonzero()[0, 0])
-                raise ValueError(
-                    f"rasterize: gaussians.{name} is not finite (first at index {bad})"
-                )
-        if g.num and not (g.scales > 0).all():
-            bad = int((g.scales <= 0).any(-1).nonzero()[0, 0])
-            raise ValueError(f"rasterize: gaussians.scales must be > 0 (index {bad}: "
-                             f"{g.scales[bad].tolist()})")
-        if g.num and not ((g.opacities >= 0) & (g.opacities <= 1)).all():
-            bad = int(((g.opacities < 0) | (g.opacities > 1)).nonzero()[0, 0])
-            raise ValueError(f"rasterize: gaussians.opacities must be in [0, 1] (index {bad}: "
-                             f"{g.opacities[bad].item()})")
+    # quaternions are normalised inside every backend, so any non-zero norm is accepted
+    try:
+        g.validate(check_values=True, quat_atol=float("inf"))
+    except ValueError as exc:
+        raise ValueError(f"rasterize: {exc}") from None
 
 
 def rasterize(
