@@ -36,8 +36,9 @@ from torch.utils.checkpoint import checkpoint
 from gush3r.camera import Camera
 from gush3r.gaussians import Gaussians
 from gush3r.render import rasterize
-from gush3r.render.reference import project_reference, sh_basis
+from gush3r.render.reference import project_reference
 from gush3r.render.settings import DEFAULT_SETTINGS, TILE_SIZE, RasterSettings
+from gush3r.sh import sh_basis
 
 __all__ = [
     "BYTES_PER_ELEMENT_GRAD",
@@ -247,7 +248,7 @@ def render_torch_tiles(
     v = means[vid] - campos
     dirs = v / v.norm(dim=-1, keepdim=True).clamp_min(1e-30)
     nb = (deg + 1) ** 2
-    colors = ((sh_basis(dirs, deg)[:, :, None] * sh[vid, :nb, :]).sum(1) + 0.5).clamp_min(0.0)
+    colors = ((sh_basis(deg, dirs)[:, :, None] * sh[vid, :nb, :]).sum(1) + 0.5).clamp_min(0.0)
     mean2d_v = mean2d[vid]
     conic_v = torch.stack([conic22[vid, 0, 0], conic22[vid, 0, 1], conic22[vid, 1, 1]], -1)
     depth_v = depth[vid]

@@ -3,7 +3,9 @@
 Every Gaussian is evaluated at every pixel (memory O(H W N): for small scenes only), sorted
 by depth, with exactly the rules of the tiled backends: the same projection, culling,
 opacity-aware screen boxes and 16x16 tile reach, alpha clamp and skip, and early stop.
-Gradients come from torch autograd.
+Gradients come from torch autograd. It shares only the SH basis (:mod:`gush3r.sh`) and the
+quaternion formula (:mod:`gush3r.rotation`) with the rest of the package, both tested on
+their own; the C++ backend has its own copies of both.
 """
 
 from __future__ import annotations
@@ -14,40 +16,8 @@ import torch
 from torch import Tensor
 
 from gush3r.render.settings import TILE_SIZE, RasterSettings
-
-SH_C0 = 0.28209479177387814
-SH_C1 = 0.4886025119029199
-SH_C2 = (1.0925484305920792, -1.0925484305920792, 0.31539156525252005, -1.0925484305920792,
-         0.5462742152960396)
-SH_C3 = (-0.5900435899266435, 2.890611442640554, -0.4570457994644658, 0.3731763325901154,
-         -0.4570457994644658, 1.445305721320277, -0.5900435899266435)
-
-
-def sh_basis(dirs: Tensor, degree: int) -> Tensor:
-    """Real SH basis of the 3DGS convention. dirs (N,3) unit -> (N, (degree+1)^2)."""
-    x, y, z = dirs.unbind(-1)
-    out = [torch.full_like(x, SH_C0)]
-    if degree >= 1:
-        out += [-SH_C1 * y, SH_C1 * z, -SH_C1 * x]
-    if degree >= 2:
-        xx, yy, zz = x * x, y * y, z * z
-        out += [SH_C2[0] * x * y, SH_C2[1] * y * z, SH_C2[2] * (2 * zz - xx - yy),
-                SH_C2[3] * x * z, SH_C2[4] * (xx - yy)]
-    if degree >= 3:
-        out += [SH_C3[0] * y * (3 * xx - yy), SH_C3[1] * x * y * z,
-                SH_C3[2] * y * (4 * zz - xx - yy), SH_C3[3] * z * (2 * zz - 3 * xx - 3 * yy),
-                SH_C3[4] * x * (4 * zz - xx - yy), SH_C3[5] * z * (xx - yy),
-                SH_C3[6] * x * (xx - 3 * yy)]
-    return torch.stack(out, dim=-1)
-
-
-def _rotmat(q: Tensor) -> Tensor:
-    w, x, y, z = q.unbind(-1)
-    return torch.stack([
-        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-    ], dim=-1).reshape(q.shape[:-1] + (3, 3))
+from gush3r.rotation import quat_to_rotmat
+from gush3r.sh import sh_basis
 
 
 def project_reference(means, quats, scales, opacities, viewmat, K, width, height,
@@ -58,7 +28,7 @@ def project_reference(means, quats, scales, opacities, viewmat, K, width, height
     t = means @ W.T + w
     tz = t[:, 2]
     q = quats / quats.norm(dim=-1, keepdim=True)
-    M = _rotmat(q) * scales[:, None, :]
+    M = quat_to_rotmat(q) * scales[:, None, :]
     cov_c = W @ (M @ M.transpose(1, 2)) @ W.T
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
     tan_x, tan_y = 0.5 * width / fx, 0.5 * height / fy
@@ -106,7 +76,7 @@ def render_reference(means: Tensor, quats: Tensor, scales: Tensor, opacities: Te
     v = means - campos
     dirs = v / v.norm(dim=-1, keepdim=True).clamp_min(1e-30)
     nb = (sh_degree + 1) ** 2
-    colors = (sh_basis(dirs, sh_degree)[:, :, None] * sh[:, :nb, :]).sum(1) + 0.5
+    colors = (sh_basis(sh_degree, dirs)[:, :, None] * sh[:, :nb, :]).sum(1) + 0.5
     colors = colors.clamp_min(0.0)
 
     order = torch.argsort(depth.detach(), stable=True)

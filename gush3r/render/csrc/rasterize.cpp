@@ -146,23 +146,21 @@ std::vector<torch::Tensor> bin_gaussians(torch::Tensor means2d, torch::Tensor de
   const int64_t nchunks = std::max<int64_t>(1, std::min<int64_t>(at::get_num_threads(), nv / 1024 + 1));
   const int64_t T = grid.n_tiles;
   std::vector<int32_t> counts(static_cast<size_t>(nchunks * T), 0);
-  auto chunk_range = [&](int64_t c, int64_t& b, int64_t& e) {
-    b = nv * c / nchunks;
-    e = nv * (c + 1) / nchunks;
-  };
-  at::parallel_for(0, nchunks, 1, [&](int64_t cb, int64_t ce) {
-    for (int64_t c = cb; c < ce; ++c) {
-      int64_t b, e;
-      chunk_range(c, b, e);
-      int32_t* cnt = counts.data() + c * T;
-      for (int64_t i = b; i < e; ++i) {
-        const int32_t g = valid[i];
-        const Rect r = tile_rect(grid, m2[2 * g], m2[2 * g + 1], rad[2 * g], rad[2 * g + 1]);
-        for (int ty = r.y0; ty < r.y1; ++ty)
-          for (int tx = r.x0; tx < r.x1; ++tx) ++cnt[ty * grid.tiles_x + tx];
+  // fn(chunk, gaussian, tile, k) for the k-th tile of each Gaussian of each chunk, in order.
+  auto for_each_pair = [&](auto fn) {
+    at::parallel_for(0, nchunks, 1, [&](int64_t cb, int64_t ce) {
+      for (int64_t c = cb; c < ce; ++c) {
+        for (int64_t i = nv * c / nchunks; i < nv * (c + 1) / nchunks; ++i) {
+          const int32_t g = valid[i];
+          const Rect r = tile_rect(grid, m2[2 * g], m2[2 * g + 1], rad[2 * g], rad[2 * g + 1]);
+          int32_t k = 0;
+          for (int ty = r.y0; ty < r.y1; ++ty)
+            for (int tx = r.x0; tx < r.x1; ++tx) fn(c, g, ty * grid.tiles_x + tx, k++);
+        }
       }
-    }
-  });
+    });
+  };
+  for_each_pair([&](int64_t c, int32_t, int tile, int32_t) { ++counts[c * T + tile]; });
   auto toff_t = torch::zeros({T + 1}, i32);
   int32_t* toff = toff_t.data_ptr<int32_t>();
   {
@@ -181,23 +179,10 @@ std::vector<torch::Tensor> bin_gaussians(torch::Tensor means2d, torch::Tensor de
   auto src_t = torch::empty({M}, i32);
   int32_t* list = list_t.data_ptr<int32_t>();
   int32_t* src = src_t.data_ptr<int32_t>();
-  at::parallel_for(0, nchunks, 1, [&](int64_t cb, int64_t ce) {
-    for (int64_t c = cb; c < ce; ++c) {
-      int64_t b, e;
-      chunk_range(c, b, e);
-      int32_t* cur = counts.data() + c * T;
-      for (int64_t i = b; i < e; ++i) {
-        const int32_t g = valid[i];
-        const Rect r = tile_rect(grid, m2[2 * g], m2[2 * g + 1], rad[2 * g], rad[2 * g + 1]);
-        int32_t slot = goff[g];
-        for (int ty = r.y0; ty < r.y1; ++ty)
-          for (int tx = r.x0; tx < r.x1; ++tx) {
-            const int32_t pos = cur[ty * grid.tiles_x + tx]++;
-            list[pos] = g;
-            src[pos] = slot++;
-          }
-      }
-    }
+  for_each_pair([&](int64_t c, int32_t g, int tile, int32_t k) {
+    const int32_t pos = counts[c * T + tile]++;
+    list[pos] = g;
+    src[pos] = goff[g] + k;
   });
   return {toff_t, list_t, src_t, goff_t};
 }
