@@ -332,3 +332,30 @@ def test_gsplat_backend_matches_cpu():
     for name in ("rgb", "depth", "alpha"):
         err = (getattr(a, name) - getattr(b, name).cpu()).abs()
         assert err.mean() < 1e-4 and err.max() < 2e-2, name
+
+
+def test_extreme_gaussians_stay_finite():
+    """Means far beyond the frustum's sides and enormous scales (radii past the int range)."""
+    cam = rotated_camera(40, 30, 19)
+    base = random_scene(300, 19, 1, world_c2w=cam.c2w)
+    n = 6
+    means = torch.tensor([[1e4, 0.0, 0.0101], [-1e6, 3e5, 0.02], [0.0, 0.0, 1e9],
+                          [0.1, 0.1, 3.0], [2e3, -2e3, 1.0], [0.0, 0.0, 0.0105]])
+    means = means @ cam.c2w[:3, :3].T + cam.c2w[:3, 3]
+    scales = torch.tensor([[1e4, 1e4, 1e4], [1e5, 1.0, 1e5], [1e8, 1e8, 1e8],
+                           [1e-6, 1e-6, 1e-6], [5e3, 5e3, 5e3], [2.0, 2.0, 2.0]])
+    extreme = Gaussians(means, torch.tensor([[1.0, 0, 0, 0]]).repeat(n, 1), scales,
+                        torch.full((n,), 0.5), torch.rand(n, 4, 3) * 0.2)
+    g = leaf_copy(Gaussians.cat([base, extreme]))
+    out = rasterize(g, cam, backend="cpu")
+    for name in ("rgb", "depth", "alpha"):
+        assert torch.isfinite(getattr(out, name)).all(), name
+    ref = rasterize(g, cam, backend="reference")
+    for name in ("rgb", "alpha"):
+        assert (getattr(out, name).double() - getattr(ref, name)).abs().max() <= 1e-4, name
+    # a splat 1e9 m away: float32 depth is exact to ~1e-7 relative, not to 1e-4 m
+    rel = (out.depth.double() - ref.depth).abs() / ref.depth.abs().clamp_min(1.0)
+    assert rel.max() <= 1e-5
+    (out.rgb.sum() + out.depth.sum() + out.alpha.sum()).backward()
+    for f in FIELDS:
+        assert torch.isfinite(getattr(g, f).grad).all(), f

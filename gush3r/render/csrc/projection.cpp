@@ -192,8 +192,9 @@ std::vector<torch::Tensor> project_forward(torch::Tensor means, torch::Tensor qu
       if (!(op >= amin)) continue;
       // opacity-aware extent (gsplat): where op * exp(-r^2/2) falls below alpha_min
       const float extend = std::min(3.33f, std::sqrt(2.f * std::log(op / amin)));
-      const float rx = std::ceil(extend * std::sqrt(P.cov[0]));
-      const float ry = std::ceil(extend * std::sqrt(P.cov[2]));
+      // radii are capped at 2^30 px so that they fit an int (such a box covers any image)
+      const float rx = std::min(std::ceil(extend * std::sqrt(P.cov[0])), 1073741824.f);
+      const float ry = std::min(std::ceil(extend * std::sqrt(P.cov[2])), 1073741824.f);
       if (rx <= 0.f && ry <= 0.f) continue;
       if (P.mean2d[0] + rx <= 0.f || P.mean2d[0] - rx >= cam.width || P.mean2d[1] + ry <= 0.f ||
           P.mean2d[1] - ry >= cam.height)

@@ -42,13 +42,18 @@ struct Rect {
   int x0, x1, y0, y1;  // tiles [x0, x1) x [y0, y1)
 };
 
+inline int clamp_to_int(float v, int hi) {
+  // clamp in float first: far-off means can lie beyond the range of int
+  return static_cast<int>(std::min(std::max(v, 0.f), static_cast<float>(hi)));
+}
+
 inline Rect tile_rect(const Grid& grid, float mx, float my, int rx, int ry) {
   Rect r;
   const float inv = 1.f / TILE;
-  r.x0 = std::min(std::max(0, static_cast<int>(std::floor((mx - rx) * inv))), grid.tiles_x);
-  r.x1 = std::min(std::max(0, static_cast<int>(std::ceil((mx + rx) * inv))), grid.tiles_x);
-  r.y0 = std::min(std::max(0, static_cast<int>(std::floor((my - ry) * inv))), grid.tiles_y);
-  r.y1 = std::min(std::max(0, static_cast<int>(std::ceil((my + ry) * inv))), grid.tiles_y);
+  r.x0 = clamp_to_int(std::floor((mx - rx) * inv), grid.tiles_x);
+  r.x1 = clamp_to_int(std::ceil((mx + rx) * inv), grid.tiles_x);
+  r.y0 = clamp_to_int(std::floor((my - ry) * inv), grid.tiles_y);
+  r.y1 = clamp_to_int(std::ceil((my + ry) * inv), grid.tiles_y);
   return r;
 }
 
@@ -214,8 +219,8 @@ inline Span box_span(int x0, int y0, float mx, float my, int rx, int ry) {
   Span s;
   const float xl = mx - rx - 1.f - x0 - 0.5f, xh = mx + rx + 1.f - x0 - 0.5f;  // lane coords
   const float yl = my - ry - 1.f - y0 - 0.5f, yh = my + ry + 1.f - y0 - 0.5f;
-  s.r0 = std::max(0, static_cast<int>(std::ceil(yl)));
-  s.r1 = std::min(TILE - 1, static_cast<int>(std::floor(yh)));
+  s.r0 = clamp_to_int(std::ceil(yl), TILE);
+  s.r1 = clamp_to_int(std::floor(yh) + 1.f, TILE) - 1;
   s.h0 = xl > LANES - 1 ? 1 : 0;
   s.h1 = xh < LANES ? 0 : 1;
   return s;
