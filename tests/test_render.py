@@ -359,3 +359,45 @@ def test_extreme_gaussians_stay_finite():
     (out.rgb.sum() + out.depth.sum() + out.alpha.sum()).backward()
     for f in FIELDS:
         assert torch.isfinite(getattr(g, f).grad).all(), f
+
+
+def test_lowered_alpha_min_matches_reference():
+    """With alpha_min below opacity/255.8 the 3.33-sigma cap cuts splats at tile edges."""
+    cam = rotated_camera(80, 64, 23)
+    g = random_scene(600, 23, 1, world_c2w=cam.c2w)
+    g = g.replace(opacities=g.opacities.clamp_min(0.5))
+    s = RasterSettings(alpha_min=1e-4)
+    weights = loss_weights(64, 80, 23)
+    bg = torch.tensor([0.4, 0.4, 0.4])
+    leaves_c, leaves_r = leaf_copy(g), leaf_copy(g, torch.float64)
+    out_c = rasterize(leaves_c, cam, backend="cpu", settings=s, background=bg)
+    out_r = rasterize(leaves_r, cam, backend="reference", settings=s, background=bg.double())
+    assert_images_close(out_c, out_r)
+    for out in (out_c, out_r):
+        wr, wd, wa = (w.to(out.rgb.dtype) for w in weights)
+        ((out.rgb * wr).sum() + (out.depth * wd).sum() + (out.alpha * wa).sum()).backward()
+    assert_grads_close({f: getattr(leaves_c, f).grad for f in FIELDS},
+                       {f: getattr(leaves_r, f).grad for f in FIELDS})
+
+
+def test_zero_quaternion_is_rejected():
+    cam = rotated_camera(8, 8, 24)
+    g = random_scene(10, 24, 0)
+    q = g.quats.clone()
+    q[4] = 0
+    with pytest.raises(ValueError, match="zero quaternion at index 4"):
+        rasterize(g.replace(quats=q), cam)
+
+
+def test_extension_rejects_wrong_inputs():
+    from gush3r.render._extension import load_extension
+
+    ext = load_extension()
+    m2 = torch.zeros(3, 2, dtype=torch.float64)
+    with pytest.raises(RuntimeError, match="means2d must be float32"):
+        ext.bin_gaussians(m2, torch.zeros(3), torch.zeros(3, 2, dtype=torch.int32), 8, 8)
+    g = random_scene(4, 25, 1)
+    cam = rotated_camera(8, 8, 25)
+    with pytest.raises(RuntimeError, match="sh_degree must be in 0..3"):
+        ext.project_forward(g.means, g.quats, g.scales, g.opacities, g.sh, cam.viewmat, cam.K,
+                            8, 8, 2, 0.3, 0.01, 1e10, 1 / 255)

@@ -52,7 +52,12 @@ def _resolve_backend(backend: str, device: torch.device) -> str:
                     "(pip install 'gush3r[gpu]'), or move them to the CPU"
                 )
             return "gsplat"
-        return "cpu"
+        if device.type == "cpu":
+            return "cpu"
+        raise ValueError(
+            f"rasterize: no tiled backend for device {device}: move the Gaussians to the CPU or a "
+            "CUDA GPU, or use backend='reference' for small scenes"
+        )
     if backend == "gsplat" and device.type != "cuda":
         raise ValueError("rasterize: backend='gsplat' needs CUDA tensors; use backend='cpu'")
     if backend == "cpu" and device.type != "cpu":
@@ -79,6 +84,11 @@ def _check_values(g: Gaussians) -> None:
         g.validate(check_values=True, quat_atol=float("inf"))
     except ValueError as exc:
         raise ValueError(f"rasterize: {exc}") from None
+    with torch.no_grad():
+        zero = g.quats.norm(dim=-1) == 0
+        if zero.any():
+            first = int(zero.nonzero()[0, 0])
+            raise ValueError(f"rasterize: Gaussians.quats has a zero quaternion at index {first}")
 
 
 def rasterize(

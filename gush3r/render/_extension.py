@@ -28,15 +28,32 @@ def cache_dir() -> Path:
 def _cpu_signature() -> str:
     """Identifies the processor, so a -march=native build is never reused on another CPU."""
     text = platform.machine() + platform.processor()
+    keys = ("model name", "flags", "Features", "CPU implementer", "CPU part")
     try:
         with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as fh:
+            seen = set()
             for line in fh:
-                if line.startswith(("model name", "flags", "Features", "CPU part")):
+                key = line.split(":", 1)[0].strip()
+                if key in keys and key not in seen:  # the first core's lines
+                    seen.add(key)
                     text += line
-                    if line.startswith(("flags", "Features")):
-                        break
     except OSError:
         pass
+    return text
+
+
+def _toolchain_signature() -> str:
+    """Python ABI and compiler identity: a build is never shared across either."""
+    import subprocess
+    import sysconfig
+
+    text = str(sysconfig.get_config_var("EXT_SUFFIX")) + sys.version
+    cxx = os.environ.get("CXX", "c++")
+    try:
+        text += subprocess.run([cxx, "--version"], capture_output=True, text=True,
+                               timeout=30).stdout
+    except (OSError, subprocess.SubprocessError):
+        text += "no-compiler"
     return text
 
 
@@ -64,6 +81,7 @@ def _build_name(flags: list[str]) -> str:
     h.update(" ".join(flags).encode())
     h.update(torch.__version__.encode())
     h.update(_cpu_signature().encode())
+    h.update(_toolchain_signature().encode())
     return "gush3r_cpu_" + h.hexdigest()[:16]
 
 

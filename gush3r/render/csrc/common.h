@@ -1,11 +1,23 @@
 // Shared constants and small math for the CPU 3DGS rasterizer.
 #pragma once
 
+#include <torch/extension.h>
+
 #include <cmath>
 #include <cstdint>
 #include <cstring>
 
 namespace gush3r {
+
+// Every entry point takes CPU float32 tensors of a known rank.
+inline void check_cpu_float(const torch::Tensor& t, const char* name, int64_t dim) {
+  TORCH_CHECK(t.device().is_cpu(), "gush3r cpu rasterizer: ", name, " must be on the CPU, got ",
+              t.device());
+  TORCH_CHECK(t.scalar_type() == torch::kFloat32, "gush3r cpu rasterizer: ", name,
+              " must be float32, got ", t.scalar_type());
+  TORCH_CHECK(t.dim() == dim, "gush3r cpu rasterizer: ", name, " must have ", dim,
+              " dimensions, got ", t.dim());
+}
 
 constexpr int TILE = 16;             // tile side in pixels
 constexpr int TILE_PIX = TILE * TILE;  // pixels per tile

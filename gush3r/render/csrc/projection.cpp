@@ -156,6 +156,16 @@ std::vector<torch::Tensor> project_forward(torch::Tensor means, torch::Tensor qu
                                            torch::Tensor K, int64_t width, int64_t height,
                                            int64_t sh_degree, double eps2d, double near_plane,
                                            double far_plane, double alpha_min) {
+  check_cpu_float(means, "means", 2);
+  check_cpu_float(quats, "quats", 2);
+  check_cpu_float(scales, "scales", 2);
+  check_cpu_float(opacities, "opacities", 1);
+  check_cpu_float(sh, "sh", 3);
+  check_cpu_float(viewmat, "viewmat", 2);
+  check_cpu_float(K, "K", 2);
+  TORCH_CHECK(sh_degree >= 0 && sh_degree <= 3 && (sh_degree + 1) * (sh_degree + 1) <= sh.size(1),
+              "gush3r cpu rasterizer: sh_degree must be in 0..3 and fit sh's ", sh.size(1),
+              " coefficients, got ", sh_degree);
   means = means.contiguous();
   quats = quats.contiguous();
   scales = scales.contiguous();
@@ -237,6 +247,11 @@ std::vector<torch::Tensor> project_backward(torch::Tensor means, torch::Tensor q
                                             torch::Tensor radii, torch::Tensor v_means2d,
                                             torch::Tensor v_conics, torch::Tensor v_depths,
                                             torch::Tensor v_colors) {
+  check_cpu_float(v_means2d, "grad of means2d", 2);
+  check_cpu_float(v_conics, "grad of conics", 2);
+  check_cpu_float(v_depths, "grad of depths", 1);
+  check_cpu_float(v_colors, "grad of colors", 2);
+  TORCH_CHECK(sh_degree >= 0 && sh_degree <= 3, "gush3r cpu rasterizer: sh_degree must be in 0..3");
   means = means.contiguous();
   quats = quats.contiguous();
   scales = scales.contiguous();

@@ -102,6 +102,11 @@ struct Splat {
 // (N+1) int32 (the Gaussian-major slots of Gaussian g are [off[g], off[g+1])).
 std::vector<torch::Tensor> bin_gaussians(torch::Tensor means2d, torch::Tensor depths,
                                          torch::Tensor radii, int64_t width, int64_t height) {
+  check_cpu_float(means2d, "means2d", 2);
+  check_cpu_float(depths, "depths", 1);
+  TORCH_CHECK(radii.device().is_cpu() && radii.scalar_type() == torch::kInt32,
+              "gush3r cpu rasterizer: radii must be a CPU int32 tensor");
+  TORCH_CHECK(width >= 1 && height >= 1, "gush3r cpu rasterizer: image size must be >= 1");
   means2d = means2d.contiguous();
   depths = depths.contiguous();
   radii = radii.contiguous();
@@ -210,13 +215,16 @@ inline void tile_pixels(int x0, int y0, vf* px, vf* py) {
 // The vectors of a tile that a Gaussian's screen box (mean +- radius, plus one pixel of
 // margin against rounding) overlaps: rows [r0, r1] and halves [h0, h1] (vector = 2 row + half).
 // Outside its box a Gaussian's alpha is below alpha_min (the opacity-aware radius is where
-// opacity * exp(-0.5 d^T conic d) = alpha_min along each axis), so skipping them is exact.
+// opacity * exp(-0.5 d^T conic d) = alpha_min along each axis), so skipping them is exact --
+// unless the extent was capped at 3.33 sigma (opacity > ~255.8 alpha_min, only with a lowered
+// alpha_min): then the whole tile is visited, as gsplat does.
 struct Span {
   int r0, r1, h0, h1;
 };
 
-inline Span box_span(int x0, int y0, float mx, float my, int rx, int ry) {
+inline Span box_span(int x0, int y0, float mx, float my, int rx, int ry, bool capped) {
   Span s;
+  if (capped) return Span{0, TILE - 1, 0, 1};
   const float xl = mx - rx - 1.f - x0 - 0.5f, xh = mx + rx + 1.f - x0 - 0.5f;  // lane coords
   const float yl = my - ry - 1.f - y0 - 0.5f, yh = my + ry + 1.f - y0 - 0.5f;
   s.r0 = clamp_to_int(std::ceil(yl), TILE);
@@ -247,6 +255,7 @@ void forward_tiles(const Grid& grid, const float* m2, const float* con, const fl
     }
     const int32_t beg = toff[tile], end = toff[tile + 1];
     const vf vamin = splat(amin), vamax = splat(amax), vtmin = splat(tmin), zero = splat(0.f);
+    const float capped_op = amin * 255.0f;  // e^(3.33^2 / 2) ~ 255.8, with a margin
     for (int32_t i = beg; i < end && n_active > 0; ++i) {
       const int32_t g = list[i];
       const float gx = m2[2 * g], gy = m2[2 * g + 1];
@@ -256,7 +265,7 @@ void forward_tiles(const Grid& grid, const float* m2, const float* con, const fl
       for (int f = 0; f < F; ++f) fv[f] = feat[g * F + f];
       const vi vidx = splati(i - beg);
       vi done = splati(0);
-      const Span sp = box_span(x0, y0, gx, gy, rad[2 * g], rad[2 * g + 1]);
+      const Span sp = box_span(x0, y0, gx, gy, rad[2 * g], rad[2 * g + 1], op > capped_op);
       for (int r = sp.r0; r <= sp.r1; ++r)
       for (int v = 2 * r + sp.h0; v <= 2 * r + sp.h1; ++v) {
         const vf dx = gx - px[v], dy = gy - py[v];
@@ -324,6 +333,7 @@ void backward_tiles(const Grid& grid, const float* m2, const float* con, const f
       for (int k = 0; k < G; ++k) out[k] = 0.f;
     }
     const vf vamin = splat(amin), vamax = splat(amax), zero = splat(0.f);
+    const float capped_op = amin * 255.0f;  // e^(3.33^2 / 2) ~ 255.8, with a margin
     for (int32_t idx = max_last; idx >= 0; --idx) {
       const int32_t g = list[beg + idx];
       const float gx = m2[2 * g], gy = m2[2 * g + 1];
@@ -335,7 +345,7 @@ void backward_tiles(const Grid& grid, const float* m2, const float* con, const f
       vf r_mx = zero, r_my = zero, r_ca = zero, r_cb = zero, r_cc = zero, r_op = zero;
       vf r_f[F];
       for (int f = 0; f < F; ++f) r_f[f] = zero;
-      const Span sp = box_span(x0, y0, gx, gy, rad[2 * g], rad[2 * g + 1]);
+      const Span sp = box_span(x0, y0, gx, gy, rad[2 * g], rad[2 * g + 1], op > capped_op);
       for (int r = sp.r0; r <= sp.r1; ++r)
       for (int v = 2 * r + sp.h0; v <= 2 * r + sp.h1; ++v) {
         const vf dx = gx - px[v], dy = gy - py[v];
@@ -395,6 +405,10 @@ std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tenso
                                              torch::Tensor tile_list,
                                              int64_t width, int64_t height, double alpha_min,
                                              double alpha_max, double T_min) {
+  check_cpu_float(means2d, "means2d", 2);
+  check_cpu_float(conics, "conics", 2);
+  check_cpu_float(opacities, "opacities", 1);
+  check_cpu_float(feats, "feats", 2);
   means2d = means2d.contiguous();
   conics = conics.contiguous();
   opacities = opacities.contiguous();
@@ -425,6 +439,8 @@ std::vector<torch::Tensor> rasterize_backward(
     torch::Tensor pair_src, torch::Tensor gauss_offsets, torch::Tensor T_final,
     torch::Tensor last, torch::Tensor g_feat, torch::Tensor g_alpha, int64_t width,
     int64_t height, double alpha_min, double alpha_max) {
+  check_cpu_float(g_feat, "grad of the rendered features", 3);
+  check_cpu_float(g_alpha, "grad of alpha", 2);
   means2d = means2d.contiguous();
   conics = conics.contiguous();
   opacities = opacities.contiguous();

@@ -39,7 +39,7 @@ inline vf exp_neg(vf s) {
   p = p * r + 5.0000001201e-1f;
   const vf e = p * r * r + r + 1.0f;
   const vi bits = (n + 127) << 23;
-  return e * reinterpret_cast<const vf&>(bits);
+  return e * (vf)bits;  // same-size vector cast: reinterprets the bits
 }
 
 }  // namespace gush3r
