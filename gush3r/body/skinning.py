@@ -1,0 +1,156 @@
+"""Linear blend skinning in pure torch: forward kinematics, blended vertex transforms, and
+skinning of Gaussians placed on a body's canonical vertices."""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from gush3r.gaussians import Gaussians
+from gush3r.rotation import normalize_quat, quat_multiply, rotmat_to_quat
+
+
+def rigid(R: Tensor, t: Tensor) -> Tensor:
+    """``R (..., 3, 3)``, ``t (..., 3)`` -> ``(..., 4, 4)`` ``[[R, t], [0, 1]]``."""
+    top = torch.cat([R, t[..., :, None]], dim=-1)
+    bottom = torch.zeros_like(top[..., :1, :])
+    bottom[..., 0, 3] = 1.0
+    return torch.cat([top, bottom], dim=-2)
+
+
+def topological_order(parents: Tensor) -> list[int]:
+    """Joint indices ordered so that every parent comes before its children."""
+    par = [int(p) for p in parents.tolist()]
+    order, placed = [], set()
+    while len(order) < len(par):
+        progressed = False
+        for j, p in enumerate(par):
+            if j not in placed and (p < 0 or p in placed):
+                order.append(j)
+                placed.add(j)
+                progressed = True
+        if not progressed:
+            raise ValueError("topological_order: the parents form a cycle")
+    return order
+
+
+def forward_kinematics(rotations: Tensor, rest_joints: Tensor, parents: Tensor,
+                       root_translation: Tensor | None = None) -> Tensor:
+    """World transforms of the joint frames.
+
+    Joint ``j`` sits at ``rest_joints[j]`` in the rest pose and rotates its subtree by the
+    local rotation ``rotations[j]`` about itself: ``G_j = G_parent @ [[R_j, c_j - c_parent],
+    [0, 1]]`` (``c`` = rest joint positions), ``G_root = [[R_root, c_root + translation]]``.
+
+    Args:
+        rotations: ``(B, J, 3, 3)`` local rotations.
+        rest_joints: ``(B, J, 3)`` or ``(J, 3)`` rest-pose joint positions.
+        parents: ``(J,)`` parent indices, -1 for roots.
+        root_translation: ``(B, 3)`` added to every root joint's position.
+
+    Returns:
+        ``(B, J, 4, 4)`` transforms ``G``; a rest-pose point ``x`` attached rigidly to joint
+        ``j`` moves to ``G_j @ [x - c_j, 1]``.
+    """
+    B, J = rotations.shape[:2]
+    if rest_joints.ndim == 2:
+        rest_joints = rest_joints.expand(B, J, 3)
+    par = [int(p) for p in parents.tolist()]
+    offsets = rest_joints.clone()
+    for j, p in enumerate(par):
+        if p >= 0:
+            offsets[:, j] = rest_joints[:, j] - rest_joints[:, p]
+    if root_translation is not None:
+        for j, p in enumerate(par):
+            if p < 0:
+                offsets[:, j] = offsets[:, j] + root_translation
+    local = rigid(rotations, offsets)
+    G: list[Tensor | None] = [None] * J
+    for j in topological_order(parents):
+        p = par[j]
+        G[j] = local[:, j] if p < 0 else G[p] @ local[:, j]
+    return torch.stack(G, dim=1)
+
+
+def relative_transforms(G: Tensor, rest_joints: Tensor) -> Tensor:
+    """``A_j = G_j @ T(-c_j)``: the transform that takes a rest-pose point rigidly attached to
+    joint ``j`` to its posed position. G ``(B, J, 4, 4)``, rest_joints ``(B|1, J, 3)``."""
+    R, t = G[..., :3, :3], G[..., :3, 3]
+    if rest_joints.ndim == 2:
+        rest_joints = rest_joints[None]
+    t_rel = t - (R @ rest_joints[..., None])[..., 0]
+    return rigid(R, t_rel)
+
+
+def blend_transforms(weights: Tensor, A: Tensor) -> Tensor:
+    """Per-vertex LBS transforms ``sum_j w_vj A_j``. weights ``(V, J)``, A ``(B, J, 4, 4)``
+    -> ``(B, V, 4, 4)``."""
+    B, J = A.shape[:2]
+    return (weights @ A.reshape(B, J, 16)).reshape(B, -1, 4, 4)
+
+
+def apply_transforms(T: Tensor, points: Tensor) -> Tensor:
+    """``T (..., 4, 4)`` applied to ``points (..., 3)``."""
+    return (T[..., :3, :3] @ points[..., None])[..., 0] + T[..., :3, 3]
+
+
+def closest_rotation(M: Tensor) -> Tensor:
+    """The rotation nearest to each ``M (..., 3, 3)`` in Frobenius norm (the orthonormal
+    factor of its polar decomposition, det +1), by SVD."""
+    U, _, Vh = torch.linalg.svd(M)
+    det = torch.det(U @ Vh)
+    D = torch.ones_like(M[..., 0])
+    D[..., 2] = torch.sign(det) + (det == 0).to(det.dtype)
+    return U @ (D[..., :, None] * Vh)
+
+
+def skin_gaussians(gaussians: Gaussians, transforms: Tensor,
+                   vertex_index: Tensor | None = None) -> Gaussians:
+    """Moves canonical Gaussians with per-vertex LBS transforms.
+
+    - means: by the blended transform of their vertex;
+    - rotations: the closest rotation to the transform's 3x3 part (LBS blends are not exact
+      rotations) composed with each Gaussian's own rotation;
+    - scales: unchanged. The blended 3x3 part is a rotation times a near-identity stretch
+      (weights of nearby joints blend nearly equal rotations); folding that stretch into the
+      scales would need its eigen-axes to match the Gaussian's, which they do not in general,
+      so it is dropped, as in the human-Gaussian methods GUSH3R builds on;
+    - opacities and SH: unchanged (SH bands are not rotated: view dependence stays in the
+      canonical frame).
+
+    Args:
+        gaussians: N canonical Gaussians.
+        transforms: ``(V, 4, 4)`` per-vertex transforms (e.g. ``BodyOutput.vertex_transforms[b]``).
+        vertex_index: ``(N,)`` long, the vertex each Gaussian is bound to; ``None`` means one
+            Gaussian per vertex (N == V).
+
+    Returns:
+        posed :class:`Gaussians`; differentiable w.r.t. the Gaussians and the transforms.
+    """
+    if transforms.ndim != 3 or transforms.shape[-2:] != (4, 4):
+        raise ValueError(
+            f"skin_gaussians: transforms must be (V, 4, 4), got {tuple(transforms.shape)}"
+        )
+    if vertex_index is None:
+        if transforms.shape[0] != gaussians.num:
+            raise ValueError(
+                f"skin_gaussians: {gaussians.num} Gaussians but {transforms.shape[0]} transforms; "
+                "pass vertex_index to bind Gaussians to vertices"
+            )
+        T = transforms
+    else:
+        if vertex_index.shape != (gaussians.num,):
+            raise ValueError(
+                f"skin_gaussians: vertex_index must be ({gaussians.num},), got "
+                f"{tuple(vertex_index.shape)}"
+            )
+        if gaussians.num and (vertex_index.min() < 0 or vertex_index.max() >= transforms.shape[0]):
+            raise ValueError(
+                f"skin_gaussians: vertex_index must be in [0, {transforms.shape[0]})"
+            )
+        T = transforms[vertex_index]
+    T = T.to(gaussians.dtype)
+    means = apply_transforms(T, gaussians.means)
+    R = closest_rotation(T[:, :3, :3])
+    quats = normalize_quat(quat_multiply(rotmat_to_quat(R), gaussians.quats))
+    return gaussians.replace(means=means, quats=quats)
