@@ -1,6 +1,16 @@
 """Parametric body models behind one interface, and skinning of Gaussians."""
 
+from gush3r.body.anny import AnnyBody
 from gush3r.body.base import BodyModel, BodyOutput, BodyParams, CanonicalBody
 from gush3r.body.skinning import skin_gaussians
+from gush3r.body.smplx import SMPLXBody
 
-__all__ = ["BodyModel", "BodyOutput", "BodyParams", "CanonicalBody", "skin_gaussians"]
+__all__ = [
+    "AnnyBody",
+    "BodyModel",
+    "BodyOutput",
+    "BodyParams",
+    "CanonicalBody",
+    "SMPLXBody",
+    "skin_gaussians",
+]

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import torch
 from torch import Tensor
+from torch.autograd.function import once_differentiable
 
 from gush3r.gaussians import Gaussians
 from gush3r.rotation import normalize_quat, quat_multiply, rotmat_to_quat
@@ -94,14 +95,50 @@ def apply_transforms(T: Tensor, points: Tensor) -> Tensor:
     return (T[..., :3, :3] @ points[..., None])[..., 0] + T[..., :3, 3]
 
 
+class _ClosestRotation(torch.autograd.Function):
+    """SVD polar factor with a closed-form backward.
+
+    Autograd through ``torch.linalg.svd`` gives NaN when singular values repeat, which they do
+    for every exact rotation (all three are 1), i.e. for every vertex skinned by one joint. The
+    polar factor itself is smooth there: with ``M = U' S' V^T`` (``U' = U D``, ``S' = D S``,
+    ``D = diag(1, 1, det(U V^T))``) and ``R = U' V^T``, differentiating ``M = R P`` gives
+    ``dR = U' (F o (A - A^T)) V^T`` with ``A = U'^T dM V`` and ``F_ij = 1 / (s'_i + s'_j)``,
+    whose denominators vanish only where the nearest rotation is not unique. The adjoint is
+    ``dL/dM = U' (F o (H - H^T)) V^T`` with ``H = U'^T (dL/dR) V``.
+    """
+
+    @staticmethod
+    def forward(ctx, M: Tensor) -> Tensor:
+        U, S, Vh = torch.linalg.svd(M)
+        flip = torch.det(U @ Vh) < 0
+        d = torch.ones_like(S)
+        d[..., 2] = torch.where(flip, -1.0, 1.0).to(S.dtype)
+        U = U * d[..., None, :]
+        ctx.save_for_backward(U, S * d, Vh)
+        return U @ Vh
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad: Tensor) -> Tensor:
+        U, S, Vh = ctx.saved_tensors
+        H = U.transpose(-1, -2) @ grad @ Vh.transpose(-1, -2)
+        denom = S[..., :, None] + S[..., None, :]
+        tiny = torch.finfo(S.dtype).eps
+        denom = torch.where(denom.abs() < tiny, torch.full_like(denom, tiny), denom)
+        K = (H - H.transpose(-1, -2)) / denom
+        return U @ K @ Vh
+
+
 def closest_rotation(M: Tensor) -> Tensor:
-    """The rotation nearest to each ``M (..., 3, 3)`` in Frobenius norm (the orthonormal
-    factor of its polar decomposition, det +1), by SVD."""
-    U, _, Vh = torch.linalg.svd(M)
-    det = torch.det(U @ Vh)
-    D = torch.ones_like(M[..., 0])
-    D[..., 2] = torch.sign(det) + (det == 0).to(det.dtype)
-    return U @ (D[..., :, None] * Vh)
+    """The rotation nearest to each ``M (..., 3, 3)`` in Frobenius norm (det +1), by SVD:
+    ``U diag(1, 1, det(U V^T)) V^T``; for ``det M > 0`` the orthonormal factor of its polar
+    decomposition. Differentiable, with finite gradients also at exact rotations (repeated
+    singular values), see :class:`_ClosestRotation`."""
+    if M.ndim < 2 or M.shape[-2:] != (3, 3):
+        raise ValueError(f"closest_rotation: M must be (..., 3, 3), got {tuple(M.shape)}")
+    if M.numel() == 0:
+        return M.clone()
+    return _ClosestRotation.apply(M)
 
 
 def skin_gaussians(gaussians: Gaussians, transforms: Tensor,
@@ -139,6 +176,10 @@ def skin_gaussians(gaussians: Gaussians, transforms: Tensor,
             )
         T = transforms
     else:
+        if vertex_index.dtype not in (torch.int64, torch.int32, torch.int16, torch.int8):
+            raise ValueError(
+                f"skin_gaussians: vertex_index must be an integer tensor, got {vertex_index.dtype}"
+            )
         if vertex_index.shape != (gaussians.num,):
             raise ValueError(
                 f"skin_gaussians: vertex_index must be ({gaussians.num},), got "
@@ -148,7 +189,7 @@ def skin_gaussians(gaussians: Gaussians, transforms: Tensor,
             raise ValueError(
                 f"skin_gaussians: vertex_index must be in [0, {transforms.shape[0]})"
             )
-        T = transforms[vertex_index]
+        T = transforms[vertex_index.long()]
     T = T.to(gaussians.dtype)
     means = apply_transforms(T, gaussians.means)
     R = closest_rotation(T[:, :3, :3])
