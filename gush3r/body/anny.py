@@ -61,6 +61,7 @@ from gush3r.body.skinning import (
     relative_transforms,
     rigid,
 )
+from gush3r.cache import cache_root
 
 __all__ = ["ANNY_PHENOTYPES", "ANNY_TO_MODEL", "AnnyBody", "anny_cache_dir"]
 
@@ -84,9 +85,7 @@ def anny_cache_dir(cache_dir: str | os.PathLike | None = None) -> Path:
     an existing ``anny`` cache.)"""
     if cache_dir is not None:
         return Path(cache_dir).expanduser()
-    root = os.environ.get("GUSH3R_CACHE_DIR")
-    base = Path(root).expanduser() if root else Path.home() / ".cache" / "gush3r"
-    return base / "anny"
+    return cache_root() / "anny"
 
 
 def _import_anny():

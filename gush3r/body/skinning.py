@@ -3,6 +3,8 @@ skinning of Gaussians placed on a body's canonical vertices."""
 
 from __future__ import annotations
 
+import functools
+
 import torch
 from torch import Tensor
 from torch.autograd.function import once_differentiable
@@ -21,7 +23,11 @@ def rigid(R: Tensor, t: Tensor) -> Tensor:
 
 def topological_order(parents: Tensor) -> list[int]:
     """Joint indices ordered so that every parent comes before its children."""
-    par = [int(p) for p in parents.tolist()]
+    return list(_topological_order(tuple(int(p) for p in parents.tolist())))
+
+
+@functools.lru_cache(maxsize=64)
+def _topological_order(par: tuple[int, ...]) -> tuple[int, ...]:
     order, placed = [], set()
     while len(order) < len(par):
         progressed = False
@@ -32,7 +38,7 @@ def topological_order(parents: Tensor) -> list[int]:
                 progressed = True
         if not progressed:
             raise ValueError("topological_order: the parents form a cycle")
-    return order
+    return tuple(order)
 
 
 def forward_kinematics(rotations: Tensor, rest_joints: Tensor, parents: Tensor,

@@ -11,6 +11,8 @@ from types import ModuleType
 
 import torch
 
+from gush3r.cache import cache_root
+
 _SRC_DIR = Path(__file__).resolve().parent / "csrc"
 _SOURCES = ("bindings.cpp", "projection.cpp", "rasterize.cpp")
 _HEADERS = ("common.h", "ops.h", "simd.h")
@@ -20,9 +22,7 @@ _module: ModuleType | None = None
 def cache_dir() -> Path:
     """Folder of compiled extensions: ``$GUSH3R_CACHE_DIR/torch_extensions`` if set, else
     ``~/.cache/gush3r/torch_extensions``."""
-    root = os.environ.get("GUSH3R_CACHE_DIR")
-    base = Path(root) if root else Path.home() / ".cache" / "gush3r"
-    return base / "torch_extensions"
+    return cache_root() / "torch_extensions"
 
 
 def _cpu_signature() -> str:
