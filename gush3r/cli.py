@@ -5,27 +5,127 @@ Sub-commands (more come with the reconstruction pipeline):
 - ``gush3r demo``: builds a procedural scene, renders it from several views with the CPU
   rasterizer to PNG (colour and depth) and saves it as a 3DGS PLY and a .splat file.
 - ``gush3r render SCENE.ply``: renders a 3DGS PLY file (INRIA layout) to PNG.
-- ``gush3r info SCENE.ply``: prints what a PLY file holds.
+- ``gush3r info PATH``: prints what a PLY file or a sequence folder holds.
+- ``gush3r synth``: generates synthetic training sequences (people in a scene).
+
+:func:`main` runs the command line on a list of arguments and returns the exit code: 0 on
+success, 2 (after printing ``gush3r CMD: error: ...``) when a command fails on bad input or
+files, 130 when interrupted. Usage errors (an unknown option, a malformed value) exit through
+:class:`SystemExit` with code 2, as ``--help`` and ``--version`` exit with 0.
 """
 
 from __future__ import annotations
 
-import argparse
+import functools
 import sys
 import time
+from enum import Enum
 from pathlib import Path
+from typing import Annotated
 
 import torch
+import typer
+
+app = typer.Typer(
+    name="gush3r",
+    help="The gush3r command line: people and scenes from monocular video as 3D Gaussians.",
+    add_completion=False,
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    context_settings={"help_option_names": ["-h", "--help"]},
+)
+
+
+class Backend(str, Enum):
+    auto = "auto"
+    cpu = "cpu"
+    gsplat = "gsplat"
+    reference = "reference"
+
+
+class Split(str, Enum):
+    train = "train"
+    val = "val"
+    test = "test"
 
 
 def _size(text: str) -> tuple[int, int]:
+    if isinstance(text, tuple):  # a default already parsed
+        return text
     try:
-        w, h = (int(x) for x in text.lower().split("x"))
+        w, h = (int(x) for x in str(text).lower().split("x"))
     except ValueError:
-        raise argparse.ArgumentTypeError(f"size must look like 640x480, got {text!r}") from None
+        raise typer.BadParameter(f"size must look like 640x480, got {text!r}") from None
     if w < 1 or h < 1:
-        raise argparse.ArgumentTypeError(f"size must be positive, got {text!r}")
+        raise typer.BadParameter(f"size must be positive, got {text!r}")
     return w, h
+
+
+def _people(text: str) -> tuple[int, int]:
+    """``"2"`` -> ``(2, 2)``, ``"1-4"`` -> ``(1, 4)``."""
+    if isinstance(text, tuple):
+        return text
+    parts = str(text).replace(" ", "").split("-")
+    try:
+        lo, hi = (int(parts[0]), int(parts[-1])) if len(parts) in (1, 2) else (None, None)
+    except ValueError:
+        lo = hi = None
+    if lo is None or hi is None or not 0 <= lo <= hi <= 255:
+        raise typer.BadParameter(
+            f"people must be a count like 2 or a range like 1-4 (0..255, low <= high), "
+            f"got {text!r}"
+        )
+    return lo, hi
+
+
+class _LastRun:
+    """The exit code of the command that ran in the current :func:`main` call."""
+
+    code: int | None = None
+
+
+def _command(name: str, help: str):
+    """Register a command whose errors print ``gush3r NAME: error: ...`` and give code 2."""
+
+    def register(fn):
+        @functools.wraps(fn)
+        def run(*args, **kwargs):
+            try:
+                code = int(fn(*args, **kwargs) or 0)
+            except (ValueError, FileNotFoundError, RuntimeError, OSError) as exc:
+                print(f"gush3r {name}: error: {exc}", file=sys.stderr)
+                code = 2
+            except KeyboardInterrupt:
+                print(f"gush3r {name}: interrupted", file=sys.stderr)
+                code = 130
+            _LastRun.code = code
+            if code:
+                raise typer.Exit(code)
+            return code
+
+        app.command(name, help=help)(run)
+        return fn
+
+    return register
+
+
+def _version(value: bool) -> None:
+    if value:
+        from gush3r import __version__
+
+        print(f"gush3r {__version__}")
+        raise typer.Exit(0)
+
+
+@app.callback()
+def _root(
+    threads: Annotated[int | None, typer.Option(
+        "--threads", help="CPU threads (torch.set_num_threads)")] = None,
+    version: Annotated[bool, typer.Option(
+        "--version", callback=_version, is_eager=True, help="print the version and exit")] = False,
+) -> None:
+    if threads:
+        torch.set_num_threads(threads)
 
 
 def _render_views(gaussians, cameras, out_dir: Path, stem: str, backend: str,
@@ -45,19 +145,31 @@ def _render_views(gaussians, cameras, out_dir: Path, stem: str, backend: str,
     return written
 
 
-def cmd_demo(args: argparse.Namespace) -> int:
+SizeOption = Annotated[str, typer.Option(parser=_size, metavar="WxH",
+                                                     help="image size WxH")]
+
+
+@_command("demo", help="render a procedural scene to PNG and save it as PLY")
+def demo(
+    out: Annotated[str, typer.Option(help="output folder")] = "demo_out",
+    num: Annotated[int, typer.Option(help="number of Gaussians")] = 60_000,
+    views: Annotated[int, typer.Option(help="number of views around the scene")] = 4,
+    size: SizeOption = "640x480",
+    seed: Annotated[int, typer.Option()] = 0,
+    backend: Annotated[Backend, typer.Option()] = Backend.auto,
+) -> int:
     from gush3r.io.ply import save_ply, save_splat
     from gush3r.procedural import orbit_camera, torus_scene
 
-    out_dir = Path(args.out)
+    out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    scene = torus_scene(args.num, seed=args.seed)
-    w, h = args.size
+    scene = torus_scene(num, seed=seed)
+    w, h = _size(size)
     cams = [orbit_camera(az, 28.0, 3.6, width=w, height=h)
-            for az in torch.linspace(0.0, 360.0, args.views + 1)[:-1].tolist()]
+            for az in torch.linspace(0.0, 360.0, views + 1)[:-1].tolist()]
     bg = torch.tensor([0.92, 0.94, 0.97])
-    files = _render_views(scene, cams, out_dir, "view", args.backend, bg)
+    files = _render_views(scene, cams, out_dir, "view", Backend(backend).value, bg)
     files.append(save_ply(out_dir / "scene.ply", scene))
     files.append(save_splat(out_dir / "scene.splat", scene))
     dt = time.perf_counter() - t0
@@ -67,35 +179,73 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_render(args: argparse.Namespace) -> int:
+@_command("render", help="render a 3DGS PLY file to PNG")
+def render(
+    ply: Annotated[str, typer.Argument(help="INRIA-layout 3DGS .ply file")],
+    out: Annotated[str | None, typer.Option(
+        "-o", "--out", help="output PNG (default: next to the PLY)")] = None,
+    depth: Annotated[str | None, typer.Option(
+        help="also write a depth visualisation to this PNG")] = None,
+    size: SizeOption = "800x600",
+    azimuth: Annotated[float, typer.Option(help="degrees around the scene")] = 30.0,
+    elevation: Annotated[float, typer.Option(help="degrees above the horizon")] = 25.0,
+    fov: Annotated[float, typer.Option(help="horizontal field of view, degrees")] = 50.0,
+    background: Annotated[tuple[float, float, float], typer.Option(
+        help="background colour R G B in [0, 1]")] = (1.0, 1.0, 1.0),
+    backend: Annotated[Backend, typer.Option()] = Backend.auto,
+) -> int:
     from gush3r.io.image import depth_to_image, save_image
     from gush3r.io.ply import load_ply
     from gush3r.procedural import frame_scene
     from gush3r.render import rasterize
 
-    scene = load_ply(args.ply)
-    w, h = args.size
-    cam = frame_scene(scene, args.azimuth, args.elevation, width=w, height=h, fov_x_deg=args.fov)
+    scene = load_ply(ply)
+    w, h = _size(size)
+    cam = frame_scene(scene, azimuth, elevation, width=w, height=h, fov_x_deg=fov)
     t0 = time.perf_counter()
     with torch.no_grad():
-        out = rasterize(scene, cam, backend=args.backend,
-                        background=torch.tensor(args.background))
+        result = rasterize(scene, cam, backend=Backend(backend).value,
+                           background=torch.tensor(background))
     dt = time.perf_counter() - t0
-    out_path = Path(args.out) if args.out else Path(args.ply).with_suffix(".png")
-    save_image(out_path, out.rgb)
+    out_path = Path(out) if out else Path(ply).with_suffix(".png")
+    save_image(out_path, result.rgb)
     print(f"gush3r render: {scene.num} Gaussians -> {out_path} ({w}x{h}, {1e3 * dt:.0f} ms)")
-    if args.depth:
-        save_image(args.depth, depth_to_image(out.depth, out.alpha))
-        print(f"  depth -> {args.depth}")
+    if depth:
+        save_image(depth, depth_to_image(result.depth, result.alpha))
+        print(f"  depth -> {depth}")
     return 0
 
 
-def cmd_info(args: argparse.Namespace) -> int:
+def _sequence_info(path: Path) -> None:
+    from gush3r.data.sequence import Sequence
+
+    seq = Sequence(path)
+    m = seq.meta
+    people = f"{m.num_people} people" if m.num_people != 1 else "1 person"
+    ids = f" (ids {m.person_ids})" if m.num_people else ""
+    print(f"{path}: gush3r sequence, {m.num_frames} frames of {m.width}x{m.height} at "
+          f"{m.fps:g} fps, {people}{ids}")
+    print(f"  body model {m.body_model or 'none'}, split {m.split or 'none'}, "
+          f"seed {'none' if m.seed is None else m.seed}")
+    if m.source:
+        print(f"  source: {m.source}")
+
+
+@_command("info", help="describe a 3DGS PLY file or a sequence folder")
+def info(
+    path: Annotated[str, typer.Argument(help="a .ply file or a sequence folder (meta.json)")],
+) -> int:
+    p = Path(path)
+    if p.is_dir():
+        if not (p / "meta.json").is_file():
+            raise FileNotFoundError(f"{p} is a folder without meta.json, not a gush3r sequence")
+        _sequence_info(p)
+        return 0
     from gush3r.io.ply import load_ply
 
-    g = load_ply(args.ply)
+    g = load_ply(path)
     m = g.means
-    print(f"{args.ply}: {g.num} Gaussians, SH degree {g.sh_degree}")
+    print(f"{path}: {g.num} Gaussians, SH degree {g.sh_degree}")
     if g.num:
         print(f"  bounds min {m.min(0).values.tolist()} max {m.max(0).values.tolist()}")
         print(f"  opacity mean {g.opacities.mean():.3f}, scale median "
@@ -103,54 +253,53 @@ def cmd_info(args: argparse.Namespace) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
-    from gush3r import __version__
-
-    p = argparse.ArgumentParser(prog="gush3r", description=__doc__.split("\n\n")[0])
-    p.add_argument("--version", action="version", version=f"gush3r {__version__}")
-    p.add_argument("--threads", type=int, default=None, help="CPU threads (torch.set_num_threads)")
-    sub = p.add_subparsers(dest="command", required=True)
-
-    d = sub.add_parser("demo", help="render a procedural scene to PNG and save it as PLY")
-    d.add_argument("--out", default="demo_out", help="output folder (default: demo_out)")
-    d.add_argument("--num", type=int, default=60_000, help="number of Gaussians")
-    d.add_argument("--views", type=int, default=4, help="number of views around the scene")
-    d.add_argument("--size", type=_size, default=(640, 480), help="image size WxH")
-    d.add_argument("--seed", type=int, default=0)
-    d.add_argument("--backend", default="auto", choices=["auto", "cpu", "gsplat", "reference"])
-    d.set_defaults(fn=cmd_demo)
-
-    r = sub.add_parser("render", help="render a 3DGS PLY file to PNG")
-    r.add_argument("ply", help="INRIA-layout 3DGS .ply file")
-    r.add_argument("-o", "--out", help="output PNG (default: next to the PLY)")
-    r.add_argument("--depth", help="also write a depth visualisation to this PNG")
-    r.add_argument("--size", type=_size, default=(800, 600), help="image size WxH")
-    r.add_argument("--azimuth", type=float, default=30.0, help="degrees around the scene")
-    r.add_argument("--elevation", type=float, default=25.0, help="degrees above the horizon")
-    r.add_argument("--fov", type=float, default=50.0, help="horizontal field of view, degrees")
-    r.add_argument("--background", type=float, nargs=3, default=(1.0, 1.0, 1.0))
-    r.add_argument("--backend", default="auto", choices=["auto", "cpu", "gsplat", "reference"])
-    r.set_defaults(fn=cmd_render)
-
-    i = sub.add_parser("info", help="describe a 3DGS PLY file")
-    i.add_argument("ply")
-    i.set_defaults(fn=cmd_info)
-    return p
+@_command("synth", help="generate synthetic sequences (people in a scene) for training")
+def synth(
+    out: Annotated[str, typer.Option(help="output folder, one sub-folder per sequence")]
+        = "synth_out",
+    sequences: Annotated[int, typer.Option(min=1, help="number of sequences")] = 1,
+    frames: Annotated[int, typer.Option(min=1, help="frames per sequence")] = 32,
+    size: SizeOption = "512x384",
+    seed: Annotated[int, typer.Option(help="random seed of the first sequence")] = 0,
+    people: Annotated[str, typer.Option(
+        parser=_people, metavar="N|LO-HI",
+        help="people per sequence: a count (2) or a range (1-4)")] = "1-4",
+    split: Annotated[Split | None, typer.Option(help="split recorded in meta.json")] = None,
+    progress: Annotated[bool, typer.Option(help="show a progress bar")] = True,
+) -> int:
+    try:
+        from gush3r.data.synth import generate_sequences
+    except ImportError as exc:
+        raise RuntimeError(
+            f"the synthetic data generator (gush3r.data.synth) is not available: {exc}"
+        ) from None
+    w, h = _size(size)
+    lo, hi = _people(people)
+    t0 = time.perf_counter()
+    paths = generate_sequences(
+        out_dir=Path(out), num_sequences=sequences, num_frames=frames, width=w, height=h,
+        seed=seed, people=(lo, hi), split=None if split is None else Split(split).value,
+        progress=progress,
+    )
+    dt = time.perf_counter() - t0
+    print(f"gush3r synth: {len(paths)} sequences of {frames} frames ({w}x{h}) in {dt:.1f} s "
+          f"-> {out}")
+    for p in paths:
+        print(f"  {p}")
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    """Run the command line on ``argv`` (default ``sys.argv[1:]``); return the exit code."""
+    command = typer.main.get_command(app)
+    _LastRun.code = None
     try:
-        return args.fn(args)
-    except (ValueError, FileNotFoundError, RuntimeError, OSError) as exc:
-        print(f"gush3r {args.command}: error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"gush3r {args.command}: interrupted", file=sys.stderr)
-        return 130
+        command.main(args=argv, prog_name="gush3r", standalone_mode=True)
+    except SystemExit:
+        if _LastRun.code is not None:
+            return _LastRun.code
+        raise
+    return 0 if _LastRun.code is None else _LastRun.code
 
 
 if __name__ == "__main__":

@@ -76,3 +76,56 @@ def test_threads_option(tmp_path):
         assert torch.get_num_threads() == 1
     finally:
         torch.set_num_threads(before)
+
+
+def test_info_on_a_sequence(tmp_path, capsys):
+    from gush3r.data import SequenceMeta, SequenceWriter
+
+    meta = SequenceMeta(3, 8, 6, fps=24, person_ids=[0, 4], seed=11, split="train")
+    K = torch.tensor([[10.0, 0.0, 4.0], [0.0, 10.0, 3.0], [0.0, 0.0, 1.0]])
+    with SequenceWriter(tmp_path / "seq", meta) as w:
+        for _ in range(3):
+            w.add_frame(torch.zeros(6, 8, 3), torch.ones(6, 8), torch.zeros(6, 8, dtype=int), K,
+                        torch.eye(4))
+    assert main(["info", str(tmp_path / "seq")]) == 0
+    out = capsys.readouterr().out
+    assert "3 frames of 8x6 at 24 fps, 2 people (ids [0, 4])" in out
+    assert "split train, seed 11" in out
+    (tmp_path / "plain").mkdir()
+    assert main(["info", str(tmp_path / "plain")]) == 2
+    assert "gush3r info: error:" in capsys.readouterr().err
+
+
+def test_synth_calls_the_generator(tmp_path, monkeypatch, capsys):
+    import sys
+    import types
+
+    calls = []
+
+    def generate_sequences(out_dir, num_sequences, num_frames, width, height, seed, people,
+                           split, progress=True):
+        calls.append(dict(out_dir=out_dir, num_sequences=num_sequences, num_frames=num_frames,
+                          width=width, height=height, seed=seed, people=people, split=split,
+                          progress=progress))
+        return [out_dir / f"seq_{i:04d}" for i in range(num_sequences)]
+
+    fake = types.ModuleType("gush3r.data.synth")
+    fake.generate_sequences = generate_sequences
+    monkeypatch.setitem(sys.modules, "gush3r.data.synth", fake)
+    assert main(["synth", "--out", str(tmp_path), "--sequences", "2", "--frames", "5",
+                 "--size", "40x30", "--seed", "7", "--people", "1-3", "--split", "val",
+                 "--no-progress"]) == 0
+    assert calls[-1] == dict(out_dir=tmp_path, num_sequences=2, num_frames=5, width=40,
+                             height=30, seed=7, people=(1, 3), split="val", progress=False)
+    assert "seq_0001" in capsys.readouterr().out
+    assert main(["synth", "--out", str(tmp_path), "--people", "2"]) == 0
+    assert calls[-1]["people"] == (2, 2) and calls[-1]["split"] is None
+    with pytest.raises(SystemExit):
+        main(["synth", "--people", "4-1"])
+    with pytest.raises(SystemExit):
+        main(["synth", "--split", "training"])
+
+    monkeypatch.setitem(sys.modules, "gush3r.data.synth", None)  # the generator is missing
+    assert main(["synth", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "gush3r synth: error:" in err and "not available" in err
