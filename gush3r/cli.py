@@ -264,7 +264,9 @@ def synth(
     people: Annotated[str, typer.Option(
         parser=_people, metavar="N|LO-HI",
         help="people per sequence: a count (2) or a range (1-4)")] = "1-4",
-    split: Annotated[Split | None, typer.Option(help="split recorded in meta.json")] = None,
+    split: Annotated[Split | None, typer.Option(
+        help="train, val or test: seeds come from that split's disjoint range (a seed outside "
+             "it counts from the range's start) and the split is recorded in meta.json")] = None,
     progress: Annotated[bool, typer.Option(help="show a progress bar")] = True,
 ) -> int:
     try:

@@ -360,3 +360,18 @@ def test_clip_dataset_lengths_and_consecutive_frames(tmp_path):
     assert item["rgb"].shape == (3, 12, 16) and item["K"].shape == (3, 3)
     assert item["body_rotations"].shape == (2, J, 3, 3)
     assert math.isclose(float(item["K"][0, 0]), 31.0 * 16 / 32)
+
+
+def test_npz_files_are_byte_reproducible():
+    import numpy as np
+
+    from gush3r.data.sequence import _npz_bytes
+
+    a = np.arange(12, dtype=np.float64).reshape(3, 4)
+    b = np.ones((2, 2), dtype=bool)
+    first = _npz_bytes(K=a, visible=b)
+    assert first == _npz_bytes(K=a, visible=b)
+    import io
+
+    loaded = np.load(io.BytesIO(first))
+    assert np.array_equal(loaded["K"], a) and np.array_equal(loaded["visible"], b)

@@ -347,6 +347,16 @@ class AnnyBody(torch.nn.Module):
         _, joints = self.shaped(params.shape)
         return forward_kinematics(rotations, joints, self._parents, translation)[..., :3, 3]
 
+    def rest_bone_frames(self, shape: Tensor) -> Tensor:
+        """``(B, J, 3, 3)`` float64 rest orientation of every bone of phenotypes ``shape (B, 6)``
+        in our frame: column 1 (``y``) points along the bone, columns 0 and 2 follow the bone's
+        roll, as in Blender/MakeHuman rigs (anny's rest bone poses, rotated by
+        :data:`ANNY_TO_MODEL`; the root's is the identity). A Blender pose-bone rotation ``Q``
+        (in the bone's own axes) is the local rotation ``F @ Q @ F.T`` of :class:`BodyParams`.
+        Loads :meth:`anny_model` on first use."""
+        rest, _, _, _ = self._anny_frames(shape)
+        return ANNY_TO_MODEL @ rest
+
     # ------------------------------------------------------------------- Anny's own interface
 
     def anny_model(self):

@@ -358,8 +358,17 @@ def _write_png(path: Path, array: np.ndarray) -> None:
 
 
 def _npz_bytes(**arrays: np.ndarray) -> bytes:
+    """An uncompressed ``.npz`` (what ``np.load`` reads) with a fixed zip timestamp, so the same
+    arrays always give the same bytes (``np.savez`` stamps the current time)."""
+    import zipfile
+
     buf = io.BytesIO()
-    np.savez(buf, **arrays)
+    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_STORED) as zf:
+        for name, value in arrays.items():
+            entry = io.BytesIO()
+            np.lib.format.write_array(entry, np.asanyarray(value), allow_pickle=False)
+            info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+            zf.writestr(info, entry.getvalue())
     return buf.getvalue()
 
 
