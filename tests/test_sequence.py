@@ -375,3 +375,34 @@ def test_npz_files_are_byte_reproducible():
 
     loaded = np.load(io.BytesIO(first))
     assert np.array_equal(loaded["K"], a) and np.array_equal(loaded["visible"], b)
+
+
+def test_failed_close_leaves_no_partial_folder(tmp_path):
+    from gush3r.data.sequence import SequenceMeta, SequenceWriter
+
+    path = tmp_path / "seq"
+    meta = SequenceMeta(num_frames=1, width=4, height=3)
+    with pytest.raises(FileExistsError, match="appeared while writing"):
+        with SequenceWriter(path, meta) as w:
+            w.add_frame(np.zeros((3, 4, 3), np.uint8), np.ones((3, 4)), np.zeros((3, 4), int),
+                        np.array([[2.0, 0, 2], [0, 2, 1.5], [0, 0, 1]]), np.eye(4))
+            path.mkdir()  # someone else finished first
+    assert not w.partial_path.exists()
+
+
+def test_random_crops_differ_across_dataloader_workers(tmp_path):
+    write_sequence(tmp_path / "s", num_frames=4, people=())
+    seq = Sequence(tmp_path / "s")
+    ds = FrameDataset(tmp_path / "s", size=None, crop=(W // 2, H // 2), crop_mode="random",
+                      generator=torch.Generator().manual_seed(5))
+
+    def offsets(batch):  # crop offsets: original principal point minus the cropped one
+        out = []
+        for K, f in zip(batch["K"], batch["frame"], strict=True):
+            orig = torch.as_tensor(seq.frame(int(f.reshape(-1)[0])).K, dtype=torch.float64)
+            out.append(tuple((orig[:2, 2] - K.reshape(3, 3)[:2, 2].double()).tolist()))
+        return out
+
+    loader = torch.utils.data.DataLoader(ds, batch_size=2, num_workers=2, shuffle=False)
+    per_worker = [offsets(b) for b in loader]  # batch 0 from worker 0, batch 1 from worker 1
+    assert per_worker[0] != per_worker[1]

@@ -119,12 +119,27 @@ class _SequenceSamples(Dataset):
                 )
         self._dims = dims or (0, 0, 0)
 
+    def _crop_generator(self) -> torch.Generator | None:
+        """The crop generator; in a DataLoader worker, one of its own derived from the given
+        generator's seed and the worker id (each worker holds a copy of the same state, which
+        would otherwise draw the same crops in every worker)."""
+        info = torch.utils.data.get_worker_info()
+        if self.generator is None or info is None:
+            return self.generator
+        cached = getattr(self, "_worker_generator", None)
+        if cached is None or cached[0] != info.id:
+            seed = (self.generator.initial_seed() + 1_000_003 * (info.id + 1)) % 2**63
+            cached = (info.id, torch.Generator().manual_seed(seed))
+            self._worker_generator = cached
+        return cached[1]
+
     def _crop_offset(self, width: int, height: int) -> tuple[int, int]:
         cw, ch = self.crop
         if self.crop_mode == "center":
             return (width - cw) // 2, (height - ch) // 2
-        x0 = int(torch.randint(0, width - cw + 1, (1,), generator=self.generator))
-        y0 = int(torch.randint(0, height - ch + 1, (1,), generator=self.generator))
+        gen = self._crop_generator()
+        x0 = int(torch.randint(0, width - cw + 1, (1,), generator=gen))
+        y0 = int(torch.randint(0, height - ch + 1, (1,), generator=gen))
         return x0, y0
 
     def _load(self, seq_index: int, frames: list[int]) -> dict[str, Any]:

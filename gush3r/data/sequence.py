@@ -433,7 +433,11 @@ class SequenceWriter:
 
     def __exit__(self, exc_type, exc, tb) -> None:
         if exc_type is None:
-            self.close()
+            try:
+                self.close()
+            except BaseException:
+                self.abort()  # no half-finished .partial folder is left behind
+                raise
         else:
             self.abort()
 

@@ -191,13 +191,23 @@ def posed_people(plan: SequencePlan, frames, body: AnnyBody | None = None
     return world.astype(np.float32), M
 
 
-def _is_complete(path: Path, num_frames: int, width: int, height: int, seed: int) -> bool:
+def _settings(people: tuple[int, int], supersample: int, fps: float, scene_kind: str | None,
+              camera_kind: str | None, cull_back_faces: bool) -> dict:
+    """Everything besides seed, frame count and size that changes a sequence's files."""
+    return {"generator_version": GENERATOR_VERSION, "people": [int(people[0]), int(people[1])],
+            "supersample": int(supersample), "fps": float(fps), "scene_kind": scene_kind,
+            "camera_kind": camera_kind, "cull_back_faces": bool(cull_back_faces)}
+
+
+def _is_complete(path: Path, num_frames: int, width: int, height: int, seed: int,
+                 settings: dict) -> bool:
     try:
         meta = Sequence(path).meta
     except (OSError, ValueError):
         return False
     return (meta.num_frames == num_frames and meta.width == width and meta.height == height
-            and meta.seed == seed and meta.source.startswith(GENERATOR))
+            and meta.seed == seed and meta.source.startswith(GENERATOR)
+            and meta.extra.get("settings") == settings)
 
 
 def generate_sequence(path: str | Path, num_frames: int, width: int, height: int, seed: int,
@@ -209,7 +219,8 @@ def generate_sequence(path: str | Path, num_frames: int, width: int, height: int
                       ) -> Path:
     """Generates one sequence of seed ``seed`` into the folder ``path``.
 
-    A finished sequence already at ``path`` with the same seed, frame count and size is kept
+    A finished sequence already at ``path`` with the same seed, frame count, size and settings
+    (people range, supersampling, fps, scene/camera kinds, culling, generator version) is kept
     (resuming); anything else there is replaced. ``split`` is recorded in the metadata
     (default: the split whose seed range holds ``seed``). ``supersample``: colour samples
     per pixel side. ``scene_kind`` / ``camera_kind`` fix the scene (``"room"``, ``"open"``)
@@ -219,7 +230,8 @@ def generate_sequence(path: str | Path, num_frames: int, width: int, height: int
     ``body``, ``raycast``, ``shading``, ``writing``). Returns ``path``.
     """
     path = Path(path)
-    if not overwrite and _is_complete(path, num_frames, width, height, seed):
+    settings = _settings(people, supersample, fps, scene_kind, camera_kind, cull_back_faces)
+    if not overwrite and _is_complete(path, num_frames, width, height, seed, settings):
         return path
     body = body if body is not None else default_body()
     clock = timing if timing is not None else {}
@@ -239,7 +251,7 @@ def generate_sequence(path: str | Path, num_frames: int, width: int, height: int
         extra={"generator": GENERATOR, "generator_version": GENERATOR_VERSION,
                "scene": plan.scene.kind, "camera": plan.camera.kind,
                "fov_x_deg": plan.camera.fov_x_deg, "supersample": supersample,
-               "world": "first camera (OpenCV)",
+               "world": "first camera (OpenCV)", "settings": settings,
                "behaviours": [sorted(set(p.motion.behaviour.tolist())) for p in plan.people]})
     bar = None
     if progress:
@@ -319,8 +331,12 @@ def generate_sequences(out_dir: str | Path, num_sequences: int, num_frames: int,
         from tqdm import tqdm
         bar = tqdm(total=num_sequences, desc="synth", unit="seq")
     skipped = 0
+    settings = _settings(people, kwargs.get("supersample", 1), kwargs.get("fps", FPS),
+                         kwargs.get("scene_kind"), kwargs.get("camera_kind"),
+                         kwargs.get("cull_back_faces", True))
     for s, p in zip(seeds, paths, strict=True):
-        if _is_complete(p, num_frames, width, height, s):
+        if not kwargs.get("overwrite") and _is_complete(p, num_frames, width, height, s,
+                                                        settings):
             skipped += 1
         else:
             generate_sequence(p, num_frames, width, height, s, people, split, progress=progress,
