@@ -140,7 +140,12 @@ class Gaussians:
                 (self.opacities < 0) | (self.opacities > 1),
                 "Gaussians.opacities must be in [0, 1] (activated, not logits)",
             )
-            norm_err = (self.quats.norm(dim=1) - 1).abs()
+            norms = self.quats.norm(dim=1)
+            zero = norms == 0  # no rotation at any tolerance
+            if zero.any():
+                first = int(zero.nonzero()[0, 0])
+                raise ValueError(f"Gaussians.quats has a zero quaternion at index {first}")
+            norm_err = (norms - 1).abs()
             _raise_if_any(
                 norm_err > quat_atol,
                 f"Gaussians.quats must have unit norm (tolerance {quat_atol})",

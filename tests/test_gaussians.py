@@ -362,3 +362,11 @@ def test_transform_half_turn_quaternions():
     torch.testing.assert_close(
         quat_to_rotmat(out.quats), T[:3, :3] @ quat_to_rotmat(g.quats), rtol=0, atol=1e-13
     )
+
+
+def test_validate_rejects_zero_quaternions_at_any_tolerance():
+    g = make(6)
+    q = g.quats.clone()
+    q[2] = 0
+    with pytest.raises(ValueError, match="zero quaternion at index 2"):
+        g.replace(quats=q).validate(quat_atol=float("inf"))

@@ -80,15 +80,11 @@ def _background(background, num_cams: int, dtype, device) -> Tensor:
 
 def _check_values(g: Gaussians) -> None:
     # quaternions are normalised inside every backend, so any non-zero norm is accepted
+    # (validate rejects zero quaternions whatever the tolerance)
     try:
         g.validate(check_values=True, quat_atol=float("inf"))
     except ValueError as exc:
         raise ValueError(f"rasterize: {exc}") from None
-    with torch.no_grad():
-        zero = g.quats.norm(dim=-1) == 0
-        if zero.any():
-            first = int(zero.nonzero()[0, 0])
-            raise ValueError(f"rasterize: Gaussians.quats has a zero quaternion at index {first}")
 
 
 def rasterize(
