@@ -63,9 +63,10 @@ from gush3r.body.skinning import (
 )
 from gush3r.cache import cache_root
 
-__all__ = ["ANNY_PHENOTYPES", "ANNY_TO_MODEL", "AnnyBody", "anny_cache_dir"]
+__all__ = ["ANNY_NUM_BONES", "ANNY_PHENOTYPES", "ANNY_TO_MODEL", "AnnyBody", "anny_cache_dir"]
 
 #: Names and order of the phenotype values in ``BodyParams.shape`` (Anny's "default" set).
+ANNY_NUM_BONES = 104  # bones of the "anny" rig (checked against the built model in tests)
 ANNY_PHENOTYPES = ("gender", "age", "muscle", "weight", "height", "proportions")
 
 #: Anny's frame (Z-up, facing -Y) to ours (Y-up, facing +Z): ``p_ours = ANNY_TO_MODEL @ p_anny``.
