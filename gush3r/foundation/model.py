@@ -242,9 +242,11 @@ class Human3RNet(nn.Module):
         s_pos = state_positions(cfg.state_size, B, img.device)
         tokens = torch.cat((pose_in, self.decoder_embed(enc_feat), human_in), dim=1)
         tok_pos = torch.cat((pose_pos, enc_pos, human_pos), dim=1)
+        # as the official code, TTT3R computes the state blocks' logits on every frame (the
+        # explicit attention), and gates the update from the second frame of a stream on
         want_gate = use_ttt3r and not fresh
         dec = run_decoders(self.dec_blocks_state, self.dec_blocks, self.dec_norm_state,
-                           self.dec_norm, state, s_pos, enc_feat, tokens, tok_pos, want_gate)
+                           self.dec_norm, state, s_pos, enc_feat, tokens, tok_pos, use_ttt3r)
         last = dec.layers[-1]
         mem_new = self.pose_retriever.write(mem, global_feat, last[:, :1])
         D = cfg.dec_depth

@@ -219,7 +219,7 @@ class Human3R(Human3RNet):
         f_sum, f_count = state.focal_sum + focal_est, state.focal_count + 1
         focal = {"per_frame": focal_est, "first": f_first, "mean": f_sum / f_count}[sc.focal]
         prior = self._prior(prep, r, ids, c2w, base, focal, state.frames, reset)
-        new_state = replace(state, tokens=new_tokens, mem=new_mem, fresh=reset,
+        new_state = replace(state, tokens=new_tokens, mem=new_mem, fresh=False,
                             frames=state.frames + 1, tracks=tracks, base_c2w=new_base,
                             focal_first=f_first, focal_sum=f_sum, focal_count=f_count)
         return prior, new_state
