@@ -7,6 +7,7 @@ Sub-commands (more come with the reconstruction pipeline):
 - ``gush3r render SCENE.ply``: renders a 3DGS PLY file (INRIA layout) to PNG.
 - ``gush3r info PATH``: prints what a PLY file or a sequence folder holds.
 - ``gush3r synth``: generates synthetic training sequences (people in a scene).
+- ``gush3r convert CKPT.pth``: converts an official Human3R checkpoint to safetensors.
 
 :func:`main` runs the command line on a list of arguments and returns the exit code: 0 on
 success, 2 (after printing ``gush3r CMD: error: ...``) when a command fails on bad input or
@@ -288,6 +289,33 @@ def synth(
           f"-> {out}")
     for p in paths:
         print(f"  {p}")
+    return 0
+
+
+@_command("convert", help="convert an official Human3R .pth checkpoint to .safetensors (which "
+                          "loads without running pickle)")
+def convert(
+    src: Annotated[str, typer.Argument(help="official checkpoint (.pth)")],
+    out: Annotated[str | None, typer.Option(
+        help="output .safetensors file (default: next to SRC)")] = None,
+    preset: Annotated[str | None, typer.Option(
+        help="layout (672S, 672B, 672L, 896L) when the file stores no config")] = None,
+) -> int:
+    import warnings
+
+    from gush3r.foundation.checkpoint import convert_official
+
+    dst = Path(out) if out else Path(src).with_suffix(".safetensors")
+    if dst.suffix != ".safetensors":
+        raise ValueError(f"output {dst} must end in .safetensors")
+    print(f"gush3r convert: {src} runs Python pickle to read; convert only files you trust",
+          file=sys.stderr)
+    t0 = time.perf_counter()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        path = convert_official(src, dst, preset=preset)
+    print(f"gush3r convert: {src} -> {path} ({path.stat().st_size / 1e6:.1f} MB, "
+          f"{time.perf_counter() - t0:.1f} s); load it with Human3R.from_official({str(path)!r})")
     return 0
 
 

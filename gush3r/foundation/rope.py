@@ -24,13 +24,15 @@ def rope_angles(positions: Tensor, quarter: int, base: float = 100.0, f0: float 
         positions: ``(B, N)`` integer positions along one axis.
         quarter: ``Q``, the number of rotated pairs per axis (head width / 4).
 
+        dtype: float32 (as the official table and kernel) or float64.
+
     Returns:
         ``(B, 1, N, Q)`` angles in ``dtype``.
     """
     inv_freq = 1.0 / (base ** (torch.arange(0, 2 * quarter, 2, device=positions.device,
-                                            dtype=torch.float32) / (2 * quarter)))
-    ang = positions.to(torch.float32)[..., None] * (f0 * inv_freq)
-    return ang[:, None].to(dtype)
+                                            dtype=dtype) / (2 * quarter)))
+    ang = positions.to(dtype)[..., None] * (f0 * inv_freq)
+    return ang[:, None]
 
 
 def _rotate(u: Tensor, ang: Tensor, dtype: torch.dtype) -> Tensor:
@@ -51,7 +53,8 @@ def rope_2d(tokens: Tensor, positions: Tensor, base: float = 100.0, f0: float = 
         positions: ``(B, N, 2)`` integer (row, col) per token; any sign.
 
         compute_dtype: dtype of the rotation arithmetic (default: the tokens' dtype). The
-            angles and their sines and cosines are always computed in float32, then cast.
+            angles and their sines and cosines are computed in float32 (float64 for float64
+            tokens), then cast.
 
     Returns:
         ``(B, heads, N, D)`` rotated tokens in ``compute_dtype``.
@@ -65,8 +68,9 @@ def rope_2d(tokens: Tensor, positions: Tensor, base: float = 100.0, f0: float = 
     tokens = tokens.to(dtype)
     quarter = D // 4
     half = D // 2
-    ang_y = rope_angles(positions[..., 0], quarter, base, f0)
-    ang_x = rope_angles(positions[..., 1], quarter, base, f0)
+    adt = torch.float64 if dtype == torch.float64 else torch.float32
+    ang_y = rope_angles(positions[..., 0], quarter, base, f0, adt)
+    ang_x = rope_angles(positions[..., 1], quarter, base, f0, adt)
     return torch.cat((_rotate(tokens[..., :half], ang_y, dtype),
                       _rotate(tokens[..., half:], ang_x, dtype)), dim=-1)
 
