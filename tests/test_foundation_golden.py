@@ -134,7 +134,13 @@ def replay(net: Human3RNet, g: dict, use_ttt3r: bool):
             state, mem = net.initial_state(1)
         with torch.no_grad():
             r = net.forward_frame(inp["img"], inp["img_mhmr"], state, mem, fresh=fresh,
-                                  use_ttt3r=use_ttt3r)
+                                  use_ttt3r=use_ttt3r, full_logits=use_ttt3r)
+            fast = net.forward_frame(inp["img"], inp["img_mhmr"], state, mem, fresh=fresh,
+                                     use_ttt3r=use_ttt3r)
+        # the gate from q . mean(k) equals the one from the full logits
+        if r.gate is not None:
+            torch.testing.assert_close(fast.gate, r.gate, atol=1e-6, rtol=0)
+        torch.testing.assert_close(fast.state_out, r.state_out, atol=1e-5, rtol=1e-5)
         extra = {"tracks_in": tracks}
         ids = None
         if r.n_humans:

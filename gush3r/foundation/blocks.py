@@ -111,9 +111,11 @@ class CrossAttention(nn.Module):
         self.rope = rope
 
     def forward(self, query: Tensor, kv: Tensor, qpos: Tensor | None, kpos: Tensor | None,
-                return_logits: bool = False) -> tuple[Tensor, Tensor | None]:
-        """query ``(B, Nq, C)``, kv ``(B, Nk, C)``. Returns ``(B, Nq, C)`` and, when asked,
-        the pre-softmax logits ``(B, heads, Nq, Nk)``."""
+                logits: str = "none") -> tuple[Tensor, Tensor | None]:
+        """query ``(B, Nq, C)``, kv ``(B, Nk, C)``. Returns ``(B, Nq, C)`` and, by ``logits``:
+        ``"none"``: None; ``"full"``: the pre-softmax logits ``(B, heads, Nq, Nk)``;
+        ``"mean"``: their mean over the keys ``(B, heads, Nq)``, computed as
+        ``scale * q . mean(k)`` without forming the logits."""
         B, Nq, C = query.shape
         Nk = kv.shape[1]
         h, d = self.num_heads, C // self.num_heads
@@ -125,13 +127,17 @@ class CrossAttention(nn.Module):
                 q = self.rope(q, qpos)
             if kpos is not None:
                 k = self.rope(k, kpos)
-        if return_logits:
-            logits = (q @ k.transpose(-2, -1)) * self.scale
-            out = logits.softmax(dim=-1) @ v
+        extra = None
+        if logits == "full":
+            extra = (q @ k.transpose(-2, -1)) * self.scale
+            out = extra.softmax(dim=-1) @ v
         else:
-            logits = None
+            if logits == "mean":
+                extra = (q @ k.mean(dim=2).unsqueeze(-1))[..., 0] * self.scale
+            elif logits != "none":
+                raise ValueError(f"logits must be 'none', 'mean' or 'full', got {logits!r}")
             out = F.scaled_dot_product_attention(q, k, v, scale=self.scale)
-        return self.proj(out.transpose(1, 2).reshape(B, Nq, C)), logits
+        return self.proj(out.transpose(1, 2).reshape(B, Nq, C)), extra
 
 
 class EncoderBlock(nn.Module):
@@ -165,12 +171,12 @@ class DecoderBlock(nn.Module):
         self.norm_y = LayerNorm6(dim)
 
     def forward(self, x: Tensor, y: Tensor, xpos: Tensor | None, ypos: Tensor | None,
-                return_logits: bool = False) -> tuple[Tensor, Tensor | None]:
-        """x ``(B, Nx, C)`` queries, y ``(B, Ny, C)`` memory. Returns new x and, when asked,
-        the cross-attention logits ``(B, heads, Nx, Ny)``."""
+                logits: str = "none") -> tuple[Tensor, Tensor | None]:
+        """x ``(B, Nx, C)`` queries, y ``(B, Ny, C)`` memory. Returns new x and the
+        cross-attention logits as :meth:`CrossAttention.forward` gives them."""
         x = x + self.attn(self.norm1(x), xpos)
         y_ = self.norm_y(y)
-        out, logits = self.cross_attn(self.norm2(x), y_, xpos, ypos, return_logits)
+        out, logits = self.cross_attn(self.norm2(x), y_, xpos, ypos, logits)
         x = x + out
         return x + self.mlp(self.norm3(x)), logits
 

@@ -73,8 +73,9 @@ class DecoderOutput:
         state: ``(B, S, C)`` new state tokens (``dec_norm_state`` applied).
         layers: ``D + 1`` image-stream tensors: the encoder output ``(B, N, enc_dim)``, then
             each block's output ``(B, 1 + N + K, C)``; the last has ``dec_norm`` applied.
-        logits: per layer, the state->image cross-attention logits ``(B, heads, S, 1 + N + K)``
-            when requested, else empty.
+        logits: per layer, the state->image cross-attention logits: ``(B, heads, S, 1 + N + K)``
+            (``logits="full"``), their mean over the image stream ``(B, heads, S)``
+            (``"mean"``), or nothing.
     """
 
     state: Tensor
@@ -84,7 +85,7 @@ class DecoderOutput:
 
 def run_decoders(state_blocks: nn.ModuleList, image_blocks: nn.ModuleList, state_norm: nn.Module,
                  image_norm: nn.Module, state: Tensor, state_pos: Tensor, enc_out: Tensor,
-                 image_tokens: Tensor, image_pos: Tensor, want_logits: bool) -> DecoderOutput:
+                 image_tokens: Tensor, image_pos: Tensor, logits: str = "none") -> DecoderOutput:
     """Run the interleaved decoders.
 
     Args:
@@ -92,29 +93,34 @@ def run_decoders(state_blocks: nn.ModuleList, image_blocks: nn.ModuleList, state
         enc_out: ``(B, N, enc_dim)`` encoder output (kept as the first hook layer).
         image_tokens: ``(B, 1 + N + K, C)`` [pose, embedded image tokens, human tokens].
         image_pos: ``(B, 1 + N + K, 2)`` their positions.
+        logits: what to keep of the state blocks' cross-attention logits (``"none"``,
+            ``"mean"`` for the TTT3R gate, ``"full"`` for inspection).
     """
     layers: list[Tensor] = [enc_out]
-    logits: list[Tensor] = []
+    kept: list[Tensor] = []
     f_state, f_img = state, image_tokens
     for blk_state, blk_img in zip(state_blocks, image_blocks, strict=True):
-        new_state, lg = blk_state(f_state, f_img, state_pos, image_pos, return_logits=want_logits)
+        new_state, lg = blk_state(f_state, f_img, state_pos, image_pos, logits=logits)
         new_img, _ = blk_img(f_img, f_state, image_pos, state_pos)
         f_state, f_img = new_state, new_img
         layers.append(f_img)
         if lg is not None:
-            logits.append(lg)
+            kept.append(lg)
     layers[-1] = image_norm(layers[-1])
-    return DecoderOutput(state=state_norm(f_state), layers=layers, logits=logits)
+    return DecoderOutput(state=state_norm(f_state), layers=layers, logits=kept)
 
 
 def ttt3r_gate(logits: list[Tensor]) -> Tensor:
     """TTT3R's per-state-token update gate.
 
     Args:
-        logits: per layer ``(B, heads, S, N_img)`` pre-softmax state->image logits.
+        logits: per layer, the pre-softmax state->image logits ``(B, heads, S, N_img)`` or
+            their mean over the image tokens ``(B, heads, S)``.
 
     Returns:
         ``(B, S)`` gate ``sigmoid(mean over layers, heads and image tokens)``.
     """
-    stacked = torch.stack(logits, dim=1)  # (B, L, h, S, N)
-    return torch.sigmoid(stacked.mean(dim=(1, 2, 4)))
+    stacked = torch.stack(logits, dim=1)  # (B, L, h, S[, N])
+    if stacked.ndim == 5:
+        stacked = stacked.mean(dim=4)
+    return torch.sigmoid(stacked.mean(dim=(1, 2)))

@@ -186,7 +186,7 @@ class Human3RNet(nn.Module):
     # -- one frame ----------------------------------------------------------------------------
     def forward_frame(self, img: Tensor, img_mhmr: Tensor, state: Tensor, mem: Tensor, *,
                       fresh: bool, use_ttt3r: bool = True, update: bool = True,
-                      with_features: bool = False) -> FrameResult:
+                      with_features: bool = False, full_logits: bool = False) -> FrameResult:
         """Run one frame.
 
         Args:
@@ -198,6 +198,8 @@ class Human3RNet(nn.Module):
             use_ttt3r: gate the state update (TTT3R); else the new state replaces the old.
             update: False runs the frame without changing state or memory.
             with_features: also return the self DPT head's finest features.
+            full_logits: keep the state blocks' full cross-attention logits (inspection; the
+                gate only needs their mean, computed without forming them).
         """
         cfg = self.cfg
         B, _, H, W = img.shape
@@ -242,11 +244,12 @@ class Human3RNet(nn.Module):
         s_pos = state_positions(cfg.state_size, B, img.device)
         tokens = torch.cat((pose_in, self.decoder_embed(enc_feat), human_in), dim=1)
         tok_pos = torch.cat((pose_pos, enc_pos, human_pos), dim=1)
-        # as the official code, TTT3R computes the state blocks' logits on every frame (the
-        # explicit attention), and gates the update from the second frame of a stream on
+        # TTT3R gates the update from the second frame of a stream on; the official code also
+        # computes the logits on the first frame (there with an explicit attention)
         want_gate = use_ttt3r and not fresh
+        mode = "full" if full_logits else ("mean" if want_gate else "none")
         dec = run_decoders(self.dec_blocks_state, self.dec_blocks, self.dec_norm_state,
-                           self.dec_norm, state, s_pos, enc_feat, tokens, tok_pos, use_ttt3r)
+                           self.dec_norm, state, s_pos, enc_feat, tokens, tok_pos, mode)
         last = dec.layers[-1]
         mem_new = self.pose_retriever.write(mem, global_feat, last[:, :1])
         D = cfg.dec_depth

@@ -75,8 +75,31 @@ def rope_2d(tokens: Tensor, positions: Tensor, base: float = 100.0, f0: float = 
                       _rotate(tokens[..., half:], ang_x, dtype)), dim=-1)
 
 
+def rope_tables(positions: Tensor, head_dim: int, base: float = 100.0, f0: float = 1.0,
+                dtype: torch.dtype = torch.float32) -> tuple[Tensor, Tensor]:
+    """``cos`` and ``sin`` tables ``(B, 1, N, D)`` of :func:`rope_2d` for a head width ``D``
+    (float32 trigonometry, or float64 for float64, cast to ``dtype``)."""
+    quarter = head_dim // 4
+    adt = torch.float64 if dtype == torch.float64 else torch.float32
+    ay = rope_angles(positions[..., 0], quarter, base, f0, adt)
+    ax = rope_angles(positions[..., 1], quarter, base, f0, adt)
+    cy, sy, cx, sx = (t.to(dtype) for t in (ay.cos(), ay.sin(), ax.cos(), ax.sin()))
+    return torch.cat((cy, cy, cx, cx), dim=-1), torch.cat((sy, sy, sx, sx), dim=-1)
+
+
+def apply_rope_tables(tokens: Tensor, cos: Tensor, sin: Tensor) -> Tensor:
+    """``tokens * cos + rotate_half_pairs(tokens) * sin`` (the same arithmetic as
+    :func:`rope_2d`, with precomputed tables)."""
+    *lead, D = tokens.shape
+    q = D // 4
+    u = tokens.reshape(*lead, 2, 2, q)
+    rot = torch.stack((-u[..., 1, :], u[..., 0, :]), dim=-2).reshape(*lead, D)
+    return tokens * cos + rot * sin
+
+
 class RoPE2D(torch.nn.Module):
-    """Module wrapper of :func:`rope_2d` (no parameters).
+    """Module wrapper of :func:`rope_2d` (no parameters) that caches the cos/sin tables of the
+    last few position tensors (a frame reuses the same positions in every layer).
 
     Args:
         base: frequency base (100 for ``RoPE100``).
@@ -90,12 +113,29 @@ class RoPE2D(torch.nn.Module):
         self.base = float(base)
         self.f0 = float(f0)
         self.fp16 = fp16
+        self._cache: list[tuple[Tensor, int, torch.dtype, Tensor, Tensor]] = []
+
+    def _tables(self, positions: Tensor, head_dim: int, dtype: torch.dtype
+                ) -> tuple[Tensor, Tensor]:
+        for pos, d, dt, c, s in self._cache:
+            if (d == head_dim and dt == dtype and pos.device == positions.device
+                    and pos.shape == positions.shape and torch.equal(pos, positions)):
+                return c, s
+        c, s = rope_tables(positions, head_dim, self.base, self.f0, dtype)
+        self._cache = [(positions.detach().clone(), head_dim, dtype, c, s)] + self._cache[:7]
+        return c, s
 
     def forward(self, tokens: Tensor, positions: Tensor) -> Tensor:
+        B, _, N, D = tokens.shape
+        if D % 4:
+            raise ValueError(f"RoPE2D needs a head width divisible by 4, got {D}")
+        if positions.shape != (B, N, 2):
+            raise ValueError(f"positions must be {(B, N, 2)}, got {tuple(positions.shape)}")
         if self.fp16 and tokens.dtype == torch.float32:
-            return rope_2d(tokens, positions, self.base, self.f0,
-                           compute_dtype=torch.float16).to(tokens.dtype)
-        return rope_2d(tokens, positions, self.base, self.f0)
+            c, s = self._tables(positions, D, torch.float16)
+            return apply_rope_tables(tokens.to(torch.float16), c, s).to(tokens.dtype)
+        c, s = self._tables(positions, D, tokens.dtype)
+        return apply_rope_tables(tokens, c, s)
 
     def extra_repr(self) -> str:
         return f"base={self.base}, f0={self.f0}, fp16={self.fp16}"

@@ -3,12 +3,14 @@
 Four token layers (encoder output and three decoder layers) are reshaped to the patch grid,
 brought to four resolutions (x4, x2, x1, x1/2 of the grid), projected to ``feature_dim``,
 fused coarse to fine by RefineNet blocks (each a residual unit on the skip, a residual unit, a
-x2 bilinear upsampling with aligned corners and a 1x1 conv), and a small conv head upsamples x2
+1x1 conv and a x2 bilinear upsampling with aligned corners; the official code upsamples first,
+the same in exact arithmetic), and a small conv head upsamples x2
 once more to full resolution.
 """
 
 from __future__ import annotations
 
+import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
@@ -37,8 +39,10 @@ class FeatureFusionBlock(nn.Module):
         if skip is not None:
             out = out + self.resConfUnit1(skip)
         out = self.resConfUnit2(out)
-        out = F.interpolate(out, scale_factor=2, mode="bilinear", align_corners=True)
-        return self.out_conv(out)
+        # the official order is upsample then 1x1 conv; they commute (bilinear weights sum to
+        # one), and the conv is 4x cheaper before
+        out = self.out_conv(out)
+        return F.interpolate(out, scale_factor=2, mode="bilinear", align_corners=True)
 
 
 class _Upsample2(nn.Module):
@@ -99,6 +103,8 @@ class DPTHead(nn.Module):
             nn.Sequential(nn.Conv2d(dim_tokens[3], ld[3], 1),
                           nn.Conv2d(ld[3], ld[3], 3, stride=2, padding=1)),
         ])
+        # channels-last conv weights and activations: oneDNN's faster layout on CPU
+        self.to(memory_format=torch.channels_last)
 
     def forward(self, layers: list[Tensor], image_size: tuple[int, int],
                 return_features: bool = False) -> Tensor | tuple[Tensor, Tensor]:
@@ -114,14 +120,16 @@ class DPTHead(nn.Module):
             B, N, C = tok.shape
             if N != h * w:
                 raise ValueError(f"DPT input layer {i} has {N} tokens, expected {h}x{w}")
-            maps.append(self.act_postprocess[i](tok.transpose(1, 2).reshape(B, C, h, w)))
+            grid = tok.transpose(1, 2).reshape(B, C, h, w)
+            # channels-last: oneDNN's faster convolution layout on CPU (same values)
+            maps.append(self.act_postprocess[i](grid.contiguous(memory_format=torch.channels_last)))
         maps = [self.scratch.layer_rn[i](m) for i, m in enumerate(maps)]
         s = self.scratch
         p4 = s.refinenet4(maps[3])[:, :, : maps[2].shape[2], : maps[2].shape[3]]
         p3 = s.refinenet3(p4, maps[2])
         p2 = s.refinenet2(p3, maps[1])
         p1 = s.refinenet1(p2, maps[0])
-        out = self.head(p1)
+        out = self.head(p1).contiguous()
         if return_features:
             return out, p1
         return out

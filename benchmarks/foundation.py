@@ -1,0 +1,264 @@
+"""Speed and memory of the foundation model's streaming step, with a baseline from the same run.
+
+For each preset (random weights, seed 0) on the chosen device:
+
+- ``s/frame``: median wall time of ``Human3R.step`` over ``--frames`` frames after one warm-up
+  frame, TTT3R on, of a synthetic moving image at the preset's size (``tiny`` 256x192,
+  released presets 512x288);
+- per-stage times of one frame: CUT3R encoder, DINOv2 branch, decoders, pose memory, dense
+  heads (pointmaps, colour, pose), the rest (detection, fusion, body head, tracking, focal);
+- the baseline: ``floor``, the time the same number of floating-point operations (counted by
+  ``torch.utils.flop_counter`` over one step: matmuls, convolutions, attention) takes as one big
+  float32 matrix product measured in the same run (``--gemm`` size). ``s/frame / floor`` says how
+  close to the machine's matmul speed the step runs; it is the ratio to compare across
+  machines, since wall times on shared machines drift;
+- ``peak MB``: peak resident memory of the process (CPU) or peak allocated (CUDA) while
+  streaming;
+- humans: random weights detect an arbitrary number of people, so ``--humans K`` (default 2)
+  replaces the detection scores by K fixed peaks (the rest of the human branch runs normally).
+
+``--stream N`` (default 200, ``tiny`` only unless ``--stream-all``) also streams N frames and
+prints the resident memory and the state's size at a few frame indices: flat means memory per
+step does not grow with the frames seen.
+
+Run from the repository root::
+
+    python benchmarks/foundation.py --threads 2                    # tiny and 672S on CPU
+    python benchmarks/foundation.py --presets tiny --stream 200
+    python benchmarks/foundation.py --device cuda --presets 672S 896L
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import gush3r.foundation.model as model_module  # noqa: E402
+from gush3r.foundation import Human3R, StreamConfig  # noqa: E402
+from gush3r.foundation.presets import PRESET_IMAGE_SIZE  # noqa: E402
+
+SIZES = {"tiny": (192, 256)}
+DEFAULT_SIZE = (288, 512)
+
+
+def rss_mb() -> float:
+    """Peak resident set size of this process so far (MB)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def current_rss_mb() -> float:
+    try:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * resource.getpagesize() / 2**20
+    except OSError:
+        return float("nan")
+
+
+def frames(n: int, hw: tuple[int, int], seed: int = 0) -> list[np.ndarray]:
+    """A textured image panning right by 4 px per frame."""
+    rng = np.random.default_rng(seed)
+    H, W = hw
+    base = rng.integers(0, 256, (H, W + 4 * n, 3), dtype=np.uint8)
+    return [np.ascontiguousarray(base[:, 4 * i:4 * i + W]) for i in range(n)]
+
+
+def inject_humans(model: Human3R, k: int) -> None:
+    """Replace the detection scores by k separated peaks (random weights detect at random)."""
+    n = model.cfg.dino_grid
+    cells = [(r, c) for r in range(1, n - 1, 3) for c in range(1, n - 1, 3)][:k]
+    detect = model.downstream_head.detect
+
+    def fixed(tokens):
+        s = detect(tokens) * 0 + 0.01
+        for r, c in cells:
+            s[:, r * n + c] = 0.9
+        return s
+
+    model.downstream_head.detect = fixed
+
+
+def gemm_rate(device: torch.device, size: int) -> float:
+    """FLOP/s of one float32 ``size^3`` matrix product (median of 5)."""
+    a = torch.randn(size, size, device=device)
+    b = torch.randn(size, size, device=device)
+    ts = []
+    for _ in range(6):
+        sync(device)
+        t = time.perf_counter()
+        a @ b
+        sync(device)
+        ts.append(time.perf_counter() - t)
+    return 2 * size ** 3 / statistics.median(ts[1:])
+
+
+def sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+
+
+def count_flops(model: Human3R, frame, state) -> float:
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with FlopCounterMode(display=False) as fc:
+        model.step(frame, state)
+    return float(fc.get_total_flops())
+
+
+class StageTimer:
+    """Wall time of the model's stages (wraps the bound methods of one model)."""
+
+    def __init__(self, model: Human3R, device: torch.device) -> None:
+        self.times: dict[str, float] = {}
+        self.device = device
+        model.encode = self._wrap("encoder", model.encode)
+        model.encode_human = self._wrap("DINOv2 branch", model.encode_human)
+        model.downstream_head.dense = self._wrap("dense heads", model.downstream_head.dense)
+        model.pose_retriever.write = self._wrap("pose memory", model.pose_retriever.write)
+        model.pose_retriever.read = self._wrap("pose memory", model.pose_retriever.read)
+        self._orig = model_module.run_decoders
+        model_module.run_decoders = self._wrap("decoders", self._orig)
+
+    def _wrap(self, name, fn):
+        def run(*a, **k):
+            sync(self.device)
+            t = time.perf_counter()
+            out = fn(*a, **k)
+            sync(self.device)
+            self.times[name] = self.times.get(name, 0.0) + time.perf_counter() - t
+            return out
+        return run
+
+    def restore(self) -> None:
+        model_module.run_decoders = self._orig
+
+
+def bench_preset(name: str, args, device: torch.device, rate: float) -> dict:
+    hw = SIZES.get(name, DEFAULT_SIZE)
+    stream = StreamConfig(image_size=PRESET_IMAGE_SIZE.get(name, max(hw)))
+    t0 = time.perf_counter()
+    model = Human3R.from_preset(name, stream).to(device)
+    build_s = time.perf_counter() - t0
+    if args.humans >= 0:
+        inject_humans(model, args.humans)
+    fr = frames(args.frames + 2, hw)
+    prepared = [model.prepare(f) for f in fr]
+    if device.type == "cuda":
+        torch.cuda.reset_peak_memory_stats()
+    state = model.init_state()
+    prior, state = model.step(prepared[0], state)  # warm-up
+    flops = count_flops(model, prepared[1], state)
+    times = []
+    for p in prepared[1:args.frames + 1]:
+        sync(device)
+        t = time.perf_counter()
+        prior, state = model.step(p, state)
+        sync(device)
+        times.append(time.perf_counter() - t)
+    timer = StageTimer(model, device)
+    sync(device)
+    t = time.perf_counter()
+    model.step(prepared[-1], state)
+    sync(device)
+    total_one = time.perf_counter() - t
+    timer.restore()
+    stages = dict(timer.times)
+    stages["rest"] = max(0.0, total_one - sum(stages.values()))
+    peak = (torch.cuda.max_memory_allocated() / 2**20 if device.type == "cuda" else rss_mb())
+    spf = statistics.median(times)
+    floor = flops / rate
+    return {"preset": name, "size": f"{hw[1]}x{hw[0]}", "humans": len(prior.humans),
+            "params_M": sum(p.numel() for p in model.parameters()) / 1e6,
+            "build_s": build_s, "s_per_frame": spf, "fps": 1 / spf, "gflop": flops / 1e9,
+            "floor_s": floor, "ratio_to_floor": spf / floor, "peak_mb": peak,
+            "stages_s": stages}
+
+
+def stream_memory(name: str, n: int, device: torch.device, humans: int) -> list[dict]:
+    hw = SIZES.get(name, DEFAULT_SIZE)
+    model = Human3R.from_preset(name, StreamConfig(image_size=PRESET_IMAGE_SIZE.get(name, 512))
+                                ).to(device)
+    if humans >= 0:
+        inject_humans(model, humans)
+    marks = sorted({1, 10, n // 4, n // 2, (3 * n) // 4, n})
+    rows, state = [], None
+    fr = frames(n, hw, seed=1)
+    for i, f in enumerate(fr, 1):
+        _, state = model.step(f, state)
+        if i in marks:
+            mem = (torch.cuda.memory_allocated() / 2**20 if device.type == "cuda"
+                   else current_rss_mb())
+            rows.append({"frame": i, "memory_mb": mem, "state_kb": state.nbytes() / 1024})
+    return rows
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--presets", nargs="+", default=["tiny", "672S"])
+    ap.add_argument("--frames", type=int, default=5)
+    ap.add_argument("--humans", type=int, default=2,
+                    help="inject K detections (-1: keep the random classifier's)")
+    ap.add_argument("--threads", type=int, default=None)
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--gemm", type=int, default=2048)
+    ap.add_argument("--stream", type=int, default=200)
+    ap.add_argument("--stream-all", action="store_true",
+                    help="also stream the released presets (slow on CPU)")
+    ap.add_argument("--json", type=Path, default=None, help="also write the results here")
+    args = ap.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    device = torch.device(args.device)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        print("no CUDA device; use --device cpu")
+        return 2
+    rate = gemm_rate(device, args.gemm)
+    print(f"device {device}, {torch.get_num_threads()} threads, float32 matmul "
+          f"{rate / 1e9:.0f} GFLOP/s ({args.gemm}^3, measured now)\n")
+    results = []
+    with torch.no_grad():
+        for name in args.presets:
+            results.append(bench_preset(name, args, device, rate))
+    print("| preset | input | humans | params (M) | s/frame | fps | GFLOP | floor (s) "
+          "| s/frame / floor | peak MB |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for r in results:
+        print(f"| {r['preset']} | {r['size']} | {r['humans']} | {r['params_M']:.1f} | "
+              f"{r['s_per_frame']:.3f} | {r['fps']:.2f} | {r['gflop']:.0f} | {r['floor_s']:.3f} | "
+              f"{r['ratio_to_floor']:.2f} | {r['peak_mb']:.0f} |")
+    print("\nstages of one frame (s):")
+    names = sorted({k for r in results for k in r["stages_s"]})
+    print("| preset | " + " | ".join(names) + " |")
+    print("|---|" + "---|" * len(names))
+    for r in results:
+        print(f"| {r['preset']} | " + " | ".join(f"{r['stages_s'].get(k, 0):.3f}" for k in names)
+              + " |")
+    streams = {}
+    if args.stream:
+        for name in args.presets:
+            if name != "tiny" and not args.stream_all:
+                continue
+            rows = stream_memory(name, args.stream, device, args.humans)
+            streams[name] = rows
+            print(f"\nmemory over a {args.stream}-frame stream ({name}):")
+            print("| frame | memory MB | state KB |")
+            print("|---|---|---|")
+            for row in rows:
+                print(f"| {row['frame']} | {row['memory_mb']:.0f} | {row['state_kb']:.0f} |")
+    if args.json:
+        args.json.write_text(json.dumps({"gemm_gflops": rate / 1e9, "results": results,
+                                         "streams": streams}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
