@@ -12,8 +12,16 @@ For each preset (random weights, seed 0) on the chosen device:
   float32 matrix product measured in the same run (``--gemm`` size). ``s/frame / floor`` says how
   close to the machine's matmul speed the step runs; it is the ratio to compare across
   machines, since wall times on shared machines drift;
+- ``upstream-style``: the same model and weights run the way the official code computes them
+  (the TTT3R state blocks with an explicit softmax attention to get the logits, RoPE tables
+  recomputed in every attention call, DPT fusion blocks upsampling before their 1x1 conv,
+  contiguous convolution layout), timed in the same run; ``speed-up`` is its time over ours.
+  It isolates what our choices buy; it is not the official code (which also loops over a
+  video held in memory);
 - ``peak MB``: peak resident memory of the process (CPU) or peak allocated (CUDA) while
   streaming;
+- glibc malloc keeps freed blocks (:func:`gush3r.allocator.keep_freed_memory`) unless
+  ``--no-malloc-tuning``;
 - humans: random weights detect an arbitrary number of people, so ``--humans K`` (default 2)
   replaces the detection scores by K fixed peaks (the rest of the human branch runs normally).
 
@@ -44,6 +52,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import gush3r.foundation.model as model_module  # noqa: E402
+from gush3r.allocator import keep_freed_memory  # noqa: E402
 from gush3r.foundation import Human3R, StreamConfig  # noqa: E402
 from gush3r.foundation.presets import PRESET_IMAGE_SIZE  # noqa: E402
 
@@ -142,6 +151,79 @@ class StageTimer:
         model_module.run_decoders = self._orig
 
 
+class UpstreamStyle:
+    """Patch a model (and the classes it uses) to compute as the official code does."""
+
+    def __init__(self, model: Human3R) -> None:
+        from gush3r.foundation import rope as rope_module
+        from gush3r.foundation.heads import dpt as dpt_module
+
+        self.model = model
+        self.patched = []
+
+        def no_cache(rope_self, positions, head_dim, dtype):
+            return rope_module.rope_tables(positions, head_dim, rope_self.base, rope_self.f0,
+                                           dtype)
+
+        def upsample_then_conv(block, x, skip=None):
+            out = x if skip is None else x + block.resConfUnit1(skip)
+            out = block.resConfUnit2(out)
+            out = torch.nn.functional.interpolate(out, scale_factor=2, mode="bilinear",
+                                                  align_corners=True)
+            return block.out_conv(out)
+
+        forward_frame = model.forward_frame
+
+        def explicit_logits(*a, **k):
+            k["full_logits"] = bool(k.get("use_ttt3r", True))
+            return forward_frame(*a, **k)
+
+        self._swap(rope_module.RoPE2D, "_tables", no_cache)
+        self._swap(dpt_module.FeatureFusionBlock, "forward", upsample_then_conv)
+        model.forward_frame = explicit_logits
+        for head in (model.downstream_head.dpt_self, model.downstream_head.dpt_cross,
+                     model.downstream_head.dpt_rgb):
+            head.to(memory_format=torch.contiguous_format)
+        self._dpt_forward = dpt_module.DPTHead.forward
+
+        def contiguous_dpt(head, layers, image_size, return_features=False):
+            H, W = image_size
+            h, w = H // head.patch_size, W // head.patch_size
+            maps = [head.act_postprocess[i](t.transpose(1, 2).reshape(t.shape[0], -1, h, w))
+                    for i, t in enumerate(layers)]
+            maps = [head.scratch.layer_rn[i](m) for i, m in enumerate(maps)]
+            sc = head.scratch
+            p4 = sc.refinenet4(maps[3])[:, :, : maps[2].shape[2], : maps[2].shape[3]]
+            p1 = sc.refinenet1(sc.refinenet2(sc.refinenet3(p4, maps[2]), maps[1]), maps[0])
+            out = head.head(p1)
+            return (out, p1) if return_features else out
+
+        self._swap(dpt_module.DPTHead, "forward", contiguous_dpt)
+
+    def _swap(self, cls, name, fn) -> None:
+        self.patched.append((cls, name, getattr(cls, name)))
+        setattr(cls, name, fn)
+
+    def restore(self) -> None:
+        for cls, name, fn in reversed(self.patched):
+            setattr(cls, name, fn)
+        del self.model.forward_frame
+        for head in (self.model.downstream_head.dpt_self, self.model.downstream_head.dpt_cross,
+                     self.model.downstream_head.dpt_rgb):
+            head.to(memory_format=torch.channels_last)
+
+
+def time_steps(model: Human3R, prepared, state, device) -> tuple[list[float], object, object]:
+    times, prior = [], None
+    for p in prepared:
+        sync(device)
+        t = time.perf_counter()
+        prior, state = model.step(p, state)
+        sync(device)
+        times.append(time.perf_counter() - t)
+    return times, prior, state
+
+
 def bench_preset(name: str, args, device: torch.device, rate: float) -> dict:
     hw = SIZES.get(name, DEFAULT_SIZE)
     stream = StreamConfig(image_size=PRESET_IMAGE_SIZE.get(name, max(hw)))
@@ -157,13 +239,20 @@ def bench_preset(name: str, args, device: torch.device, rate: float) -> dict:
     state = model.init_state()
     prior, state = model.step(prepared[0], state)  # warm-up
     flops = count_flops(model, prepared[1], state)
-    times = []
+    start = state
+    # ours and the upstream-style variant alternate frame by frame, so drifts of a shared
+    # machine hit both alike
+    times, base_times = [], []
     for p in prepared[1:args.frames + 1]:
-        sync(device)
-        t = time.perf_counter()
-        prior, state = model.step(p, state)
-        sync(device)
-        times.append(time.perf_counter() - t)
+        t1, prior, state = time_steps(model, [p], state, device)
+        if args.baseline:
+            up = UpstreamStyle(model)
+            try:
+                t2, _, _ = time_steps(model, [p], start, device)
+            finally:
+                up.restore()
+            base_times += t2
+        times += t1
     timer = StageTimer(model, device)
     sync(device)
     t = time.perf_counter()
@@ -176,7 +265,9 @@ def bench_preset(name: str, args, device: torch.device, rate: float) -> dict:
     peak = (torch.cuda.max_memory_allocated() / 2**20 if device.type == "cuda" else rss_mb())
     spf = statistics.median(times)
     floor = flops / rate
-    return {"preset": name, "size": f"{hw[1]}x{hw[0]}", "humans": len(prior.humans),
+    base = statistics.median(base_times) if base_times else float("nan")
+    return {"preset": name, "upstream_style_s": base, "speedup": base / spf,
+            "size": f"{hw[1]}x{hw[0]}", "humans": len(prior.humans),
             "params_M": sum(p.numel() for p in model.parameters()) / 1e6,
             "build_s": build_s, "s_per_frame": spf, "fps": 1 / spf, "gflop": flops / 1e9,
             "floor_s": floor, "ratio_to_floor": spf / floor, "peak_mb": peak,
@@ -214,26 +305,33 @@ def main(argv=None) -> int:
     ap.add_argument("--stream-all", action="store_true",
                     help="also stream the released presets (slow on CPU)")
     ap.add_argument("--json", type=Path, default=None, help="also write the results here")
+    ap.add_argument("--no-baseline", dest="baseline", action="store_false",
+                    help="skip the upstream-style timing")
+    ap.add_argument("--no-malloc-tuning", dest="malloc", action="store_false",
+                    help="leave glibc malloc's defaults (see gush3r.allocator)")
     args = ap.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
+    tuned = keep_freed_memory() if args.malloc else False
     device = torch.device(args.device)
     if device.type == "cuda" and not torch.cuda.is_available():
         print("no CUDA device; use --device cpu")
         return 2
     rate = gemm_rate(device, args.gemm)
     print(f"device {device}, {torch.get_num_threads()} threads, float32 matmul "
-          f"{rate / 1e9:.0f} GFLOP/s ({args.gemm}^3, measured now)\n")
+          f"{rate / 1e9:.0f} GFLOP/s ({args.gemm}^3, measured now), glibc malloc tuning "
+          f"{'on' if tuned else 'off'}\n")
     results = []
     with torch.no_grad():
         for name in args.presets:
             results.append(bench_preset(name, args, device, rate))
-    print("| preset | input | humans | params (M) | s/frame | fps | GFLOP | floor (s) "
-          "| s/frame / floor | peak MB |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("| preset | input | humans | params (M) | s/frame | fps | upstream-style s/frame "
+          "| speed-up | GFLOP | floor (s) | s/frame / floor | peak MB |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in results:
         print(f"| {r['preset']} | {r['size']} | {r['humans']} | {r['params_M']:.1f} | "
-              f"{r['s_per_frame']:.3f} | {r['fps']:.2f} | {r['gflop']:.0f} | {r['floor_s']:.3f} | "
+              f"{r['s_per_frame']:.3f} | {r['fps']:.2f} | {r['upstream_style_s']:.3f} | "
+              f"{r['speedup']:.2f} | {r['gflop']:.0f} | {r['floor_s']:.3f} | "
               f"{r['ratio_to_floor']:.2f} | {r['peak_mb']:.0f} |")
     print("\nstages of one frame (s):")
     names = sorted({k for r in results for k in r["stages_s"]})

@@ -441,3 +441,21 @@ def test_forward_frame_runs_with_gradients():
         net.forward_frame(img.expand(2, -1, -1, -1), mh.expand(2, -1, -1, -1), s, mem, fresh=True)
     with pytest.raises(ValueError, match="112x112"):
         net.forward_frame(img, mh[..., :56, :56], s, mem, fresh=True)
+
+
+def test_keep_freed_memory_is_safe_to_call():
+    import platform
+
+    from gush3r.allocator import keep_freed_memory
+
+    ok = keep_freed_memory()
+    if platform.system() == "Linux" and platform.libc_ver()[0] == "glibc":
+        assert ok is True
+    else:
+        assert ok is False
+    assert keep_freed_memory() == ok  # idempotent
+    x = torch.empty(5_000_000)  # a large block still allocates
+    x.fill_(1.0)
+    assert float(x.sum()) == 5_000_000
+    with pytest.raises(ValueError):
+        keep_freed_memory(-1)
