@@ -129,3 +129,20 @@ def test_synth_calls_the_generator(tmp_path, monkeypatch, capsys):
     assert main(["synth", "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err
     assert "gush3r synth: error:" in err and "not available" in err
+
+
+def test_convert_an_official_checkpoint(tmp_path, capsys):
+    from gush3r.foundation import Human3R, load_official
+
+    model = Human3R.from_preset("tiny")
+    src = tmp_path / "human3r_tiny.pth"
+    torch.save({"model": model.state_dict(), "args": {"note": "no model string"}}, src)
+    assert main(["convert", str(src), "--preset", "tiny"]) == 0
+    dst = tmp_path / "human3r_tiny.safetensors"
+    assert dst.is_file() and "safetensors" in capsys.readouterr().out
+    back = load_official(dst)
+    assert torch.equal(back.pose_token, model.pose_token)
+    assert main(["convert", str(tmp_path / "missing.pth")]) == 2
+    assert "no such checkpoint" in capsys.readouterr().err
+    assert main(["convert", str(src), "--out", str(tmp_path / "x.bin")]) == 2
+    assert "must end in .safetensors" in capsys.readouterr().err

@@ -23,8 +23,8 @@ class ResidualConvUnit(nn.Module):
 
     def forward(self, x: Tensor) -> Tensor:
         out = self.conv1(F.relu(x))
-        out = self.conv2(F.relu(out))
-        return out + x
+        out = self.conv2(F.relu(out, inplace=not torch.is_grad_enabled()))
+        return out.add_(x) if not torch.is_grad_enabled() else out + x
 
 
 class FeatureFusionBlock(nn.Module):
@@ -91,7 +91,7 @@ class DPTHead(nn.Module):
             nn.Conv2d(feature_dim, feature_dim // 2, 3, padding=1),
             _Upsample2(),
             nn.Conv2d(feature_dim // 2, last_dim, 3, padding=1),
-            nn.ReLU(),
+            nn.ReLU(inplace=True),
             nn.Conv2d(last_dim, num_channels, 1),
         )
         self.act_postprocess = nn.ModuleList([
