@@ -459,3 +459,39 @@ def test_keep_freed_memory_is_safe_to_call():
     assert float(x.sum()) == 5_000_000
     with pytest.raises(ValueError):
         keep_freed_memory(-1)
+
+
+def test_official_args_of_an_unavailable_class_are_read(tiny, tmp_path, monkeypatch):
+    """Official checkpoints pickle their training config (an omegaconf object): reading one
+    must not need that package, and the model string inside must still be found."""
+    import importlib
+    import sys
+
+    mod_dir = tmp_path / "mods"
+    mod_dir.mkdir()
+    (mod_dir / "fake_cfg_pkg.py").write_text(
+        "class Node:\n    def __init__(self, v):\n        self._val = v\n"
+        "class DictCfg:\n    def __init__(self, d):\n        self._content = d\n")
+    monkeypatch.syspath_prepend(str(mod_dir))
+    fake = importlib.import_module("fake_cfg_pkg")
+    s = ("ARCroco3DStereo(ARCroco3DStereoConfig(state_size=64, enc_embed_dim=128, "
+         "enc_depth=4, enc_num_heads=2, dec_embed_dim=96, dec_depth=4, dec_num_heads=3, "
+         "state_dec_num_heads=3))")
+    args = fake.DictCfg({"lr": fake.Node(1e-4), "model": fake.Node(s)})
+    pth = tmp_path / "ckpt.pth"
+    torch.save({"model": {k: v.half() for k, v in tiny.state_dict().items()}, "args": args},
+               pth)
+    del sys.modules["fake_cfg_pkg"]
+    monkeypatch.syspath_prepend(str(tmp_path / "nowhere"))
+    sys.path.remove(str(mod_dir))
+    from gush3r.foundation.checkpoint import read_official
+
+    with pytest.warns(UserWarning, match="pickle"):
+        sd, found = read_official(pth)
+    assert found == s
+    assert sd["pose_token"].dtype == torch.float16
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        m = load_official(pth, preset="tiny")  # float16 tensors are cast to float32
+    assert m.pose_token.dtype == torch.float32
+    torch.testing.assert_close(m.pose_token, tiny.pose_token.half().float())
