@@ -1,0 +1,98 @@
+"""The Scene Gaussian Decoder (GUSH3R sec. 3.3, eq. 3-4).
+
+``C^D = DPT(hook layers of F'_t)``, ``C^I = CNN(I_t)``, ``(alpha, q, s, c) = F_G([C^D, C^I])``
+per pixel (1x1 convolutions), centres ``mu = X_t`` (the prior's world pointmap). Scales are in
+units of the pixel footprint ``depth / focal`` so they are right at any metric depth.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+from torch import Tensor, nn
+
+from gush3r.decoders.adapter import GaussianAdapter, GaussianRanges, raw_channels
+from gush3r.decoders.dpt import DPTFeatureDecoder
+from gush3r.foundation.prior import PriorFrame
+from gush3r.gaussians import Gaussians
+
+
+@dataclass(frozen=True)
+class SceneDecoderConfig:
+    """Attributes:
+        token_dims: widths of the prior's four hook layers (encoder, decoder x3).
+        patch_size: the prior's patch size.
+        dpt_out, dpt_feature_dim, dpt_layer_dims: the DPT feature decoder.
+        cnn_dims: channels of the image encoder's conv layers (full resolution).
+        mlp_hidden: width of F_G.
+        sh_degree: SH degree of the Gaussians.
+        ranges: activation ranges (scale in pixel footprints).
+    """
+
+    token_dims: tuple[int, int, int, int]
+    patch_size: int = 16
+    dpt_out: int = 32
+    dpt_feature_dim: int = 64
+    dpt_layer_dims: tuple[int, int, int, int] = (32, 64, 96, 128)
+    cnn_dims: tuple[int, ...] = (16, 32)
+    mlp_hidden: int = 64
+    sh_degree: int = 1
+    ranges: GaussianRanges = field(default_factory=lambda: GaussianRanges(0.5, 3.0))
+
+    @classmethod
+    def for_foundation(cls, fcfg, **kw) -> "SceneDecoderConfig":
+        """Layout matching a :class:`~gush3r.foundation.Human3RConfig`."""
+        d = fcfg.dec_dim
+        return cls(token_dims=(fcfg.enc_dim, d, d, d), patch_size=fcfg.patch_size, **kw)
+
+
+@dataclass
+class PixelGaussians:
+    """One Gaussian per pixel of a ``H x W`` frame (batch 1), world frame.
+
+    Attributes: means ``(H, W, 3)``, quats ``(H, W, 4)``, scales ``(H, W, 3)``,
+    opacities ``(H, W)``, sh ``(H, W, K, 3)``.
+    """
+
+    means: Tensor
+    quats: Tensor
+    scales: Tensor
+    opacities: Tensor
+    sh: Tensor
+
+    def select(self, keep: Tensor) -> Gaussians:
+        """Gaussians of the pixels where ``keep (H, W)`` is True (row-major)."""
+        return Gaussians(means=self.means[keep], quats=self.quats[keep],
+                         scales=self.scales[keep], opacities=self.opacities[keep],
+                         sh=self.sh[keep])
+
+
+class SceneGaussianDecoder(nn.Module):
+    def __init__(self, cfg: SceneDecoderConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.dpt = DPTFeatureDecoder(cfg.token_dims, cfg.dpt_out, cfg.dpt_feature_dim,
+                                     cfg.dpt_layer_dims, cfg.patch_size)
+        layers: list[nn.Module] = []
+        c = 3
+        for d in cfg.cnn_dims:
+            layers += [nn.Conv2d(c, d, 3, padding=1), nn.GELU()]
+            c = d
+        self.image_encoder = nn.Sequential(*layers)
+        self.adapter = GaussianAdapter(cfg.sh_degree, cfg.ranges)
+        self.head = nn.Sequential(
+            nn.Conv2d(cfg.dpt_out + c, cfg.mlp_hidden, 1), nn.GELU(),
+            nn.Conv2d(cfg.mlp_hidden, cfg.mlp_hidden, 1), nn.GELU(),
+            nn.Conv2d(cfg.mlp_hidden, raw_channels(cfg.sh_degree), 1))
+
+    def forward(self, prior: PriorFrame) -> PixelGaussians:
+        """Per-pixel Gaussians of one prior frame."""
+        H, W = prior.size
+        feats = self.dpt(prior.hook_layers, (H, W))
+        img = self.image_encoder(prior.image.to(feats))
+        raw = self.head(torch.cat((feats, img), dim=1))[0].permute(1, 2, 0)
+        depth = prior.pts_self[0, ..., 2].clamp(min=1e-4)
+        unit = depth / prior.K[0, 0, 0]
+        op, q, s, sh = self.adapter(raw, unit)
+        return PixelGaussians(means=prior.pts_world[0], quats=q, scales=s, opacities=op, sh=sh)

@@ -1,0 +1,167 @@
+"""An oracle prior: PriorFrames from a Sequence's ground truth (the paper's "+GT" rows).
+
+Geometry, cameras, bodies and masks come from the sequence; tokens from a foundation model run
+on the same frames (the decoders need them):
+
+- the network image: the frame centre-cropped to multiples of the patch size (intrinsics
+  moved with the crop);
+- pointmaps: depth back-projected through the ground-truth intrinsics, in the first camera's
+  frame (the world of CUT3R/Human3R); confidence ``valid_conf`` where the depth is valid, 1
+  elsewhere;
+- camera: the ground-truth pose relative to the first frame, the ground-truth K;
+- humans: every visible person, with their ground-truth body parameters moved into the camera
+  frame, their person id as track id, and as human token the mean of the foundation's image
+  tokens F'_t over the patches their mask covers (weighted by coverage);
+- human mask: the ground-truth instance mask.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import torch
+from torch import Tensor
+
+from gush3r.body.base import BodyParams
+from gush3r.data.sequence import Sequence
+from gush3r.data.transforms import crop_intrinsics
+from gush3r.foundation.preprocess import PreparedFrame, pad_to_square
+from gush3r.foundation.prior import HumanPriors, PriorFrame
+
+
+@dataclass(frozen=True)
+class OracleState:
+    foundation_state: object
+    frame: int = 0
+    world_from_seq: Tensor | None = None  # (4, 4) inverse of the first camera's pose
+
+
+def rigid_body_params(model, params: BodyParams, A: Tensor) -> BodyParams:
+    """Move body parameters by a rigid transform ``A (4, 4)``: the posed body becomes
+    ``A @ posed`` (the root rotates about its rest position, then ``translation`` moves it)."""
+    dt = params.rotations.dtype
+    A = A.to(dt)
+    RA, tA = A[:3, :3], A[:3, 3]
+    J0 = model.canonical(params.shape, params.expression).joints[:, 0].to(dt)  # (B, 3)
+    rot = params.rotations.clone()
+    rot[:, 0] = RA @ rot[:, 0]
+    trans = (J0 + params.translation) @ RA.T + tA - J0
+    return replace(params, rotations=rot, translation=trans)
+
+
+class OraclePrior:
+    """PriorFrames of a :class:`~gush3r.data.sequence.Sequence` (``step(index, state)``).
+
+    Args:
+        sequence: the ground truth.
+        foundation: a :class:`~gush3r.foundation.Human3R` whose tokens are used.
+        body_model: the sequence's body model (``AnnyBody`` for synthetic sequences).
+        valid_conf: confidence of pixels with valid depth.
+    """
+
+    def __init__(self, sequence: Sequence, foundation, body_model, valid_conf: float = 10.0
+                 ) -> None:
+        self.sequence = sequence
+        self.foundation = foundation
+        self.body_model = body_model
+        self.valid_conf = valid_conf
+
+    def init_state(self) -> OracleState:
+        return OracleState(self.foundation.init_state())
+
+    def step(self, index: int | None, state: OracleState) -> tuple[PriorFrame, OracleState]:
+        i = state.frame if index is None else int(index)
+        if i != state.frame:
+            raise ValueError(f"the oracle streams frames in order: expected frame "
+                             f"{state.frame}, got {i}")
+        if i >= len(self.sequence):
+            raise IndexError(f"{self.sequence.path}: frame {i} of {len(self.sequence)}")
+        fr = self.sequence.frame(i)
+        p = self.foundation.cfg.patch_size
+        H0, W0 = fr.rgb.shape[:2]
+        H, W = H0 // p * p, W0 // p * p
+        y0, x0 = (H0 - H) // 2, (W0 - W) // 2
+        if H == 0 or W == 0:
+            raise ValueError(f"{self.sequence.path}: frames of {W0}x{H0} are smaller than the "
+                             f"patch size {p}")
+        rgb = fr.rgb[y0:y0 + H, x0:x0 + W].float()
+        depth = fr.depth[y0:y0 + H, x0:x0 + W].float()
+        valid = fr.depth_valid[y0:y0 + H, x0:x0 + W]
+        mask = fr.instance_mask[y0:y0 + H, x0:x0 + W]
+        K = crop_intrinsics(fr.K.double(), x0, y0)
+        world_from_seq = (state.world_from_seq if state.world_from_seq is not None
+                          else torch.linalg.inv(fr.c2w.double()))
+        c2w = world_from_seq @ fr.c2w.double()
+
+        img = (rgb.permute(2, 0, 1)[None] - 0.5) / 0.5
+        mhmr, box = pad_to_square(img, self.foundation.cfg.mhmr_img_res)
+        prep = PreparedFrame(img=img, img_mhmr=mhmr, source_size=(H0, W0), resized_size=(H0, W0),
+                             crop_box=(x0, y0), mhmr_box=box)
+        fprior, fstate = self.foundation.step(prep, state.foundation_state)
+
+        v, u = torch.meshgrid(torch.arange(H, dtype=torch.float64) + 0.5,
+                              torch.arange(W, dtype=torch.float64) + 0.5, indexing="ij")
+        z = depth.double()
+        pts_self = torch.stack(((u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z), -1)
+        pts_world = pts_self @ c2w[:3, :3].T + c2w[:3, 3]
+        conf = torch.where(valid, torch.tensor(self.valid_conf), torch.tensor(1.0)).float()
+        humans = self._humans(fr, mask, fprior.image_tokens, c2w, (H, W), p)
+        prior = PriorFrame(
+            index=i, image=rgb.permute(2, 0, 1)[None], image_tokens=fprior.image_tokens,
+            grid=fprior.grid, hook_layers=fprior.hook_layers, pose_token=fprior.pose_token,
+            human_tokens=humans.tokens[None], pts_world=pts_world.float()[None],
+            conf_world=conf[None], pts_self=pts_self.float()[None], conf_self=conf[None],
+            rgb=rgb[None], c2w=c2w.float()[None], K=K.float()[None], humans=humans,
+            human_mask=(mask > 0).float()[None], detection_scores=fprior.detection_scores)
+        return prior, OracleState(fstate, i + 1, world_from_seq)
+
+    def _humans(self, fr, mask: Tensor, tokens: Tensor, c2w: Tensor, size, p: int
+                ) -> HumanPriors:
+        H, W = size
+        ids = list(self.sequence.meta.person_ids)
+        bodies = [b for b in fr.bodies if b.visible]
+        C = tokens.shape[-1]
+        w2c = torch.linalg.inv(c2w)
+        rows = {"ids": [], "tok": [], "params": [], "verts": [], "transl": []}
+        for b in bodies:
+            slot = ids.index(b.person_id) + 1
+            m = (mask == slot).float()
+            if m.sum() == 0:
+                continue
+            cover = torch.nn.functional.avg_pool2d(m[None, None], p)[0, 0].reshape(-1)
+            tok = (cover[:, None] * tokens[0]).sum(0) / cover.sum()
+            A = w2c @ b.model_to_world.double()
+            cam = rigid_body_params(self.body_model, b.params, A)
+            out = self.body_model(cam)
+            root = out.joints[0, 0]
+            rows["ids"].append(b.person_id)
+            rows["tok"].append(tok)
+            rows["params"].append(cam)
+            rows["verts"].append(out.vertices[0] @ c2w[:3, :3].T.to(out.vertices)
+                                 + c2w[:3, 3].to(out.vertices))
+            rows["transl"].append(root)
+        J = self.body_model.num_joints
+        if not rows["ids"]:
+            z = tokens.new_zeros
+            n_shape = self.body_model.rest_params(1).shape.shape[1]
+            return HumanPriors(
+                track_ids=torch.zeros(0, dtype=torch.int64), scores=z(0), head_uv=z(0, 2),
+                head_patch=torch.zeros(0, 2, dtype=torch.int64), tokens=z(0, C),
+                fused_tokens=z(0, C), dino_tokens=z(0, 0), rotations=z(0, J, 3, 3),
+                pose6d=z(0, 6 * J), shape=z(0, n_shape), expression=z(0, 0), transl=z(0, 3),
+                body=None, vertices=z(0, self.body_model.num_vertices, 3))
+        params = rows["params"]
+        body = BodyParams(torch.cat([q.rotations for q in params]),
+                          torch.cat([q.shape for q in params]),
+                          torch.cat([q.expression for q in params]),
+                          torch.cat([q.translation for q in params]), params[0].model)
+        k = len(params)
+        tok = torch.stack(rows["tok"])
+        rot = body.rotations.float()
+        return HumanPriors(
+            track_ids=torch.tensor(rows["ids"], dtype=torch.int64), scores=torch.ones(k),
+            head_uv=torch.zeros(k, 2), head_patch=torch.zeros(k, 2, dtype=torch.int64),
+            tokens=tok, fused_tokens=tok, dino_tokens=tok.new_zeros(k, 0), rotations=rot,
+            pose6d=rot[..., :2].reshape(k, -1), shape=body.shape.float(),
+            expression=body.expression.float(), transl=torch.stack(rows["transl"]).float(),
+            body=body, vertices=torch.stack(rows["verts"]).float())
