@@ -1,0 +1,195 @@
+"""Speed and memory of the streaming reconstructor, stage by stage, with a baseline.
+
+Builds a synthetic sequence (``gush3r.data.synth``, Anny people in a room), then streams it
+through :class:`~gush3r.stream.StreamingReconstructor` with the ``tiny`` foundation preset and
+freshly initialised decoders (random weights: the times, counts and memory are what matter):
+
+- ``--prior oracle`` (default): :class:`~gush3r.stream.OraclePrior`, ground-truth geometry and
+  people, tokens from the foundation model (its step is part of the ``prior`` stage);
+  ``--prior model``: the foundation model alone (random weights detect arbitrary people);
+- per-stage wall time per frame (median over the frames): ``prior``, ``scene decoder``,
+  ``filter+merge`` (confidence/human filtering and the voxel merge), ``humans`` (tracking, the
+  Human Gaussian Decoder and LBS), ``render`` (the frame's G_t from its own camera);
+- the baseline, measured on the same frames' Gaussians: a per-Gaussian Python merge into a
+  dict of voxels (what a straightforward implementation of eq. 5 does), against our vectorised
+  :meth:`SceneMap.merge`;
+- scene Gaussian count, the voxel map's bytes and the process's resident memory at a few frame
+  indices.
+
+Run from the repository root::
+
+    python benchmarks/stream.py --threads 2                  # 40 frames at 128x96, 2 people
+    python benchmarks/stream.py --frames 200 --size 256x192
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from gush3r.allocator import keep_freed_memory  # noqa: E402
+from gush3r.gaussians import Gaussians  # noqa: E402
+from gush3r.stream.scene_map import SceneMap, SceneMapConfig, voxel_keys  # noqa: E402
+
+
+def current_rss_mb() -> float:
+    import resource
+
+    try:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * resource.getpagesize() / 2**20
+    except OSError:
+        return float("nan")
+
+
+def naive_merge(voxels: dict, g: Gaussians, conf: torch.Tensor, voxel_size: float) -> None:
+    """The baseline: one Python iteration per Gaussian, a dict of running sums per voxel."""
+    keys = voxel_keys(g.means.double(), voxel_size).tolist()
+    means, quats = g.means.tolist(), g.quats.tolist()
+    logs = g.scales.log().tolist()
+    ops, sh = g.opacities.tolist(), g.sh.reshape(g.num, -1).tolist()
+    for i, k in enumerate(keys):
+        w = float(conf[i])
+        v = voxels.get(k)
+        if v is None:
+            v = voxels[k] = {"best": -1.0, "center": None, "q_ref": None, "w": 0.0,
+                             "q": [0.0] * 4, "ls": [0.0] * 3, "op": 0.0,
+                             "sh": [0.0] * len(sh[i])}
+        if w > v["best"]:
+            v["best"], v["center"], v["q_ref"] = w, means[i], quats[i]
+        q = quats[i]
+        s = -1.0 if sum(a * b for a, b in zip(q, v["q_ref"], strict=True)) < 0 else 1.0
+        v["w"] += w
+        v["q"] = [a + s * w * b for a, b in zip(v["q"], q, strict=True)]
+        v["ls"] = [a + w * b for a, b in zip(v["ls"], logs[i], strict=True)]
+        v["op"] += w * ops[i]
+        v["sh"] = [a + w * b for a, b in zip(v["sh"], sh[i], strict=True)]
+
+
+class Stages:
+    def __init__(self) -> None:
+        self.t: dict[str, float] = {}
+
+    def wrap(self, name, fn):
+        def run(*a, **k):
+            t0 = time.perf_counter()
+            out = fn(*a, **k)
+            self.t[name] = self.t.get(name, 0.0) + time.perf_counter() - t0
+            return out
+        return run
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--frames", type=int, default=40)
+    ap.add_argument("--size", default="128x96")
+    ap.add_argument("--people", type=int, default=2)
+    ap.add_argument("--prior", choices=("oracle", "model"), default="oracle")
+    ap.add_argument("--voxel", type=float, default=0.02)
+    ap.add_argument("--baseline-frames", type=int, default=5)
+    ap.add_argument("--threads", type=int, default=None)
+    ap.add_argument("--seed", type=int, default=5)
+    args = ap.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    keep_freed_memory()
+    W, H = (int(x) for x in args.size.lower().split("x"))
+
+    from gush3r.body import AnnyBody
+    from gush3r.data.sequence import Sequence
+    from gush3r.data.synth import generate_sequence
+    from gush3r.decoders import (
+        HumanDecoderConfig,
+        HumanGaussianDecoder,
+        SceneDecoderConfig,
+        SceneGaussianDecoder,
+    )
+    from gush3r.foundation import Human3R, StreamConfig
+    from gush3r.stream import OraclePrior, ReconstructorConfig, StreamingReconstructor
+
+    body = AnnyBody()
+    tmp = tempfile.TemporaryDirectory(prefix="gush3r_bench_stream_")
+    t0 = time.perf_counter()
+    seq = Sequence(generate_sequence(Path(tmp.name) / "seq", args.frames, W, H, args.seed,
+                                     people=(args.people, args.people), body=body,
+                                     scene_kind="room"))
+    print(f"sequence: {args.frames} frames {W}x{H}, {args.people} people "
+          f"({time.perf_counter() - t0:.1f} s to generate); {torch.get_num_threads()} threads")
+    torch.manual_seed(0)
+    model = Human3R.from_preset("tiny", StreamConfig(image_size=max(W, H)), body_model=body)
+    prior = OraclePrior(seq, model, body) if args.prior == "oracle" else model
+    sd = SceneGaussianDecoder(SceneDecoderConfig.for_foundation(model.cfg))
+    hd = HumanGaussianDecoder(HumanDecoderConfig.for_foundation(model.cfg))
+    rec = StreamingReconstructor(prior, sd, hd, ReconstructorConfig(voxel_size=args.voxel),
+                                 body_model=body)
+    st = Stages()
+    prior.step = st.wrap("prior", prior.step)
+    sd.forward = st.wrap("scene decoder", sd.forward)
+    rec._scene_keep = st.wrap("filter+merge", rec._scene_keep)
+    rec.scene_map.merge = st.wrap("filter+merge", rec.scene_map.merge)
+    rec._humans = st.wrap("humans", rec._humans)
+    rec._pose = st.wrap("humans", rec._pose)
+    per_frame: list[dict[str, float]] = []
+    marks = sorted({1, 5, args.frames // 4, args.frames // 2, args.frames})
+    rows, merged = [], []
+    for i in range(args.frames):
+        st.t.clear()
+        t1 = time.perf_counter()
+        frame = i if args.prior == "oracle" else seq.read_rgb(i)
+        r = rec.step(frame)
+        t2 = time.perf_counter()
+        with torch.no_grad():
+            r_out = rec.render(r.camera, i)  # noqa: F841
+        st.t["render"] = time.perf_counter() - t2
+        st.t["total"] = time.perf_counter() - t1
+        per_frame.append(dict(st.t))
+        if i < args.baseline_frames:
+            keep = rec._scene_keep(r.prior, r.camera)
+            pix = sd(r.prior)
+            merged.append((pix.select(keep).detach(), r.prior.conf_world[0][keep]))
+        if i + 1 in marks:
+            rows.append((i + 1, r.scene.num, rec.scene_map.nbytes() / 2**20, current_rss_mb(),
+                         len(r.humans)))
+    # rescan the merge's share of "filter+merge" on the saved frames, ours vs the baseline
+    ours_t, base_t = [], []
+    m = SceneMap(SceneMapConfig(args.voxel), sd.cfg.sh_degree)
+    voxels: dict = {}
+    for g, c in merged:
+        t = time.perf_counter()
+        m.merge(g, c)
+        ours_t.append(time.perf_counter() - t)
+        t = time.perf_counter()
+        naive_merge(voxels, g, c, args.voxel)
+        base_t.append(time.perf_counter() - t)
+    assert len(voxels) == len(m)
+    names = ["prior", "scene decoder", "filter+merge", "humans", "render", "total"]
+    med = {n: statistics.median(f.get(n, 0.0) for f in per_frame[1:] or per_frame) for n in names}
+    print("\nper frame (median, s):")
+    print("| " + " | ".join(names) + " | fps |")
+    print("|" + "---|" * (len(names) + 1))
+    print("| " + " | ".join(f"{med[n]:.4f}" for n in names) + f" | {1 / med['total']:.2f} |")
+    print(f"\nvoxel merge of {len(merged)} frames' Gaussians "
+          f"({sum(g.num for g, _ in merged)} in all):")
+    print("| ours (s/frame) | per-Gaussian Python baseline (s/frame) | speed-up |")
+    print("|---|---|---|")
+    o, b = statistics.median(ours_t), statistics.median(base_t)
+    print(f"| {o:.5f} | {b:.4f} | {b / o:.0f}x |")
+    print("\nscene size and memory against the frame index:")
+    print("| frame | scene Gaussians | map MB | process RSS MB | people |")
+    print("|---|---|---|---|---|")
+    for f, n, mb, rss, k in rows:
+        print(f"| {f} | {n} | {mb:.2f} | {rss:.0f} | {k} |")
+    tmp.cleanup()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
