@@ -348,3 +348,31 @@ def test_reconstructor_with_the_foundation_model_directly(tiny, synth_seq):
         StreamingReconstructor(
             model, SceneGaussianDecoder(SceneDecoderConfig.for_foundation(tiny.cfg, sh_degree=0)),
             HumanGaussianDecoder(HumanDecoderConfig.for_foundation(tiny.cfg)))
+
+
+def test_reconstructor_with_an_smplx_body_head(tmp_path):
+    """The human path with the SMPL-X layout (released presets) on a small random model and a
+    synthetic SMPL-X file with the real sizes."""
+    from gush3r.body.smplx import SMPLXBody, write_synthetic_smplx
+    from gush3r.foundation import BodyHeadLayout, Human3R, StreamConfig, preset
+    from gush3r.stream import StreamingReconstructor
+
+    path = tmp_path / "SMPLX_NEUTRAL.npz"
+    write_synthetic_smplx(path, seed=0)
+    body = SMPLXBody(path)
+    cfg = preset("tiny").replace(body=BodyHeadLayout("smplx", 53, 10, 10))
+    torch.manual_seed(1)
+    model = Human3R(cfg, StreamConfig(image_size=128), body_model=body).eval()
+    rec = StreamingReconstructor(
+        model, SceneGaussianDecoder(SceneDecoderConfig.for_foundation(cfg)),
+        HumanGaussianDecoder(HumanDecoderConfig.for_foundation(cfg)))
+    for seed in range(3):
+        r = rec.step(_frame(seed))
+        if r.humans:
+            break
+    else:
+        pytest.skip("random weights detected nobody")
+    k, tid = 0, r.track_ids[0]
+    assert r.humans[tid].num == body.num_vertices
+    torch.testing.assert_close(r.humans[tid].means, r.prior.humans.vertices[k], atol=2e-4,
+                               rtol=0)
