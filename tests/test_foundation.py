@@ -495,3 +495,50 @@ def test_official_args_of_an_unavailable_class_are_read(tiny, tmp_path, monkeypa
         m = load_official(pth, preset="tiny")  # float16 tensors are cast to float32
     assert m.pose_token.dtype == torch.float32
     torch.testing.assert_close(m.pose_token, tiny.pose_token.half().float())
+
+
+def test_extreme_aspect_ratio_is_a_clear_error():
+    with pytest.raises(ValueError, match="aspect ratio"):
+        prepare_frame(np.zeros((20, 2000, 3), np.uint8), 512, 896)
+
+
+def test_unusable_focal_estimates_fall_back(tiny, monkeypatch):
+    import gush3r.foundation.streaming as streaming
+
+    m = Human3R(tiny.cfg, StreamConfig(image_size=128, focal="mean")).eval()
+    m.load_state_dict(tiny.state_dict())
+    values = iter([float("nan"), -3.0, 150.0])
+    monkeypatch.setattr(streaming, "estimate_focal", lambda pts: torch.tensor([next(values)]))
+    s, fs = None, []
+    for f in _frames(3, seed=5):
+        p, s = m.step(f, s)
+        fs.append(p.K[0, 0, 0].item())
+    base = 128 / (2 * math.tan(math.radians(30)))
+    assert math.isclose(fs[0], base, rel_tol=1e-6)  # NaN: the 60-degree default
+    assert math.isclose(fs[1], base, rel_tol=1e-6)  # negative: unusable too
+    assert math.isclose(fs[2], 150.0, rel_tol=1e-6)  # the unusable ones are not in the mean
+    assert all(math.isfinite(f) and f > 0 for f in fs)
+
+
+def test_pickled_container_subclasses_of_missing_modules(tiny, tmp_path, monkeypatch):
+    import importlib
+    import sys
+
+    mod_dir = tmp_path / "m"
+    mod_dir.mkdir()
+    (mod_dir / "fake_edict.py").write_text(
+        "class EDict(dict):\n    pass\nclass EList(list):\n    pass\n")
+    monkeypatch.syspath_prepend(str(mod_dir))
+    mod = importlib.import_module("fake_edict")
+    args = mod.EDict(model="ARCroco3DStereo(ARCroco3DStereoConfig(state_size=64))",
+                     steps=mod.EList([1, 2]))
+    pth = tmp_path / "c.pth"
+    torch.save({"model": tiny.state_dict(), "args": args}, pth)
+    del sys.modules["fake_edict"]
+    sys.path.remove(str(mod_dir))
+    from gush3r.foundation.checkpoint import read_official
+
+    with pytest.warns(UserWarning):
+        sd, found = read_official(pth)
+    assert len(sd) == len(tiny.state_dict())
+    assert found is None or "ARCroco3DStereoConfig" in found

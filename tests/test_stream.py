@@ -301,7 +301,9 @@ def test_reconstructor_end_to_end(tiny, synth_seq, tmp_path):
     G.validate()
     saved = rec.save(tmp_path / "rec")
     assert load_ply(saved / "scene.ply").num == r.scene.num
-    assert load_ply(saved / "humans" / "frame_000005.ply").num == len(r.humans) * body.num_vertices
+    for tid in r.humans:
+        assert load_ply(saved / "humans" / f"frame_000005_track_{tid}.ply").num == body.num_vertices
+    assert set(StreamingReconstructor.load(saved).humans_at(5)) == set(r.humans)
     loaded = StreamingReconstructor.load(saved, body_model=body)
     torch.testing.assert_close(loaded.scene_gaussians().means, r.scene.means)
     for tid, g in loaded.humans_at(5).items():
@@ -376,3 +378,55 @@ def test_reconstructor_with_an_smplx_body_head(tmp_path):
     assert r.humans[tid].num == body.num_vertices
     torch.testing.assert_close(r.humans[tid].means, r.prior.humans.vertices[k], atol=2e-4,
                                rtol=0)
+
+
+def test_tracker_keeps_prior_identities_apart():
+    tr = Tracker(TrackerConfig(use_prior_ids=True))
+    mem = lambda k: torch.zeros(k, 2)  # noqa: E731
+    assert tr.assign(0, [_obs(0.0, prior_id=0), _obs(1.0, prior_id=1)], mem) == [0, 1]
+    # person 1 absent; a new prior id close to where person 1 was must not take its track
+    assert tr.assign(1, [_obs(0.0, prior_id=0), _obs(1.02, prior_id=7)], mem) == [0, 2]
+    assert tr.assign(2, [_obs(1.0, prior_id=1)], mem) == [1]
+
+
+def test_past_frames_are_posed_on_their_own_bodies(tiny, synth_seq):
+    seq, body = synth_seq
+    rec = _reconstructor(tiny, seq, body)
+    results = [rec.step(i) for i in range(4)]
+    for t in (0, 2):
+        r = results[t]
+        again = rec.humans_at(t)
+        for k, tid in enumerate(r.track_ids):
+            torch.testing.assert_close(again[tid].means, r.prior.humans.vertices[k], atol=2e-4,
+                                       rtol=0)
+
+
+def test_body_model_given_only_to_the_reconstructor(tiny, synth_seq):
+    from gush3r.stream import StreamingReconstructor
+
+    seq, body = synth_seq
+    torch.manual_seed(0)
+    rec = StreamingReconstructor(
+        tiny, SceneGaussianDecoder(SceneDecoderConfig.for_foundation(tiny.cfg)),
+        HumanGaussianDecoder(HumanDecoderConfig.for_foundation(tiny.cfg)), body_model=body)
+    assert tiny.body_model is None
+    for i in range(3):
+        r = rec.step(seq.read_rgb(i))
+        if r.humans:
+            break
+    else:
+        pytest.skip("random weights detected nobody")
+    assert all(g.num == body.num_vertices for g in r.humans.values())
+
+
+def test_far_points_are_dropped_not_fatal(tiny):
+    from gush3r.stream import ReconstructorConfig, StreamingReconstructor
+
+    rec = StreamingReconstructor(
+        tiny, SceneGaussianDecoder(SceneDecoderConfig.for_foundation(tiny.cfg)),
+        HumanGaussianDecoder(HumanDecoderConfig.for_foundation(tiny.cfg)),
+        ReconstructorConfig(voxel_size=1e-6, conf_threshold=1.0))
+    prior, _ = tiny.step(_frame(4))
+    prior.pts_world[0, 0, 0] = torch.tensor([1e6, 0.0, 0.0])
+    keep = rec._scene_keep(prior, None)
+    assert not keep[0, 0] and keep.sum() > 0

@@ -49,6 +49,17 @@ class _Stub:
     def __setstate__(self, state) -> None:
         self._state = state
 
+    # containers of the training environment (dict / list subclasses) are filled by pickle
+    # with item assignment and appends
+    def __setitem__(self, key, value) -> None:
+        self.__dict__.setdefault("_items", {})[key] = value
+
+    def append(self, value) -> None:
+        self.__dict__.setdefault("_list", []).append(value)
+
+    def extend(self, values) -> None:
+        self.__dict__.setdefault("_list", []).extend(values)
+
     def __call__(self, *args, **kwargs):  # reducers that are functions
         return _Stub(*args, **kwargs)
 
@@ -123,7 +134,7 @@ def read_official(path: str | os.PathLike, *, warn: bool = True
         ckpt = torch.load(p, map_location="cpu", weights_only=False,
                           pickle_module=_PermissivePickle)
     except (EOFError, RuntimeError, pickle.UnpicklingError, OSError, ValueError,
-            AttributeError, IndexError) as e:
+            AttributeError, IndexError, TypeError, KeyError) as e:
         raise CheckpointError(f"{p}: cannot read it as a torch checkpoint "
                               f"(truncated or not a .pth?): {type(e).__name__}: {e}") from None
     if not isinstance(ckpt, dict):
@@ -133,7 +144,8 @@ def read_official(path: str | os.PathLike, *, warn: bool = True
     if sd is None and all(isinstance(v, Tensor) for v in ckpt.values()) and ckpt:
         sd = ckpt
     if not isinstance(sd, dict) or not sd or not all(isinstance(v, Tensor) for v in sd.values()):
-        raise CheckpointError(f"{p}: no state dict under 'model' (keys: {sorted(ckpt)[:10]})")
+        raise CheckpointError(f"{p}: no state dict under 'model' (keys: "
+                              f"{sorted(map(str, ckpt))[:10]})")
     return dict(sd), _find_model_string(ckpt.get("args"))
 
 

@@ -124,11 +124,13 @@ def assign_ids(memory: TrackMemory, tokens: Tensor, *, dustbin: float = -10.0, i
         and the log assignment ``(1, T + 1, K + 1)`` (None on the first frame with humans).
     """
     K = tokens.shape[1]
+    tokens = tokens.detach()
     if memory.tokens is None:
         ids = torch.arange(K, device=tokens.device)[None]
         return ids, TrackMemory(tokens.clone(), ids.clone(), K - 1), None
     last_tk, last_id = memory.tokens, memory.ids
-    cost = -torch.cdist(last_tk, tokens, p=2)
+    # float32 (cdist has no bfloat16 kernel, and the Sinkhorn wants the precision)
+    cost = -torch.cdist(last_tk.float(), tokens.float(), p=2)
     log_assign = log_optimal_transport(cost, dustbin, iters)
     matches = log_assign[:, :-1, :-1]
     max0, max1 = matches.max(2), matches.max(1)

@@ -116,6 +116,10 @@ def prepare_frame(frame, size: int = 512, mhmr_res: int = 896, square_ok: bool =
         if not square_ok and W == H:
             halfh = 3 * halfw / 4
         box = (cx - halfw, cy - halfh, cx + halfw, cy + halfh)
+    if box[2] - box[0] < 16 or box[3] - box[1] < 16:
+        raise ValueError(f"frame of {W1}x{H1} pixels: its aspect ratio leaves a crop of "
+                         f"{int(box[2] - box[0])}x{int(box[3] - box[1])} at size {size} "
+                         "(needs at least 16x16)")
     cropped = img.crop(box)
     arr = torch.from_numpy(np.asarray(cropped, dtype=np.uint8).copy())
     x = arr.permute(2, 0, 1).float().div(255.0)

@@ -12,6 +12,7 @@ focal statistics. Its size does not depend on the number of frames seen.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, replace
 from typing import Literal
 
@@ -122,9 +123,11 @@ class Human3R(Human3RNet):
                     seed: int | None = 0) -> "Human3R":
         """A model of a named layout with freshly initialised weights (see
         :mod:`gush3r.foundation.presets`)."""
-        from gush3r.foundation.presets import preset
+        from gush3r.foundation.presets import PRESET_IMAGE_SIZE, preset
 
         cfg = preset(name)
+        if stream is None:
+            stream = StreamConfig(image_size=PRESET_IMAGE_SIZE.get(name, 512))
         if seed is not None:
             with torch.random.fork_rng(devices=[]):
                 torch.manual_seed(seed)
@@ -199,8 +202,8 @@ class Human3R(Human3RNet):
             ids, tracks, _ = self._track(tracks, r)
         else:
             ids = torch.zeros(0, dtype=torch.int64, device=img.device)
-        base = state.base_c2w
-        c2w_raw = pose_to_c2w(r.dense.pose)[0]
+        base = state.base_c2w.float()
+        c2w_raw = pose_to_c2w(r.dense.pose.float())[0]  # float32 even for a half model
         c2w = base @ c2w_raw
         reset = sc.reset_every is not None and (state.frames + 1) % sc.reset_every == 0
         if reset:
@@ -214,10 +217,22 @@ class Human3R(Human3RNet):
             new_tokens, new_mem, new_base = r2.state_out, r2.mem_out, c2w
         else:
             new_tokens, new_mem, new_base = r.state_out, r.mem_out, base
-        focal_est = float(estimate_focal(r.dense.pts3d_self)[0])
+        H, W = prep.size
+        focal_base = max(H, W) / (2 * math.tan(math.radians(30)))  # a 60-degree field of view
+        focal_est = float(estimate_focal(r.dense.pts3d_self.float())[0])
+        valid = math.isfinite(focal_est) and focal_est > 0
+        # an unusable estimate (a degenerate pointmap) falls back to the last good one, then to
+        # a 60-degree field of view; estimates are kept within [0.1, 10] x that focal
+        if valid:
+            focal_est = min(max(focal_est, 0.1 * focal_base), 10 * focal_base)
+        else:
+            focal_est = (state.focal_sum / state.focal_count if state.focal_count
+                         else focal_base)
         f_first = state.focal_first if state.focal_first is not None else focal_est
-        f_sum, f_count = state.focal_sum + focal_est, state.focal_count + 1
-        focal = {"per_frame": focal_est, "first": f_first, "mean": f_sum / f_count}[sc.focal]
+        f_sum = state.focal_sum + (focal_est if valid else 0.0)
+        f_count = state.focal_count + (1 if valid else 0)
+        mean = f_sum / f_count if f_count else focal_est
+        focal = {"per_frame": focal_est, "first": f_first, "mean": mean}[sc.focal]
         prior = self._prior(prep, r, ids, c2w, base, focal, state.frames, reset)
         new_state = replace(state, tokens=new_tokens, mem=new_mem, fresh=False,
                             frames=state.frames + 1, tracks=tracks, base_c2w=new_base,
@@ -240,9 +255,9 @@ class Human3R(Human3RNet):
         H, W = prep.size
         p = cfg.patch_size
         dense = r.dense
-        Rb, tb = base[:3, :3], base[:3, 3]
+        Rb, tb = base[:3, :3].to(dense.pts3d_world), base[:3, 3].to(dense.pts3d_world)
         pts_world = dense.pts3d_world @ Rb.T + tb
-        K = intrinsics(torch.tensor([focal], dtype=img_dtype(r), device=c2w.device), H, W)
+        K = intrinsics(torch.tensor([focal], dtype=torch.float32, device=c2w.device), H, W)
         N = r.enc_feat.shape[1]
         D = cfg.dec_depth
         layers = r.decoder.layers
@@ -276,7 +291,8 @@ class Human3R(Human3RNet):
         if self.body_model is not None:
             body = self.body_params(b.rotmat[0], b.shape[0], b.expression[0], b.transl[0])
             out = self.body_model(body)
-            verts = out.vertices @ c2w[:3, :3].T.to(out.vertices) + c2w[:3, 3].to(out.vertices)
+            verts = (out.vertices @ c2w[:3, :3].T.to(out.vertices)
+                     + c2w[:3, 3].to(out.vertices))
         return HumanPriors(
             track_ids=ids[0], scores=r.detections.score, head_uv=uv, head_patch=r.head_rc,
             tokens=r.human_tokens_out[0], fused_tokens=r.human_in[0],
@@ -285,12 +301,14 @@ class Human3R(Human3RNet):
             vertices=verts)
 
     def body_params(self, rotations: Tensor, shape: Tensor, expression: Tensor,
-                    transl: Tensor) -> BodyParams:
-        """Body-head outputs of K humans -> camera-frame :class:`BodyParams` of the body model."""
-        if self.body_model is None:
+                    transl: Tensor, body_model=None) -> BodyParams:
+        """Body-head outputs of K humans -> camera-frame :class:`BodyParams` of the body model
+        (``body_model``, default this model's)."""
+        body_model = body_model if body_model is not None else self.body_model
+        if body_model is None:
             raise RuntimeError("no body model: pass body_model= (SMPLXBody or AnnyBody)")
         if self.cfg.body.model == "smplx":
-            return self.body_model.from_human3r(rotations, shape, expression, transl)
+            return body_model.from_human3r(rotations, shape, expression, transl)
         return BodyParams(rotations=rotations, shape=shape.clamp(0.0, 1.0),
                           expression=expression, translation=transl, model="anny")
 

@@ -99,12 +99,15 @@ class OraclePrior:
                              crop_box=(x0, y0), mhmr_box=box)
         fprior, fstate = self.foundation.step(prep, state.foundation_state)
 
-        v, u = torch.meshgrid(torch.arange(H, dtype=torch.float64) + 0.5,
-                              torch.arange(W, dtype=torch.float64) + 0.5, indexing="ij")
+        dev = fprior.image_tokens.device
+        depth, valid, mask, rgb, K, c2w = (x.to(dev) for x in (depth, valid, mask, rgb, K, c2w))
+        v, u = torch.meshgrid(torch.arange(H, dtype=torch.float64, device=dev) + 0.5,
+                              torch.arange(W, dtype=torch.float64, device=dev) + 0.5,
+                              indexing="ij")
         z = depth.double()
         pts_self = torch.stack(((u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z), -1)
         pts_world = pts_self @ c2w[:3, :3].T + c2w[:3, 3]
-        conf = torch.where(valid, torch.tensor(self.valid_conf), torch.tensor(1.0)).float()
+        conf = torch.where(valid, self.valid_conf, 1.0).float()
         humans = self._humans(fr, mask, fprior.image_tokens, c2w, (H, W), p)
         prior = PriorFrame(
             index=i, image=rgb.permute(2, 0, 1)[None], image_tokens=fprior.image_tokens,

@@ -117,7 +117,8 @@ class StreamingReconstructor:
 
     def reset(self) -> None:
         """Forget everything (a new video)."""
-        self.scene_map = SceneMap(SceneMapConfig(self.config.voxel_size), self.sh_degree)
+        self.scene_map = SceneMap(SceneMapConfig(self.config.voxel_size), self.sh_degree,
+                                  device=_device_of(self.scene_decoder))
         self.tracker = Tracker(self.config.tracker)
         self.canonical: dict[int, Gaussians] = {}
         self.frames: list[dict] = []  # per frame: camera, humans (FrameHuman list)
@@ -148,18 +149,22 @@ class StreamingReconstructor:
         c = self.config
         keep = prior.conf_world[0] >= c.conf_threshold
         keep &= prior.human_mask[0] <= c.human_mask_threshold
-        keep &= torch.isfinite(prior.pts_world[0]).all(-1)
+        pts = prior.pts_world[0]
+        # finite and within what the voxel keys can address (far "sky" points are dropped)
+        keep &= torch.isfinite(pts).all(-1) & (pts.abs().amax(-1) < MAX_COORD_VOXELS
+                                               * self.config.voxel_size)
         verts = prior.humans.vertices
         if c.human_vertex_margin > 0 and verts is not None and len(prior.humans):
             H, W = prior.size
-            uv, z = camera.project(verts.reshape(-1, 3).double())
+            cam = Camera(camera.K.to(verts.device), camera.c2w.to(verts.device), W, H)
+            uv, z = cam.project(verts.reshape(-1, 3).double())
             ok = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
-            occ = torch.zeros(1, 1, H, W)
+            occ = torch.zeros(1, 1, H, W, device=keep.device)
             u = uv[ok].floor().long()
             occ[0, 0, u[:, 1], u[:, 0]] = 1.0
             r = c.human_vertex_margin
             occ = torch.nn.functional.max_pool2d(occ, 2 * r + 1, stride=1, padding=r)
-            keep &= occ[0, 0] == 0
+            keep &= occ[0, 0].to(keep.device) == 0
         return keep
 
     def _humans(self, prior: PriorFrame, t: int) -> tuple[list[int], list[FrameHuman]]:
@@ -168,34 +173,37 @@ class StreamingReconstructor:
         if K == 0:
             self.tracker.assign(t, [], self.human_decoder.initial_memory)
             return [], []
-        if self.body_model is None or h.body is None:
+        if self.body_model is None:
             raise RuntimeError("human Gaussians need a body model: give the foundation model "
                                "body_model= (AnnyBody for tiny, SMPLXBody for released presets) "
                                "or pass body_model= to StreamingReconstructor")
+        body = h.body
+        if body is None:
+            if not hasattr(self.foundation, "body_params"):
+                raise RuntimeError("the prior gives no body parameters for its people")
+            body = self.foundation.body_params(h.rotations, h.shape, h.expression, h.transl,
+                                               body_model=self.body_model)
         c2w = prior.c2w[0]
         R, tr = c2w[:3, :3], c2w[:3, 3]
         obs = []
         for k in range(K):
-            root = h.body.rotations[k, 0]
-            obs.append(Observation(position=R @ h.transl[k] + tr, rotation=R @ root,
-                                   shape=h.body.shape[k],
+            root = body.rotations[k, 0].to(R)
+            obs.append(Observation(position=R @ h.transl[k].to(R) + tr, rotation=R @ root,
+                                   shape=body.shape[k].float(),
                                    prior_id=int(h.track_ids[k]) if h.track_ids.numel() else None))
         ids = self.tracker.assign(t, obs, self.human_decoder.initial_memory)
-        canon = self.body_model.canonical(h.body.shape, h.body.expression).vertices
+        canon = self.body_model.canonical(body.shape, body.expression).vertices
         memory = self.tracker.memory(ids)
         out = self.human_decoder(prior.image_tokens, h.tokens, canon.to(memory), memory)
         self.tracker.update_memory(ids, out.memory)
         humans = []
         for k, tid in enumerate(ids):
             self.canonical[tid] = out.gaussians[k]
-            humans.append(FrameHuman(tid, _select_body(h.body, k), c2w.clone()))
+            humans.append(FrameHuman(tid, _select_body(body, k), c2w.clone()))
         return ids, humans
 
     def _pose(self, track_id: int, body: BodyParams, c2w: Tensor) -> Gaussians:
-        out = self.body_model(body)
-        T = out.vertex_transforms[0]
-        world = c2w.to(T) @ T
-        return skin_gaussians(self.canonical[track_id], world.to(self.canonical[track_id].means))
+        return pose_track(self.body_model, self.canonical[track_id], body, c2w)
 
     # -- queries ------------------------------------------------------------------------------
     def scene_gaussians(self) -> Gaussians:
@@ -233,7 +241,7 @@ class StreamingReconstructor:
 
     # -- files --------------------------------------------------------------------------------
     def save(self, folder: str | os.PathLike) -> Path:
-        """Write ``scene.ply``, ``humans/frame_XXXXXX.ply`` (posed people per frame),
+        """Write ``scene.ply``, ``humans/frame_XXXXXX_track_K.ply`` (posed people per frame),
         ``humans/track_K_canonical.ply``, ``cameras.npz``, ``bodies.npz``,
         ``scene_map.pt`` and ``manifest.json``; finished atomically (a ``.partial`` folder
         renamed at the end)."""
@@ -253,8 +261,8 @@ class StreamingReconstructor:
                                    "expression": [], "translation": [], "c2w": []}
         for t, fr in enumerate(self.frames):
             if fr["humans"] and self.body_model is not None:
-                save_ply(tmp / "humans" / f"frame_{t:06d}.ply",
-                         Gaussians.cat(list(self.humans_at(t).values())))
+                for tid, g in self.humans_at(t).items():
+                    save_ply(tmp / "humans" / f"frame_{t:06d}_track_{tid}.ply", g)
             for h in fr["humans"]:
                 bodies["frame"].append(t)
                 bodies["track"].append(h.track_id)
@@ -266,27 +274,55 @@ class StreamingReconstructor:
         np.savez(tmp / "bodies.npz", **{k: np.asarray(v) for k, v in bodies.items()})
         cams = [fr["camera"] for fr in self.frames]
         np.savez(tmp / "cameras.npz",
-                 K=np.stack([c.K.numpy() for c in cams]) if cams else np.zeros((0, 3, 3)),
-                 c2w=np.stack([c.c2w.numpy() for c in cams]) if cams else np.zeros((0, 4, 4)),
+                 K=np.stack([c.K.cpu().numpy() for c in cams]) if cams else np.zeros((0, 3, 3)),
+                 c2w=(np.stack([c.c2w.cpu().numpy() for c in cams]) if cams
+                      else np.zeros((0, 4, 4))),
                  size=np.asarray([[c.width, c.height] for c in cams], dtype=np.int64))
-        torch.save(self.scene_map.state_dict(), tmp / "scene_map.pt")
+        torch.save({k: v.cpu() for k, v in self.scene_map.state_dict().items()},
+                   tmp / "scene_map.pt")
         model = type(self.body_model).__name__ if self.body_model is not None else None
         manifest = {"format": MANIFEST_FORMAT, "frames": len(self.frames),
                     "scene_gaussians": len(self.scene_map), "tracks": sorted(self.canonical),
                     "sh_degree": self.sh_degree, "body_model": model,
                     "config": _jsonable(asdict(self.config))}
         (tmp / "manifest.json").write_text(json.dumps(manifest, indent=1))
-        if out.exists():
-            import shutil
+        import shutil
 
-            shutil.rmtree(out)
+        old = out.with_name(out.name + ".old")
+        if old.exists():
+            shutil.rmtree(old)
+        if out.exists():
+            os.replace(out, old)  # the previous result survives until the new one is in place
         os.replace(tmp, out)
+        if old.exists():
+            shutil.rmtree(old)
         return out
 
     @classmethod
     def load(cls, folder: str | os.PathLike, body_model=None) -> "LoadedReconstruction":
         """Read a folder written by :meth:`save` (see :class:`LoadedReconstruction`)."""
         return LoadedReconstruction(folder, body_model)
+
+
+#: voxel coordinates the keys can address (2^20), less a margin
+MAX_COORD_VOXELS = float(2 ** 20 - 2)
+
+
+def _device_of(module) -> torch.device:
+    p = next(module.parameters(), None)
+    return p.device if p is not None else torch.device("cpu")
+
+
+def pose_track(body_model, canonical: Gaussians, body: BodyParams, c2w: Tensor) -> Gaussians:
+    """A track's canonical Gaussians (one per vertex) posed with camera-frame ``body`` and the
+    camera's ``c2w``: the Gaussians are first moved onto the canonical vertices of ``body``'s
+    own shape (the transforms of a body model depend on its shape), then skinned."""
+    canon = body_model.canonical(body.shape, body.expression).vertices[0]
+    g = Gaussians(means=canon.to(canonical.means), quats=canonical.quats, scales=canonical.scales,
+                  opacities=canonical.opacities, sh=canonical.sh)
+    T = body_model(body).vertex_transforms[0]
+    world = c2w.to(T) @ T
+    return skin_gaussians(g, world.to(g.means))
 
 
 def _select_body(b: BodyParams, k: int) -> BodyParams:
@@ -321,8 +357,8 @@ class LoadedReconstruction:
             raise ValueError(f"{mf}: unknown format {self.manifest.get('format')!r}")
         self.body_model = body_model
         self.sh_degree = int(self.manifest["sh_degree"])
-        self.scene_map = SceneMap.from_state_dict(torch.load(self.folder / "scene_map.pt",
-                                                             weights_only=True))
+        self.scene_map = SceneMap.from_state_dict(torch.load(
+            self.folder / "scene_map.pt", weights_only=True, map_location="cpu"))
         self.canonical = {int(t): load_ply(self.folder / "humans" / f"track_{t}_canonical.ply")
                           for t in self.manifest["tracks"]}
         cams = np.load(self.folder / "cameras.npz")
@@ -340,9 +376,16 @@ class LoadedReconstruction:
         if not 0 <= t < len(self.cameras):
             raise IndexError(f"frame {t} not in {self.folder} ({len(self.cameras)} frames)")
         rows = np.nonzero(self.bodies["frame"] == t)[0] if len(self.bodies["frame"]) else []
-        if self.body_model is None:
-            path = self.folder / "humans" / f"frame_{t:06d}.ply"
-            return {-1: load_ply(path)} if path.is_file() else {}
+        if self.body_model is None:  # the saved posed Gaussians of that frame
+            out = {}
+            for r in rows:
+                tid = int(self.bodies["track"][r])
+                path = self.folder / "humans" / f"frame_{t:06d}_track_{tid}.ply"
+                if path.is_file():
+                    out[tid] = load_ply(path)
+            if body_params:
+                raise RuntimeError("re-posing people needs the body model")
+            return out
         out = {}
         b = self.bodies
         for r in rows:
@@ -352,10 +395,8 @@ class LoadedReconstruction:
                 torch.from_numpy(b["expression"][r])[None],
                 torch.from_numpy(b["translation"][r])[None],
                 "smplx" if "smplx" in type(self.body_model).__name__.lower() else "anny")
-            T = self.body_model(body).vertex_transforms[0]
-            world = torch.from_numpy(b["c2w"][r]).to(T) @ T
-            g = self.canonical[tid]
-            out[tid] = skin_gaussians(g, world.to(g.means))
+            out[tid] = pose_track(self.body_model, self.canonical[tid], body,
+                                  torch.from_numpy(b["c2w"][r]))
         return out
 
     def render(self, camera: Camera, t: int, **kw):

@@ -125,8 +125,12 @@ class Tracker:
     next_id: int = 0
 
     def cost(self, track: Track, obs: Observation) -> float:
-        """Normalised matching cost, ``inf`` outside the gates."""
+        """Normalised matching cost, ``inf`` outside the gates or when both have different
+        prior ids (and prior ids are used)."""
         c = self.config
+        if (c.use_prior_ids and track.prior_id is not None and obs.prior_id is not None
+                and track.prior_id != obs.prior_id):
+            return math.inf
         dp = float((track.position - obs.position).norm())
         dr = math.degrees(float(rotation_angle(track.rotation, obs.rotation)))
         ds = float((track.shape - obs.shape).norm()) if track.shape.numel() else 0.0
