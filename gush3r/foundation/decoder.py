@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from gush3r.foundation.blocks import DecoderBlock
+from gush3r.foundation.blocks import DecoderBlock, Linear
 
 
 class PoseMemory(nn.Module):
@@ -31,7 +31,7 @@ class PoseMemory(nn.Module):
                  mlp_ratio: float = 4.0) -> None:
         super().__init__()
         self.v_dim = v_dim
-        self.proj_q = nn.Linear(k_dim, v_dim)
+        self.proj_q = Linear(k_dim, v_dim)
         self.masked_token = nn.Parameter(torch.randn(1, 1, v_dim) * 0.2)
         self.mem = nn.Parameter(torch.randn(1, size, 2 * v_dim) * 0.2)
         self.write_blocks = nn.ModuleList(

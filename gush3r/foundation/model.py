@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from gush3r.foundation.blocks import DecoderBlock, EncoderBlock, LayerNorm6, PatchEmbed
+from gush3r.foundation.blocks import DecoderBlock, EncoderBlock, LayerNorm6, Linear, PatchEmbed
 from gush3r.foundation.config import Human3RConfig
 from gush3r.foundation.decoder import (
     DecoderOutput,
@@ -137,7 +137,7 @@ class Human3RNet(nn.Module):
         self.enc_blocks = nn.ModuleList(
             EncoderBlock(ed, cfg.enc_heads, cfg.mlp_ratio, enc_rope) for _ in range(cfg.enc_depth))
         self.enc_norm = LayerNorm6(ed)
-        self.decoder_embed = nn.Linear(ed, dd)
+        self.decoder_embed = Linear(ed, dd)
         self.dec_blocks = nn.ModuleList(
             DecoderBlock(dd, cfg.dec_heads, cfg.mlp_ratio, rope) for _ in range(cfg.dec_depth))
         self.dec_norm = LayerNorm6(dd)
@@ -152,7 +152,7 @@ class Human3RNet(nn.Module):
                                        num_heads=cfg.dino_heads, patch=cfg.dino_patch,
                                        pos_grid=cfg.dino_pos_grid,
                                        interpolate_offset=cfg.dino_interpolate_offset)
-        self.decoder_embed_state = nn.Linear(ed, dd)
+        self.decoder_embed_state = Linear(ed, dd)
         self.dec_blocks_state = nn.ModuleList(
             DecoderBlock(dd, cfg.state_dec_heads, cfg.mlp_ratio, rope)
             for _ in range(cfg.dec_depth))
