@@ -542,3 +542,17 @@ def test_pickled_container_subclasses_of_missing_modules(tiny, tmp_path, monkeyp
         sd, found = read_official(pth)
     assert len(sd) == len(tiny.state_dict())
     assert found is None or "ARCroco3DStereoConfig" in found
+
+
+def test_prepare_accepts_video_frames(tmp_path):
+    from gush3r.data.video import open_frames
+    from gush3r.io.image import save_image
+
+    rng = np.random.default_rng(1)
+    for i in range(2):
+        save_image(tmp_path / f"{i:03d}.png", rng.random((48, 64, 3)).astype(np.float32))
+    frames = list(open_frames(tmp_path))
+    p = prepare_frame(frames[0], 64, 112)
+    q = prepare_frame(frames[0].rgb.numpy() if hasattr(frames[0].rgb, "numpy")
+                      else frames[0].rgb, 64, 112)
+    assert torch.equal(p.img, q.img) and p.img.shape == (1, 3, 48, 64)

@@ -51,6 +51,8 @@ class PreparedFrame:
 
 
 def _to_pil(frame) -> Image.Image:
+    if hasattr(frame, "rgb") and not isinstance(frame, np.ndarray):  # a data.video.VideoFrame
+        frame = frame.rgb
     if isinstance(frame, Image.Image):
         return frame.convert("RGB")
     arr = frame.detach().cpu().numpy() if isinstance(frame, Tensor) else np.asarray(frame)
@@ -93,7 +95,8 @@ def prepare_frame(frame, size: int = 512, mhmr_res: int = 896, square_ok: bool =
     """Preprocess one RGB frame.
 
     Args:
-        frame: ``(H, W, 3)`` uint8 or float in [0, 1] (numpy, torch) or a PIL image.
+        frame: ``(H, W, 3)`` uint8 or float in [0, 1] (numpy, torch), a PIL image, or a
+            :class:`gush3r.data.video.VideoFrame` (what ``open_frames`` yields).
         size: long edge of the network image (the demo's ``--size``, 512).
         mhmr_res: side of the human branch's square input (the model's ``mhmr_img_res``).
         square_ok: keep square images square (the demo turns them 4:3).
