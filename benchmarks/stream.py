@@ -34,20 +34,13 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from foundation import current_rss_mb  # noqa: E402  (benchmarks/foundation.py)
 
 from gush3r.allocator import keep_freed_memory  # noqa: E402
 from gush3r.gaussians import Gaussians  # noqa: E402
 from gush3r.stream.scene_map import SceneMap, SceneMapConfig, voxel_keys  # noqa: E402
-
-
-def current_rss_mb() -> float:
-    import resource
-
-    try:
-        with open("/proc/self/statm") as f:
-            return int(f.read().split()[1]) * resource.getpagesize() / 2**20
-    except OSError:
-        return float("nan")
 
 
 def naive_merge(voxels: dict, g: Gaussians, conf: torch.Tensor, voxel_size: float) -> None:
