@@ -19,8 +19,6 @@ _M_TRIM_THRESHOLD = -1
 _M_MMAP_THRESHOLD = -3
 _MMAP_THRESHOLD_MAX = 32 * 1024 * 1024  # glibc's ceiling on 64-bit
 
-_done: dict[str, bool] = {}
-
 
 def keep_freed_memory(mmap_threshold_mb: int = 32, trim_threshold_mb: int = 1024) -> bool:
     """Ask glibc malloc to keep and reuse freed large blocks.
@@ -46,6 +44,4 @@ def keep_freed_memory(mmap_threshold_mb: int = 32, trim_threshold_mb: int = 1024
     mallopt.restype = ctypes.c_int
     mmap = min(mmap_threshold_mb * 1024 * 1024, _MMAP_THRESHOLD_MAX)
     trim = min(trim_threshold_mb * 1024 * 1024, 2**31 - 1)
-    ok = bool(mallopt(_M_MMAP_THRESHOLD, mmap)) and bool(mallopt(_M_TRIM_THRESHOLD, trim))
-    _done["ok"] = ok
-    return ok
+    return bool(mallopt(_M_MMAP_THRESHOLD, mmap)) and bool(mallopt(_M_TRIM_THRESHOLD, trim))

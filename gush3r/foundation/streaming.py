@@ -312,6 +312,3 @@ class Human3R(Human3RNet):
         return BodyParams(rotations=rotations, shape=shape.clamp(0.0, 1.0),
                           expression=expression, translation=transl, model="anny")
 
-
-def img_dtype(r: FrameResult) -> torch.dtype:
-    return r.enc_feat.dtype
