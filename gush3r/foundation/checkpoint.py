@@ -259,16 +259,17 @@ def config_for(sd: dict[str, Tensor], model_string: str | None, preset: str | No
         except ValueError as e:
             raise CheckpointError(f"{source}: {e}") from None
     # no config stored: the preset whose layout matches the shapes, if exactly one does
+    from gush3r.foundation.model import Human3RNet
+
     matches = []
     for name, cfg in PRESETS.items():
-        from gush3r.foundation.model import Human3RNet
-
         with torch.device("meta"):
-            own = Human3RNet(cfg).state_dict()
-        mapped = _with_aliases_names(own, map_names(sd))
-        if set(own) == set(mapped) and all(tuple(own[k].shape) == tuple(mapped[k].shape)
-                                           for k in own):
-            matches.append(name)
+            net = Human3RNet(cfg)
+        try:
+            check_state_dict(net, _with_aliases(net, map_names(sd)), source)
+        except CheckpointError:
+            continue
+        matches.append(name)
     if len(matches) == 1:
         return PRESETS[matches[0]]
     if matches:
@@ -276,17 +277,6 @@ def config_for(sd: dict[str, Tensor], model_string: str | None, preset: str | No
                               f"{matches}; say which with preset=")
     raise CheckpointError(f"{source}: stores no model config and matches no preset; "
                           "say which with preset=")
-
-
-def _with_aliases_names(own: dict[str, Tensor], sd: dict[str, Tensor]) -> dict[str, Tensor]:
-    sd = dict(sd)
-    for k in own:
-        if ".layer_rn." in k and k not in sd:
-            i = int(k.rsplit(".layer_rn.", 1)[1].split(".")[0])
-            src = k.replace(f".layer_rn.{i}.", f".layer{i + 1}_rn.")
-            if src in sd:
-                sd[k] = sd[src]
-    return sd
 
 
 def load_official(path: str | os.PathLike, *, cls=None, stream=None, body_model=None,

@@ -112,6 +112,16 @@ class FrameResult:
         return self.decoder.layers[-1][:, 1 + N:]
 
     @property
+    def image_hook_layers(self) -> list[Tensor]:
+        """The four layers a DPT head reads, image tokens only: the encoder output, decoder
+        layers ``D/2`` and ``3D/4``, and F'_t."""
+        layers = self.decoder.layers
+        D = len(layers) - 1
+        end = 1 + self.enc_feat.shape[1]
+        return [layers[0], layers[D * 2 // 4][:, 1:end], layers[D * 3 // 4][:, 1:end],
+                layers[D][:, 1:end]]
+
+    @property
     def state_new(self) -> Tensor:
         return self.decoder.state
 
@@ -252,10 +262,11 @@ class Human3RNet(nn.Module):
                            self.dec_norm, state, s_pos, enc_feat, tokens, tok_pos, mode)
         last = dec.layers[-1]
         mem_new = self.pose_retriever.write(mem, global_feat, last[:, :1])
-        D = cfg.dec_depth
         end = 1 + h * w
-        hooks = [dec.layers[0], dec.layers[D * 2 // 4][:, 1:end], dec.layers[D * 3 // 4][:, 1:end],
-                 last[:, :end]]
+        D = cfg.dec_depth
+        # the heads read the last layer with the pose token first (human tokens removed)
+        hooks = [dec.layers[0], dec.layers[D * 2 // 4][:, 1:end],
+                 dec.layers[D * 3 // 4][:, 1:end], last[:, :end]]
         dense = head.dense(hooks, (H, W), enc_pos, with_features=with_features)
         body = head.body(last[:, end:], dino_tok[None]) if K else None
 

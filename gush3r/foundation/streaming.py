@@ -258,16 +258,12 @@ class Human3R(Human3RNet):
         Rb, tb = base[:3, :3].to(dense.pts3d_world), base[:3, 3].to(dense.pts3d_world)
         pts_world = dense.pts3d_world @ Rb.T + tb
         K = intrinsics(torch.tensor([focal], dtype=torch.float32, device=c2w.device), H, W)
-        N = r.enc_feat.shape[1]
-        D = cfg.dec_depth
-        layers = r.decoder.layers
-        hooks = [layers[0], layers[D * 2 // 4][:, 1:1 + N], layers[D * 3 // 4][:, 1:1 + N],
-                 layers[-1][:, 1:1 + N]]
         humans = self._humans(r, ids, c2w, H, W)
         mask = mhmr_mask_to_image(r.mask[..., 0], prep.mhmr_box, (H, W))
         return PriorFrame(
             index=index, image=prep.rgb01().to(c2w.device), image_tokens=r.image_tokens_out,
-            grid=(H // p, W // p), hook_layers=hooks, pose_token=r.pose_token_out[:, 0],
+            grid=(H // p, W // p), hook_layers=r.image_hook_layers,
+            pose_token=r.pose_token_out[:, 0],
             human_tokens=r.human_tokens_out, pts_world=pts_world, conf_world=dense.conf_world,
             pts_self=dense.pts3d_self, conf_self=dense.conf_self, rgb=dense.rgb * 0.5 + 0.5,
             c2w=c2w[None], K=K, humans=humans, human_mask=mask,
