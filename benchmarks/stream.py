@@ -39,6 +39,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from foundation import current_rss_mb  # noqa: E402  (benchmarks/foundation.py)
 
 from gush3r.allocator import keep_freed_memory  # noqa: E402
+from gush3r.eval.protocols import StageTimer  # noqa: E402
 from gush3r.gaussians import Gaussians  # noqa: E402
 from gush3r.stream.scene_map import SceneMap, SceneMapConfig, voxel_keys  # noqa: E402
 
@@ -65,19 +66,6 @@ def naive_merge(voxels: dict, g: Gaussians, conf: torch.Tensor, voxel_size: floa
         v["ls"] = [a + w * b for a, b in zip(v["ls"], logs[i], strict=True)]
         v["op"] += w * ops[i]
         v["sh"] = [a + w * b for a, b in zip(v["sh"], sh[i], strict=True)]
-
-
-class Stages:
-    def __init__(self) -> None:
-        self.t: dict[str, float] = {}
-
-    def wrap(self, name, fn):
-        def run(*a, **k):
-            t0 = time.perf_counter()
-            out = fn(*a, **k)
-            self.t[name] = self.t.get(name, 0.0) + time.perf_counter() - t0
-            return out
-        return run
 
 
 def main(argv=None) -> int:
@@ -123,27 +111,25 @@ def main(argv=None) -> int:
     hd = HumanGaussianDecoder(HumanDecoderConfig.for_foundation(model.cfg))
     rec = StreamingReconstructor(prior, sd, hd, ReconstructorConfig(voxel_size=args.voxel),
                                  body_model=body)
-    st = Stages()
-    prior.step = st.wrap("prior", prior.step)
-    sd.forward = st.wrap("scene decoder", sd.forward)
-    rec._scene_keep = st.wrap("filter+merge", rec._scene_keep)
-    rec.scene_map.merge = st.wrap("filter+merge", rec.scene_map.merge)
-    rec._humans = st.wrap("humans", rec._humans)
-    rec._pose = st.wrap("humans", rec._pose)
+    st = StageTimer()
+    st.wrap(prior, "step", "prior")
+    st.wrap(sd, "forward", "scene decoder")
+    st.wrap(rec, "_scene_keep", "filter+merge")
+    st.wrap(rec.scene_map, "merge", "filter+merge")
+    st.wrap(rec, "_humans", "humans")
+    st.wrap(rec, "_pose", "humans")
     per_frame: list[dict[str, float]] = []
     marks = sorted({1, 5, args.frames // 4, args.frames // 2, args.frames})
     rows, merged = [], []
     for i in range(args.frames):
-        st.t.clear()
-        t1 = time.perf_counter()
         frame = i if args.prior == "oracle" else seq.read_rgb(i)
-        r = rec.step(frame)
-        t2 = time.perf_counter()
-        with torch.no_grad():
-            r_out = rec.render(r.camera, i)  # noqa: F841
-        st.t["render"] = time.perf_counter() - t2
-        st.t["total"] = time.perf_counter() - t1
-        per_frame.append(dict(st.t))
+        with st.frame() as times:
+            r = rec.step(frame)
+            t2 = time.perf_counter()
+            with torch.no_grad():
+                r_out = rec.render(r.camera, i)  # noqa: F841
+            times["render"] = time.perf_counter() - t2
+        per_frame.append(dict(st.times))
         if i < args.baseline_frames:
             keep = rec._scene_keep(r.prior, r.camera)
             pix = sd(r.prior)

@@ -69,21 +69,30 @@ class OraclePrior:
     def init_state(self) -> OracleState:
         return OracleState(self.foundation.init_state())
 
+    def network_crop(self, height: int, width: int) -> tuple[int, int, int, int]:
+        """``(x0, y0, W, H)``: the centred crop of a ``width x height`` frame to multiples of
+        the patch size that the network image is."""
+        p = self.foundation.cfg.patch_size
+        H, W = height // p * p, width // p * p
+        if H == 0 or W == 0:
+            raise ValueError(f"{self.sequence.path}: frames of {width}x{height} are smaller "
+                             f"than the patch size {p}")
+        return (width - W) // 2, (height - H) // 2, W, H
+
     def step(self, index: int | None, state: OracleState) -> tuple[PriorFrame, OracleState]:
+        """The prior of frame ``index`` (None: the next one). Frames come in increasing
+        order and may skip (the sparse input frames of the NVS protocol); the world stays
+        the first streamed frame's camera."""
         i = state.frame if index is None else int(index)
-        if i != state.frame:
-            raise ValueError(f"the oracle streams frames in order: expected frame "
-                             f"{state.frame}, got {i}")
+        if i < state.frame:
+            raise ValueError(f"the oracle streams frames in increasing order: frame {i} "
+                             f"after frame {state.frame - 1}")
         if i >= len(self.sequence):
             raise IndexError(f"{self.sequence.path}: frame {i} of {len(self.sequence)}")
         fr = self.sequence.frame(i)
         p = self.foundation.cfg.patch_size
         H0, W0 = fr.rgb.shape[:2]
-        H, W = H0 // p * p, W0 // p * p
-        y0, x0 = (H0 - H) // 2, (W0 - W) // 2
-        if H == 0 or W == 0:
-            raise ValueError(f"{self.sequence.path}: frames of {W0}x{H0} are smaller than the "
-                             f"patch size {p}")
+        x0, y0, W, H = self.network_crop(H0, W0)
         rgb = fr.rgb[y0:y0 + H, x0:x0 + W].float()
         depth = fr.depth[y0:y0 + H, x0:x0 + W].float()
         valid = fr.depth_valid[y0:y0 + H, x0:x0 + W]

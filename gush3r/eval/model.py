@@ -1,0 +1,160 @@
+"""What an evaluation runs: a foundation model (or the oracle prior on it), the two decoders and
+the body model, and how a dataset frame becomes the prior's input.
+
+:class:`EvalModel` builds a fresh :class:`~gush3r.stream.StreamingReconstructor` per evaluation
+window, with either the foundation model itself as the prior (``oracle=False``) or an
+:class:`~gush3r.stream.OraclePrior` over the sequence's ground truth (``oracle=True``, the
+paper's "+GT" rows), and tells for every frame which crop of the dataset image the network saw
+(:class:`NetworkCrop`), so that ground-truth maps can be compared in the network's pixels.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+from gush3r.data.transforms import resize_nearest
+from gush3r.decoders import (
+    HumanDecoderConfig,
+    HumanGaussianDecoder,
+    SceneDecoderConfig,
+    SceneGaussianDecoder,
+)
+from gush3r.foundation.preprocess import PreparedFrame
+from gush3r.stream import OraclePrior, ReconstructorConfig, StreamingReconstructor
+
+__all__ = ["EvalModel", "NetworkCrop", "load_eval_model"]
+
+
+@dataclass(frozen=True)
+class NetworkCrop:
+    """How a ``source_size`` dataset image became the network image: resized to
+    ``resized_size`` then cropped at ``crop_box`` to ``size`` (all ``(height, width)``,
+    ``crop_box`` ``(left, top)``)."""
+
+    source_size: tuple[int, int]
+    resized_size: tuple[int, int]
+    crop_box: tuple[int, int]
+    size: tuple[int, int]
+
+    def apply(self, values: Tensor) -> Tensor:
+        """``(H0, W0)`` map (depth, mask) -> ``(H, W)`` in the network's pixels, nearest
+        pixel centre (no depth value or instance id is invented)."""
+        if values.ndim != 2 or tuple(values.shape) != self.source_size:
+            raise ValueError(f"NetworkCrop.apply: map of {tuple(values.shape)}, expected "
+                             f"{self.source_size}")
+        Hr, Wr = self.resized_size
+        v = resize_nearest(values, Wr, Hr)
+        x0, y0 = self.crop_box
+        H, W = self.size
+        return v[y0:y0 + H, x0:x0 + W]
+
+    def map_pixels(self, uv: Tensor) -> Tensor:
+        """``(N, 2)`` pixel positions ``(x, y)`` in the dataset image -> the network image's
+        (pixel centres at +0.5 in both)."""
+        H0, W0 = self.source_size
+        Hr, Wr = self.resized_size
+        scale = uv.new_tensor([Wr / W0, Hr / H0])
+        return uv * scale - uv.new_tensor(self.crop_box, dtype=uv.dtype)
+
+
+@dataclass
+class EvalModel:
+    """A model under evaluation.
+
+    Attributes:
+        foundation: a :class:`~gush3r.foundation.Human3R`.
+        scene_decoder, human_decoder: the decoders.
+        body_model: the body model of the foundation's body head (and of the oracle's bodies).
+        oracle: use :class:`~gush3r.stream.OraclePrior` (ground-truth geometry, cameras,
+            bodies and masks; the foundation gives tokens) instead of the foundation's own.
+        config: the reconstructor's settings.
+        name: the row label in result tables.
+    """
+
+    foundation: object
+    scene_decoder: SceneGaussianDecoder
+    human_decoder: HumanGaussianDecoder
+    body_model: object
+    oracle: bool = False
+    config: ReconstructorConfig = field(default_factory=ReconstructorConfig)
+    name: str = "gush3r"
+
+    def prior(self, sequence):
+        """The prior for ``sequence``: the foundation, or an oracle over the sequence."""
+        if self.oracle:
+            if not sequence.has_bodies and sequence.meta.num_people:
+                raise ValueError(f"{sequence.path}: the oracle prior needs body parameters")
+            return OraclePrior(sequence, self.foundation, self.body_model)
+        return self.foundation
+
+    def reconstructor(self, prior) -> StreamingReconstructor:
+        """A fresh reconstructor over ``prior``."""
+        return StreamingReconstructor(prior, self.scene_decoder, self.human_decoder, self.config,
+                                      body_model=self.body_model)
+
+    def prior_input(self, prior, sequence, i: int, rgb: Tensor | None = None
+                    ) -> tuple[object, NetworkCrop]:
+        """What ``prior.step`` takes for frame ``i`` and the crop the network sees.
+
+        Args:
+            rgb: the frame's ``(H, W, 3)`` image if already read.
+        """
+        if isinstance(prior, OraclePrior):
+            H0, W0 = sequence.meta.height, sequence.meta.width
+            x0, y0, W, H = prior.network_crop(H0, W0)
+            return i, NetworkCrop((H0, W0), (H0, W0), (x0, y0), (H, W))
+        if rgb is None:
+            rgb = sequence.frame(i).rgb
+        prep: PreparedFrame = prior.prepare(rgb)
+        return prep, NetworkCrop(prep.source_size, prep.resized_size, prep.crop_box, prep.size)
+
+
+def load_eval_model(model: str = "tiny", *, oracle: bool = False, body: str = "anny",
+                    smplx: str | None = None, device: str = "cpu", seed: int = 0,
+                    image_size: int | None = None) -> EvalModel:
+    """Build an :class:`EvalModel` from a command-line style description.
+
+    Args:
+        model: ``"tiny"`` (the tiny preset; random weights until trained ones ship), a preset
+            name (``672S``, ...; random weights), or a checkpoint path (an official Human3R
+            ``.pth`` or our ``.safetensors``; its body head is SMPL-X).
+        oracle: use the oracle prior (ground truth) on that model's tokens.
+        body: ``"anny"`` or ``"smplx"`` (with ``smplx`` the path of ``SMPLX_NEUTRAL.npz``).
+        device: ``"cpu"`` or ``"cuda"``.
+        seed: seeds the random initialisation of whatever has no trained weights.
+        image_size: the network image's long side (default: the preset's).
+    """
+    from gush3r.foundation import Human3R, StreamConfig
+    from gush3r.foundation.presets import PRESETS
+
+    torch.manual_seed(seed)
+    if body == "anny":
+        from gush3r.body import AnnyBody
+
+        body_model = AnnyBody()
+    elif body == "smplx":
+        from gush3r.body import SMPLXBody
+
+        body_model = SMPLXBody(smplx)
+    else:
+        raise ValueError(f"body must be 'anny' or 'smplx', got {body!r}")
+    stream = None if image_size is None else StreamConfig(image_size=image_size)
+    if model in PRESETS:
+        foundation = Human3R.from_preset(model, stream, body_model=body_model)
+        label = f"{model} (random weights)"
+    else:
+        path = Path(model)
+        if not path.is_file():
+            raise FileNotFoundError(f"--model {model}: neither a preset ({sorted(PRESETS)}) "
+                                    f"nor an existing checkpoint file")
+        foundation = Human3R.from_official(path, stream, body_model=body_model)
+        label = path.stem
+    foundation = foundation.to(device).eval()
+    sd = SceneGaussianDecoder(SceneDecoderConfig.for_foundation(foundation.cfg)).to(device).eval()
+    hd = HumanGaussianDecoder(HumanDecoderConfig.for_foundation(foundation.cfg)).to(device).eval()
+    name = f"gush3r {label}" + (" + GT prior" if oracle else "")
+    return EvalModel(foundation, sd, hd, body_model, oracle=oracle, name=name)
