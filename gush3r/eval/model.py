@@ -88,6 +88,9 @@ class EvalModel:
         if self.oracle:
             if not sequence.has_bodies and sequence.meta.num_people:
                 raise ValueError(f"{sequence.path}: the oracle prior needs body parameters")
+            if len(sequence) and not bool(sequence.frame(0).depth_valid.any()):
+                raise ValueError(f"{sequence.path}: the oracle prior needs ground-truth depth "
+                                 f"and this sequence has none (use the model's prior)")
             return OraclePrior(sequence, self.foundation, self.body_model)
         return self.foundation
 

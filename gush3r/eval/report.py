@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 
-__all__ = ["depth_table", "nvs_table", "speed_table", "table"]
+__all__ = ["depth_table", "geometry_table", "nvs_table", "speed_table", "table"]
 
 
 def _f(x, digits: int) -> str:
@@ -44,6 +44,19 @@ def depth_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def geometry_table(rows: list[dict]) -> str:
+    """The prior's cameras (ATE, RPE) and people (detection, MPJPE / PVE) per model row."""
+    lines = ["| Method | ATE (m) ↓ | RPE trans (m) ↓ | RPE rot (°) ↓ | recall ↑ | precision ↑ "
+             "| MPJPE (mm) ↓ | PVE (mm) ↓ | PA-MPJPE (mm) ↓ |", "|" + "---|" * 9]
+    for r in rows:
+        c, p = r.get("camera") or {}, r.get("people") or {}
+        lines.append(f"| {r['model']} | {_f(c.get('ate'), 3)} | {_f(c.get('rpe_trans'), 3)} | "
+                     f"{_f(c.get('rpe_rot_deg'), 2)} | {_f(p.get('recall'), 3)} | "
+                     f"{_f(p.get('precision'), 3)} | {_f(p.get('mpjpe'), 1)} | "
+                     f"{_f(p.get('pve'), 1)} | {_f(p.get('pa_mpjpe'), 1)} |")
+    return "\n".join(lines)
+
+
 def speed_table(rows: list[dict]) -> str:
     """Seconds per frame of each stage, frames/s and peak memory, per model row."""
     stages = list(rows[0]["seconds_per_frame"]) if rows else []
@@ -63,7 +76,9 @@ def table(protocol: str, rows: list[dict]) -> str:
         return (f"Held-out views ({v}-view input):\n\n{nvs_table(rows, 'target')}\n\n"
                 f"Input views:\n\n{nvs_table(rows, 'input')}\n")
     if protocol == "depth":
-        return depth_table(rows) + "\n"
+        return (f"Video depth ({rows[0]['settings']['align']} alignment per sequence):\n\n"
+                f"{depth_table(rows)}\n\nThe prior's cameras and people (same pass; people "
+                f"not scored for the oracle):\n\n{geometry_table(rows)}\n")
     if protocol == "speed":
         return speed_table(rows) + "\n"
     raise ValueError(f"unknown protocol {protocol!r}")
