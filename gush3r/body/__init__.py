@@ -1,8 +1,9 @@
-"""Parametric body models behind one interface, and skinning of Gaussians."""
+"""Parametric body models behind one interface (Anny, SMPL, SMPL-X), and skinning of Gaussians."""
 
 from gush3r.body.anny import AnnyBody
 from gush3r.body.base import BodyModel, BodyOutput, BodyParams, CanonicalBody
 from gush3r.body.skinning import skin_gaussians
+from gush3r.body.smpl import SMPLBody
 from gush3r.body.smplx import SMPLXBody
 
 __all__ = [
@@ -11,6 +12,7 @@ __all__ = [
     "BodyOutput",
     "BodyParams",
     "CanonicalBody",
+    "SMPLBody",
     "SMPLXBody",
     "skin_gaussians",
 ]

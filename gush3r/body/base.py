@@ -1,4 +1,4 @@
-"""The body-model interface shared by Anny and SMPL-X: parameters, outputs, protocol.
+"""The body-model interface shared by Anny, SMPL and SMPL-X: parameters, outputs, protocol.
 
 Frames and units: a body model works in its own canonical frame, Y-up, metres, the person
 facing +Z (the SMPL-X convention); :class:`BodyParams.translation` moves it in that frame.
@@ -26,11 +26,11 @@ class BodyParams:
     Attributes:
         rotations: ``(B, J, 3, 3)`` local joint rotations, root first (the model's joint
             order, :attr:`BodyModel.joint_names`).
-        shape: ``(B, S)`` shape coefficients: SMPL-X betas, or Anny's phenotype values in
-            ``[0, 1]``.
+        shape: ``(B, S)`` shape coefficients: SMPL / SMPL-X betas, or Anny's phenotype
+            values in ``[0, 1]``.
         expression: ``(B, E)`` expression coefficients; ``E`` may be 0.
         translation: ``(B, 3)`` translation of the root in the model frame, metres.
-        model: name of the body model the parameters belong to ("anny", "smplx").
+        model: name of the body model the parameters belong to ("anny", "smpl", "smplx").
     """
 
     rotations: Tensor
@@ -106,7 +106,7 @@ class CanonicalBody:
 
 @runtime_checkable
 class BodyModel(Protocol):
-    """A parametric body model (Anny, SMPL-X). All tensors batched, differentiable."""
+    """A parametric body model (Anny, SMPL, SMPL-X). All tensors batched, differentiable."""
 
     name: str
 
