@@ -314,3 +314,11 @@ def test_oracle_prior_without_depth_is_refused(tmp_path):
     m = load_eval_model("tiny", oracle=True, image_size=64)
     with pytest.raises(ValueError, match="needs ground-truth depth"):
         m.prior(Sequence(tmp_path / "nodepth"))
+
+
+def test_oracle_prior_with_another_body_model_is_refused(synth, monkeypatch):
+    _, seq = synth
+    m = load_eval_model("tiny", oracle=True, image_size=64)
+    monkeypatch.setattr(seq.meta, "body_model", "smpl")
+    with pytest.raises(ValueError, match="'smpl', with the model's body model, 'anny'"):
+        m.prior(seq)

@@ -58,7 +58,7 @@ VERSION = 1
 DEPTH_UNIT_M = 0.001
 """Depth PNGs hold z-depth in millimetres: 1..65535 -> 0.001..65.535 m, 0 = invalid."""
 
-BODY_MODELS = ("anny", "smplx")
+BODY_MODELS = ("anny", "smplx", "smpl")
 SPLITS = ("train", "val", "test")
 MAX_PEOPLE = 255
 _PNG_LEVEL = 3  # zlib level: PNG decoding speed does not depend on it, writing does
@@ -81,7 +81,7 @@ class SequenceMeta:
         width: image width in pixels.
         height: image height in pixels.
         fps: frame rate of the sequence.
-        body_model: ``"anny"``, ``"smplx"`` or ``None`` (no body parameters).
+        body_model: ``"anny"``, ``"smplx"``, ``"smpl"`` or ``None`` (no body parameters).
         num_people: number of people ``P`` (<= 255); 0 when there are none. Left 0 with
             ``person_ids`` given, it is set to ``len(person_ids)``.
         person_ids: ``P`` distinct non-negative ids, in the order of ``bodies.npz``'s first

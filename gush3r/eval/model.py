@@ -88,6 +88,12 @@ class EvalModel:
         if self.oracle:
             if not sequence.has_bodies and sequence.meta.num_people:
                 raise ValueError(f"{sequence.path}: the oracle prior needs body parameters")
+            ours = getattr(self.body_model, "name", None)
+            if sequence.has_bodies and sequence.meta.body_model != ours:
+                raise ValueError(f"{sequence.path}: the oracle prior poses the sequence's own "
+                                 f"bodies, which are {sequence.meta.body_model!r}, with the "
+                                 f"model's body model, {ours!r} (use the model's prior, or a "
+                                 f"model with a {sequence.meta.body_model!r} body)")
             if len(sequence) and not bool(sequence.frame(0).depth_valid.any()):
                 raise ValueError(f"{sequence.path}: the oracle prior needs ground-truth depth "
                                  f"and this sequence has none (use the model's prior)")
