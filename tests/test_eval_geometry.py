@@ -563,3 +563,19 @@ def test_package_exports():
 
     for name in ("video_depth_metrics", "aggregate_video_depth", "ate", "rpe", "match_people"):
         assert callable(getattr(E, name))
+
+
+def test_input_conversion_names_the_argument():
+    from gush3r.eval.inputs import as_float64, as_tensor
+
+    a = np.arange(6, dtype=np.float32).reshape(2, 3)
+    t = as_tensor(a, "a")
+    assert t.dtype == torch.float32 and np.shares_memory(t.numpy(), a)
+    assert as_float64(a, "a").dtype == torch.float64
+    with pytest.raises(TypeError, match="pred must be a torch.Tensor or numpy array, got list"):
+        as_tensor([1.0], "pred")
+    with pytest.raises(ValueError, match="mask must be real-valued"):
+        as_float64(torch.ones(2, dtype=torch.bool), "mask")
+    with pytest.raises(ValueError, match="gt has non-finite values"):
+        as_float64(torch.tensor([1.0, float("nan")]), "gt", finite=True)
+    assert torch.isnan(as_float64(torch.tensor([float("nan")]), "gt")).all()

@@ -56,6 +56,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from gush3r.eval.inputs import as_float64, as_tensor
+
 __all__ = [
     "DEFAULT_MAX_DEPTH",
     "DELTA_THRESHOLDS",
@@ -99,21 +101,8 @@ _ALIGNS = ("metric", "median", "scale", "scale_shift")
 # ---------------------------------------------------------------------- inputs
 
 
-def _as_f64(x: Tensor | np.ndarray, name: str) -> Tensor:
-    if isinstance(x, np.ndarray):
-        x = torch.from_numpy(x)
-    if not isinstance(x, Tensor):
-        raise TypeError(f"{name} must be a torch.Tensor or numpy array, got {type(x).__name__}")
-    if x.dtype == torch.bool or x.is_complex():
-        raise ValueError(f"{name} must be real-valued, got {x.dtype}")
-    return x.detach().to(torch.float64)
-
-
 def _as_mask(x: Tensor | np.ndarray, name: str, shape: torch.Size) -> Tensor:
-    if isinstance(x, np.ndarray):
-        x = torch.from_numpy(x)
-    if not isinstance(x, Tensor):
-        raise TypeError(f"{name} must be a torch.Tensor or numpy array, got {type(x).__name__}")
+    x = as_tensor(x, name)
     if x.shape != shape:
         raise ValueError(f"{name} has shape {tuple(x.shape)}, expected {tuple(shape)}")
     return x.detach().to(torch.bool)
@@ -142,8 +131,8 @@ def valid_depth_mask(
     Returns:
         ``(...)`` boolean mask.
     """
-    p = _as_f64(pred, "pred")
-    g = _as_f64(gt, "gt")
+    p = as_float64(pred, "pred")
+    g = as_float64(gt, "gt")
     if p.shape != g.shape:
         raise ValueError(f"pred {tuple(p.shape)} and gt {tuple(g.shape)} differ in shape")
     _check_max_depth(max_depth)
@@ -166,7 +155,7 @@ def _valid_pairs(
         raise ValueError(
             "gt has no valid pixel (need 0 < gt < max_depth, finite pred and gt, valid)"
         )
-    return _as_f64(pred, "pred")[mask], _as_f64(gt, "gt")[mask]
+    return as_float64(pred, "pred")[mask], as_float64(gt, "gt")[mask]
 
 
 # ---------------------------------------------------------------------- per-pixel metrics
@@ -343,8 +332,8 @@ def video_depth_metrics(
         ``abs_rel, sq_rel, rmse, log_rmse, delta_1.25, delta_1.25^2, delta_1.25^3`` (floats),
         ``scale, shift`` (the fitted alignment) and ``num_valid`` (int, the aggregation weight).
     """
-    p_all = _as_f64(pred, "pred")
-    g_all = _as_f64(gt, "gt")
+    p_all = as_float64(pred, "pred")
+    g_all = as_float64(gt, "gt")
     if p_all.ndim != 3:
         raise ValueError(f"pred must have shape (F, H, W), got {tuple(p_all.shape)}")
     if g_all.shape != p_all.shape:

@@ -54,6 +54,7 @@ import torch
 from torch import Tensor
 
 from gush3r.camera import apply_sim3, umeyama_sim3
+from gush3r.eval.inputs import as_float64
 
 __all__ = [
     "HEAD_RADIUS_FRACTION",
@@ -81,22 +82,9 @@ M_TO_MM = 1000.0
 Reduction = Literal["mean", "none"]
 
 
-def _as_f64(x: Tensor | np.ndarray, name: str) -> Tensor:
-    if isinstance(x, np.ndarray):
-        x = torch.from_numpy(x)
-    if not isinstance(x, Tensor):
-        raise TypeError(f"{name} must be a torch.Tensor or numpy array, got {type(x).__name__}")
-    if x.dtype == torch.bool or x.is_complex():
-        raise ValueError(f"{name} must be real-valued, got {x.dtype}")
-    x = x.detach().to(torch.float64)
-    if not bool(torch.isfinite(x).all()):
-        raise ValueError(f"{name} has non-finite values")
-    return x
-
-
 def _points(x: Tensor | np.ndarray, name: str, dim: int) -> Tensor:
     """``(N, dim)`` points; an empty list of points may come as shape ``(0,)``."""
-    t = _as_f64(x, name)
+    t = as_float64(x, name, finite=True)
     if t.ndim == 1 and t.numel() == 0:
         t = t.reshape(0, dim)
     if t.ndim != 2 or t.shape[1] != dim:
@@ -183,8 +171,8 @@ def keypoint_box_iou(pred_kp: Tensor | np.ndarray, gt_kp: Tensor | np.ndarray) -
     Returns:
         ``(P, G)`` IoU.
     """
-    p = _as_f64(pred_kp, "pred_kp")
-    g = _as_f64(gt_kp, "gt_kp")
+    p = as_float64(pred_kp, "pred_kp", finite=True)
+    g = as_float64(gt_kp, "gt_kp", finite=True)
     for name, x in (("pred_kp", p), ("gt_kp", g)):
         if x.ndim != 3 or x.shape[-1] != 2 or x.shape[1] == 0:
             raise ValueError(f"{name} must have shape (N, J, 2), J >= 1, got {tuple(x.shape)}")
@@ -213,10 +201,10 @@ def match_people_keypoints(
     Returns:
         ``[(i, j), ...]`` sorted by ``j``.
     """
-    g = _as_f64(gt_kp, "gt_kp")
+    g = as_float64(gt_kp, "gt_kp", finite=True)
     if g.ndim != 3 or g.shape[-1] != 2 or g.shape[1] == 0:
         raise ValueError(f"gt_kp must have shape (G, J, 2), J >= 1, got {tuple(g.shape)}")
-    p = _as_f64(pred_kp, "pred_kp")
+    p = as_float64(pred_kp, "pred_kp", finite=True)
     if p.numel() == 0 and p.ndim < 3:
         p = p.reshape(0, g.shape[1], 2)
     if p.ndim != 3 or p.shape[-1] != 2 or p.shape[1] < g.shape[1]:
@@ -308,8 +296,8 @@ def detection_metrics(
 
 
 def _bodies(pred: Tensor | np.ndarray, gt: Tensor | np.ndarray, names: tuple[str, str]):
-    p = _as_f64(pred, names[0])
-    g = _as_f64(gt, names[1])
+    p = as_float64(pred, names[0], finite=True)
+    g = as_float64(gt, names[1], finite=True)
     if p.ndim != 3 or p.shape[-1] != 3 or p.shape[0] == 0 or p.shape[1] == 0:
         raise ValueError(f"{names[0]} must have shape (N, J, 3), N, J >= 1, got {tuple(p.shape)}")
     if g.shape != p.shape:

@@ -35,6 +35,7 @@ import torch
 from torch import Tensor
 
 from gush3r.camera import ORTHONORMAL_ATOL, apply_sim3, umeyama_sim3
+from gush3r.eval.inputs import as_tensor
 
 __all__ = [
     "TrajectoryAlign",
@@ -51,10 +52,7 @@ _ALIGNS = ("sim3", "se3", "none")
 
 
 def _as_poses(x: Tensor | np.ndarray, name: str) -> Tensor:
-    if isinstance(x, np.ndarray):
-        x = torch.from_numpy(x)
-    if not isinstance(x, Tensor):
-        raise TypeError(f"{name} must be a torch.Tensor or numpy array, got {type(x).__name__}")
+    x = as_tensor(x, name)
     if x.ndim != 3 or x.shape[-2:] != (4, 4):
         raise ValueError(f"{name} must have shape (F, 4, 4), got {tuple(x.shape)}")
     if not (x.is_floating_point() or x.dtype in (torch.int32, torch.int64)):
