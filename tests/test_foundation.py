@@ -21,15 +21,7 @@ from gush3r.foundation import (
     preset,
 )
 from gush3r.foundation.checkpoint import parse_model_string, save_safetensors
-from gush3r.foundation.decoder import state_positions, ttt3r_gate
-from gush3r.foundation.focal import estimate_focal, intrinsics
-from gush3r.foundation.heads.activations import (
-    exp_radial,
-    pose_activation,
-    pose_to_c2w,
-    rot6d_to_matrix,
-)
-from gush3r.foundation.human import (
+from gush3r.foundation.detection import (
     TrackMemory,
     assign_ids,
     head_patch,
@@ -37,7 +29,15 @@ from gush3r.foundation.human import (
     mhmr_to_image,
     nms,
 )
+from gush3r.foundation.focal import estimate_focal, intrinsics
+from gush3r.foundation.heads.activations import (
+    exp_radial,
+    pose_activation,
+    pose_to_c2w,
+    rot6d_to_matrix,
+)
 from gush3r.foundation.preprocess import mhmr_mask_to_image, pad_to_square
+from gush3r.foundation.recurrent import state_positions, ttt3r_gate
 from gush3r.foundation.rope import RoPE2D, rope_2d
 
 
@@ -503,12 +503,12 @@ def test_extreme_aspect_ratio_is_a_clear_error():
 
 
 def test_unusable_focal_estimates_fall_back(tiny, monkeypatch):
-    import gush3r.foundation.streaming as streaming
+    import gush3r.foundation.human3r as human3r
 
     m = Human3R(tiny.cfg, StreamConfig(image_size=128, focal="mean")).eval()
     m.load_state_dict(tiny.state_dict())
     values = iter([float("nan"), -3.0, 150.0])
-    monkeypatch.setattr(streaming, "estimate_focal", lambda pts: torch.tensor([next(values)]))
+    monkeypatch.setattr(human3r, "estimate_focal", lambda pts: torch.tensor([next(values)]))
     s, fs = None, []
     for f in _frames(3, seed=5):
         p, s = m.step(f, s)

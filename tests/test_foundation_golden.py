@@ -18,7 +18,7 @@ import pytest
 import torch
 
 from gush3r.foundation import Human3R, Human3RConfig, Human3RNet, PreparedFrame, StreamConfig
-from gush3r.foundation.human import TrackMemory, assign_ids
+from gush3r.foundation.detection import TrackMemory, assign_ids
 from gush3r.foundation.preprocess import prepare_frame
 from gush3r.foundation.presets import preset
 
@@ -179,7 +179,7 @@ def _compare_view(r, ids, extra, out, i):
                     "pose_pos": -torch.ones(1, 1, 2, dtype=torch.int64),
                     "state_pos": None}[k]
             if k == "state_pos":
-                from gush3r.foundation.decoder import state_positions
+                from gush3r.foundation.recurrent import state_positions
                 ours = state_positions(r.state_in.shape[1], 1)
             assert torch.equal(ours.long(), out[k].long()), f"view {i} {k}"
     if "pose_retrieved" in out:

@@ -12,6 +12,10 @@ We never ``eval`` the constructor string: its keyword arguments are read with :m
 dropped), floating tensors are cast to float32, and the state dict is loaded **strictly**: every
 missing, unexpected or mis-shaped entry is reported in one message (the official loader uses
 ``strict=False`` and silently keeps random weights for missing keys).
+
+:func:`read_checkpoint` gives a file's layout and state dict and :func:`materialize` loads them
+into a network the caller builds; ``Human3R.from_official`` (:mod:`gush3r.foundation.human3r`)
+builds itself from them, so this module never imports the streaming model.
 """
 
 from __future__ import annotations
@@ -23,13 +27,19 @@ import math
 import os
 import pickle
 import warnings
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import torch
 from torch import Tensor
 
 from gush3r.foundation.config import Human3RConfig
+from gush3r.foundation.model import Human3RNet
+from gush3r.foundation.presets import PRESETS
+from gush3r.foundation.presets import preset as get_preset
+
+Net = TypeVar("Net", bound=Human3RNet)
 
 SAFETENSORS_FORMAT = "gush3r-human3r-v1"
 
@@ -248,9 +258,8 @@ def _with_aliases(model: torch.nn.Module, sd: dict[str, Tensor]) -> dict[str, Te
 # -- public entry points ----------------------------------------------------------------------
 def config_for(sd: dict[str, Tensor], model_string: str | None, preset: str | None,
                source: str) -> Human3RConfig:
-    from gush3r.foundation.presets import PRESETS
-    from gush3r.foundation.presets import preset as get_preset
-
+    """The layout of an official checkpoint: ``preset`` if given, else the constructor string's,
+    else the one preset whose shapes match the state dict."""
     if preset is not None:
         return get_preset(preset)
     if model_string is not None:
@@ -259,8 +268,6 @@ def config_for(sd: dict[str, Tensor], model_string: str | None, preset: str | No
         except ValueError as e:
             raise CheckpointError(f"{source}: {e}") from None
     # no config stored: the preset whose layout matches the shapes, if exactly one does
-    from gush3r.foundation.model import Human3RNet
-
     matches = []
     for name, cfg in PRESETS.items():
         with torch.device("meta"):
@@ -279,38 +286,41 @@ def config_for(sd: dict[str, Tensor], model_string: str | None, preset: str | No
                           "say which with preset=")
 
 
-def load_official(path: str | os.PathLike, *, cls=None, stream=None, body_model=None,
-                  preset: str | None = None, map_location: str | torch.device = "cpu"):
-    """Build a :class:`~gush3r.foundation.streaming.Human3R` from an official ``.pth`` or a
-    converted ``.safetensors`` file, loading every weight strictly.
+def read_checkpoint(path: str | os.PathLike, *, preset: str | None = None
+                    ) -> tuple[Human3RConfig, dict[str, Tensor]]:
+    """The layout and the state dict of an official ``.pth`` or a converted ``.safetensors``.
 
     Args:
         path: the checkpoint.
         preset: the layout to use when the file has no config (or to override it).
+
+    Raises:
+        CheckpointError: missing, unreadable or foreign files, or no layout found.
     """
-    if cls is None:
-        from gush3r.foundation.streaming import Human3R as cls  # noqa: N813
     p = Path(path)
-    source = str(p)
     if p.suffix == ".safetensors":
         sd, cfg = read_safetensors(p)
         if preset is not None:
-            from gush3r.foundation.presets import preset as get_preset
-
             cfg = get_preset(preset)
-    else:
-        sd, model_string = read_official(p)
-        cfg = config_for(sd, model_string, preset, source)
+        return cfg, sd
+    sd, model_string = read_official(p)
+    return config_for(sd, model_string, preset, str(p)), sd
+
+
+def materialize(make: Callable[[], Net], sd: dict[str, Tensor], source: str,
+                map_location: str | torch.device = "cpu") -> Net:
+    """Build a network with ``make()`` on the meta device (no random initialisation), allocate
+    it on ``map_location`` and load ``sd`` into it strictly.
+
+    Raises:
+        CheckpointError: listing every missing, unexpected and mis-shaped key.
+    """
     with torch.device("meta"):
-        model = cls(cfg, stream, None)
+        model = make()
     model = model.to_empty(device=map_location)
     load_state_dict_strict(model, sd, source)
-    # non-persistent buffers are not in the file: recompute them on the real device
-    model._imagenet_mean.copy_(torch.tensor((0.485, 0.456, 0.406)).view(1, 3, 1, 1))
-    model._imagenet_std.copy_(torch.tensor((0.229, 0.224, 0.225)).view(1, 3, 1, 1))
-    if body_model is not None:
-        model.set_body_model(body_model)
-    return model.eval()
+    model.reset_constant_buffers()  # non-persistent: not in the file
+    return model
 
 
 def save_safetensors(model, path: str | os.PathLike) -> Path:
@@ -364,5 +374,6 @@ def _safetensors_metadata(raw: bytes) -> dict[str, str]:
 def convert_official(src: str | os.PathLike, dst: str | os.PathLike, *,
                      preset: str | None = None) -> Path:
     """Official ``.pth`` -> safetensors (loads strictly first, so a bad file fails here)."""
-    model = load_official(src, preset=preset)
+    cfg, sd = read_checkpoint(src, preset=preset)
+    model = materialize(lambda: Human3RNet(cfg), sd, str(src))
     return save_safetensors(model, dst)

@@ -3,7 +3,7 @@
 :class:`Human3RNet` holds every parameter under the official state-dict names and computes one
 frame from explicit recurrent inputs (:meth:`Human3RNet.forward_frame`). The streaming API on
 top (preprocessing, tracking, resets, pose chaining, focal estimation) is
-:class:`gush3r.foundation.streaming.Human3R`.
+:class:`gush3r.foundation.human3r.Human3R`.
 """
 
 from __future__ import annotations
@@ -15,22 +15,22 @@ from torch import Tensor, nn
 
 from gush3r.foundation.blocks import DecoderBlock, EncoderBlock, LayerNorm6, Linear, PatchEmbed
 from gush3r.foundation.config import Human3RConfig
-from gush3r.foundation.decoder import (
-    DecoderOutput,
-    PoseMemory,
-    run_decoders,
-    state_positions,
-    ttt3r_gate,
-)
-from gush3r.foundation.dinov2 import DinoV2Backbone
-from gush3r.foundation.heads.downstream import BodyOutputs, DenseOutputs, DownstreamHead
-from gush3r.foundation.human import (
+from gush3r.foundation.detection import (
     Detections,
     detect,
     head_location,
     head_patch,
     mhmr_to_image,
     nms,
+)
+from gush3r.foundation.dinov2 import DinoV2Backbone
+from gush3r.foundation.heads.downstream import BodyOutputs, DenseOutputs, DownstreamHead
+from gush3r.foundation.recurrent import (
+    DecoderOutput,
+    PoseMemory,
+    run_decoders,
+    state_positions,
+    ttt3r_gate,
 )
 from gush3r.foundation.rope import RoPE2D
 
@@ -39,7 +39,7 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
 @dataclass
-class FrameResult:
+class NetOutputs:
     """Everything one frame computes (batch B = 1 when humans are involved).
 
     Shapes: ``N = h*w`` CUT3R tokens, ``n*n`` DINOv2 cells, ``K`` humans, ``S`` state tokens,
@@ -173,6 +173,13 @@ class Human3RNet(nn.Module):
         self.register_buffer("_imagenet_std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1),
                              persistent=False)
 
+    def reset_constant_buffers(self) -> None:
+        """Refill the non-persistent buffers (the ImageNet normalisation). No state dict holds
+        them, so a model built on the meta device and allocated with ``to_empty`` needs this."""
+        with torch.no_grad():
+            self._imagenet_mean.copy_(torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1))
+            self._imagenet_std.copy_(torch.tensor(IMAGENET_STD).view(1, 3, 1, 1))
+
     # -- pieces -------------------------------------------------------------------------------
     def encode(self, img: Tensor) -> tuple[Tensor, Tensor]:
         """img ``(B, 3, H, W)`` in [-1, 1] -> tokens ``(B, N, enc_dim)``, positions
@@ -196,7 +203,7 @@ class Human3RNet(nn.Module):
     # -- one frame ----------------------------------------------------------------------------
     def forward_frame(self, img: Tensor, img_mhmr: Tensor, state: Tensor, mem: Tensor, *,
                       fresh: bool, use_ttt3r: bool = True, update: bool = True,
-                      with_features: bool = False, full_logits: bool = False) -> FrameResult:
+                      with_features: bool = False, full_logits: bool = False) -> NetOutputs:
         """Run one frame.
 
         Args:
@@ -279,7 +286,7 @@ class Human3RNet(nn.Module):
             g = u
         state_out = dec.state * g + state * (1 - g)
         mem_out = mem_new * u + mem * (1 - u)
-        return FrameResult(
+        return NetOutputs(
             enc_feat=enc_feat, enc_pos=enc_pos, dino_feat=dino, det_scores_raw=raw_scores,
             det_scores=scores, mask=mask, detections=dets, head_loc=loc,
             head_rc=torch.stack((prow, pcol), dim=-1), dino_tokens=dino_tok[None],

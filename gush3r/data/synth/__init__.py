@@ -10,8 +10,8 @@ metric z-depth, instance masks, cameras, Anny parameters with ``model_to_world``
 - :mod:`.appearance`: phenotypes, body parts, clothing; :mod:`.walkcycle`: anny's walk cycle
   file; :mod:`.rig`, :mod:`.gait`: retargeting it with two-bone IK; :mod:`.motion`: paths and
   behaviours; :mod:`.cameras`: camera paths;
-- :mod:`.raycast`: Embree ray casting; :mod:`.shading`: Lambert shading; :mod:`.render`: one
-  frame; :mod:`.generator`: planning, rendering and writing sequences.
+- :mod:`.raycast`: Embree ray casting; :mod:`.shading`: Lambert shading; :mod:`.imaging`: one
+  frame (colour, depth, ids); :mod:`.generator`: planning, rendering and writing sequences.
 """
 
 from gush3r.data.synth.generator import (

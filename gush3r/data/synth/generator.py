@@ -25,8 +25,8 @@ from gush3r.data.sequence import FrameBody, Sequence, SequenceMeta, SequenceWrit
 from gush3r.data.synth.appearance import Appearance, random_appearance
 from gush3r.data.synth.cameras import CameraTrack, random_camera
 from gush3r.data.synth.gait import Gait
+from gush3r.data.synth.imaging import FrameRenderer, PersonMesh
 from gush3r.data.synth.motion import PersonMotion, random_motion
-from gush3r.data.synth.render import FrameRenderer, PersonMesh
 from gush3r.data.synth.rig import BodyRig
 from gush3r.data.synth.scene import StaticScene, TriMesh, random_scene
 from gush3r.data.synth.shading import Lighting

@@ -1,4 +1,4 @@
-"""Rendering one frame: colour, z-depth and instance ids by ray casting.
+"""Imaging one frame: colour, z-depth and instance ids by ray casting.
 
 Rays start at the camera centre through pixel sample points (pixel centres at ``+0.5``);
 their camera-frame directions have ``z = 1``, so Embree's hit parameter is the z-depth along

@@ -13,6 +13,7 @@ focal statistics. Its size does not depend on the number of frames seen.
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass, field, replace
 from typing import Literal
 
@@ -20,11 +21,12 @@ import torch
 from torch import Tensor
 
 from gush3r.body.base import BodyParams
+from gush3r.foundation.checkpoint import materialize, read_checkpoint
 from gush3r.foundation.config import Human3RConfig
+from gush3r.foundation.detection import TrackMemory, assign_ids, mhmr_to_image
 from gush3r.foundation.focal import estimate_focal, intrinsics
 from gush3r.foundation.heads.activations import pose_to_c2w
-from gush3r.foundation.human import TrackMemory, assign_ids, mhmr_to_image
-from gush3r.foundation.model import FrameResult, Human3RNet
+from gush3r.foundation.model import Human3RNet, NetOutputs
 from gush3r.foundation.preprocess import PreparedFrame, mhmr_mask_to_image, prepare_frame
 from gush3r.foundation.prior import HumanPriors, PriorFrame
 
@@ -137,13 +139,25 @@ class Human3R(Human3RNet):
         return model.eval()
 
     @classmethod
-    def from_official(cls, path, stream: StreamConfig | None = None, body_model=None,
-                      **kw) -> "Human3R":
-        """Load an official Human3R checkpoint (``.pth``) or our converted ``.safetensors``;
-        see :func:`gush3r.foundation.checkpoint.load_official`."""
-        from gush3r.foundation.checkpoint import load_official
+    def from_official(cls, path: str | os.PathLike, stream: StreamConfig | None = None,
+                      body_model=None, *, preset: str | None = None,
+                      map_location: str | torch.device = "cpu") -> "Human3R":
+        """Load an official Human3R checkpoint (``.pth``) or our converted ``.safetensors``,
+        every weight strictly (see :mod:`gush3r.foundation.checkpoint`).
 
-        return load_official(path, cls=cls, stream=stream, body_model=body_model, **kw)
+        Args:
+            path: the checkpoint.
+            preset: the layout to use when the file has no config (or to override it).
+            map_location: the device the weights are loaded on.
+
+        Raises:
+            CheckpointError: unreadable files, or weights that do not fit the layout.
+        """
+        cfg, sd = read_checkpoint(path, preset=preset)
+        model = materialize(lambda: cls(cfg, stream, None), sd, str(path), map_location)
+        if body_model is not None:
+            model.set_body_model(body_model)
+        return model.eval()
 
     def set_body_model(self, body_model) -> None:
         """Attach the body model that turns body-head outputs into meshes (not moved by
@@ -239,7 +253,7 @@ class Human3R(Human3RNet):
                             focal_first=f_first, focal_sum=f_sum, focal_count=f_count)
         return prior, new_state
 
-    def _track(self, tracks: TrackMemory, r: FrameResult):
+    def _track(self, tracks: TrackMemory, r: NetOutputs):
         cfg = self.cfg
         ids, tracks, log_assign = assign_ids(tracks, r.human_tokens_out, dustbin=cfg.match_dustbin,
                                              iters=cfg.match_iters,
@@ -249,7 +263,7 @@ class Human3R(Human3RNet):
             tracks = TrackMemory(tracks.tokens[:, :cap], tracks.ids[:, :cap], tracks.max_id)
         return ids, tracks, log_assign
 
-    def _prior(self, prep: PreparedFrame, r: FrameResult, ids: Tensor, c2w: Tensor,
+    def _prior(self, prep: PreparedFrame, r: NetOutputs, ids: Tensor, c2w: Tensor,
                base: Tensor, focal: float, index: int, reset: bool) -> PriorFrame:
         cfg = self.cfg
         H, W = prep.size
@@ -269,7 +283,7 @@ class Human3R(Human3RNet):
             c2w=c2w[None], K=K, humans=humans, human_mask=mask,
             detection_scores=r.det_scores[..., 0], reset_after=reset)
 
-    def _humans(self, r: FrameResult, ids: Tensor, c2w: Tensor, H: int, W: int) -> HumanPriors:
+    def _humans(self, r: NetOutputs, ids: Tensor, c2w: Tensor, H: int, W: int) -> HumanPriors:
         cfg = self.cfg
         k = r.n_humans
         dd, bd = cfg.dec_dim, cfg.dino_dim
@@ -308,3 +322,11 @@ class Human3R(Human3RNet):
         return BodyParams(rotations=rotations, shape=shape.clamp(0.0, 1.0),
                           expression=expression, translation=transl, model="anny")
 
+
+def load_official(path: str | os.PathLike, *, stream: StreamConfig | None = None,
+                  body_model=None, preset: str | None = None,
+                  map_location: str | torch.device = "cpu") -> Human3R:
+    """:meth:`Human3R.from_official` as a function: a :class:`Human3R` from an official ``.pth``
+    or a converted ``.safetensors`` file, every weight loaded strictly."""
+    return Human3R.from_official(path, stream, body_model, preset=preset,
+                                 map_location=map_location)
