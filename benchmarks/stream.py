@@ -68,6 +68,27 @@ def naive_merge(voxels: dict, g: Gaussians, conf: torch.Tensor, voxel_size: floa
         v["sh"] = [a + w * b for a, b in zip(v["sh"], sh[i], strict=True)]
 
 
+def plot_memory(memory: list[tuple[int, float, float]], path: Path) -> None:
+    """A PNG line plot of process RSS (blue) and the reconstruction's bytes (orange) in MB
+    against the frame index, each on its own scale from 0 (PIL only)."""
+    from PIL import Image, ImageDraw
+
+    W, H, pad = 720, 360, 40
+    img = Image.new("RGB", (W, H), "white")
+    d = ImageDraw.Draw(img)
+    d.rectangle([pad, pad, W - pad, H - pad], outline="black")
+    n = max(f for f, _, _ in memory)
+    for col, k, name in (((31, 119, 180), 1, "RSS"), ((255, 127, 14), 2, "reconstruction")):
+        top = max(m[k] for m in memory) * 1.1 or 1.0
+        pts = [(pad + (W - 2 * pad) * m[0] / n, H - pad - (H - 2 * pad) * m[k] / top)
+               for m in memory]
+        d.line(pts, fill=col, width=2)
+        d.text((pad + 5, pad + 5 + 14 * (k - 1)), f"{name}: max {top / 1.1:.1f} MB", fill=col)
+    d.text((W // 2 - 40, H - pad + 10), f"frame (1..{n})", fill="black")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    img.save(path)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--frames", type=int, default=40)
@@ -78,6 +99,9 @@ def main(argv=None) -> int:
     ap.add_argument("--baseline-frames", type=int, default=5)
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--seed", type=int, default=5)
+    ap.add_argument("--save-every", type=int, default=20,
+                    help="save the result every N frames into a temporary folder (0: never; "
+                         "frames then stay in memory)")
     args = ap.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -109,18 +133,21 @@ def main(argv=None) -> int:
     prior = OraclePrior(seq, model, body) if args.prior == "oracle" else model
     sd = SceneGaussianDecoder(SceneDecoderConfig.for_foundation(model.cfg))
     hd = HumanGaussianDecoder(HumanDecoderConfig.for_foundation(model.cfg))
+    out_dir = Path(tmp.name) / "result" if args.save_every else None
     rec = StreamingReconstructor(prior, sd, hd, ReconstructorConfig(voxel_size=args.voxel),
+                                 out=out_dir, save_every=args.save_every,
                                  body_model=body)
     st = StageTimer()
     st.wrap(prior, "step", "prior")
     st.wrap(sd, "forward", "scene decoder")
     st.wrap(rec, "_scene_keep", "filter+merge")
-    st.wrap(rec.scene_map, "merge", "filter+merge")
-    st.wrap(rec, "_humans", "humans")
-    st.wrap(rec, "_pose", "humans")
+    st.wrap(rec.reconstruction.scene_map, "merge", "filter+merge")
+    st.wrap(rec, "track", "humans")
+    st.wrap(rec.human_decoder, "forward", "humans")
+    st.wrap(rec, "pose", "humans")
     per_frame: list[dict[str, float]] = []
     marks = sorted({1, 5, args.frames // 4, args.frames // 2, args.frames})
-    rows, merged = [], []
+    rows, merged, memory = [], [], []
     for i in range(args.frames):
         frame = i if args.prior == "oracle" else seq.read_rgb(i)
         with st.frame() as times:
@@ -130,13 +157,14 @@ def main(argv=None) -> int:
                 r_out = rec.render(r.camera, i)  # noqa: F841
             times["render"] = time.perf_counter() - t2
         per_frame.append(dict(st.times))
+        memory.append((i + 1, current_rss_mb(), rec.reconstruction.nbytes() / 2**20))
         if i < args.baseline_frames:
             keep = rec._scene_keep(r.prior, r.camera)
             pix = sd(r.prior)
             merged.append((pix.select(keep).detach(), r.prior.conf_world[0][keep]))
         if i + 1 in marks:
-            rows.append((i + 1, r.scene.num, rec.scene_map.nbytes() / 2**20, current_rss_mb(),
-                         len(r.humans)))
+            rows.append((i + 1, r.scene.num, rec.reconstruction.scene_map.nbytes() / 2**20,
+                         rec.reconstruction.nbytes() / 2**20, current_rss_mb(), len(r.humans)))
     # rescan the merge's share of "filter+merge" on the saved frames, ours vs the baseline
     ours_t, base_t = [], []
     m = SceneMap(SceneMapConfig(args.voxel), sd.cfg.sh_degree)
@@ -162,10 +190,15 @@ def main(argv=None) -> int:
     o, b = statistics.median(ours_t), statistics.median(base_t)
     print(f"| {o:.5f} | {b:.4f} | {b / o:.0f}x |")
     print("\nscene size and memory against the frame index:")
-    print("| frame | scene Gaussians | map MB | process RSS MB | people |")
-    print("|---|---|---|---|---|")
-    for f, n, mb, rss, k in rows:
-        print(f"| {f} | {n} | {mb:.2f} | {rss:.0f} | {k} |")
+    print("| frame | scene Gaussians | map MB | reconstruction MB | process RSS MB | people |")
+    print("|---|---|---|---|---|---|")
+    for f, n, mb, rb, rss, k in rows:
+        print(f"| {f} | {n} | {mb:.2f} | {rb:.2f} | {rss:.0f} | {k} |")
+    plot = Path(__file__).resolve().parent / "results" / "stream_memory.png"
+    plot_memory(memory, plot)
+    print(f"\nmemory against the frame index: {plot}"
+          + (f" (saving every {args.save_every} frames)" if args.save_every else
+             " (no --save-every: frames stay in memory)"))
     tmp.cleanup()
     return 0
 

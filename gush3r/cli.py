@@ -234,14 +234,30 @@ def _sequence_info(path: Path) -> None:
         print(f"  source: {m.source}")
 
 
-@_command("info", help="describe a 3DGS PLY file or a sequence folder")
+def _reconstruction_info(path: Path) -> None:
+    from gush3r.stream.reconstruction import reconstruction_info
+
+    r = reconstruction_info(path)
+    state = "complete" if r["complete"] else "incomplete (an interrupted or running stream)"
+    print(f"{path}: gush3r reconstruction, {r['frames']} frames, {state}")
+    print(f"  {r['scene_gaussians']} scene Gaussians, {r['tracks']} tracks (body model "
+          f"{r['body_model'] or 'none'}), SH degree {r['sh_degree']}, "
+          f"{r['bytes'] / 1e6:.1f} MB on disk" + (", posed PLYs" if r["posed_ply"] else ""))
+
+
+@_command("info", help="describe a 3DGS PLY file, a sequence folder or a reconstruction")
 def info(
-    path: Annotated[str, typer.Argument(help="a .ply file or a sequence folder (meta.json)")],
+    path: Annotated[str, typer.Argument(
+        help="a .ply file, a sequence folder (meta.json) or a reconstruction (manifest.json)")],
 ) -> int:
     p = Path(path)
     if p.is_dir():
+        if (p / "manifest.json").is_file():
+            _reconstruction_info(p)
+            return 0
         if not (p / "meta.json").is_file():
-            raise FileNotFoundError(f"{p} is a folder without meta.json, not a gush3r sequence")
+            raise FileNotFoundError(f"{p} is a folder without meta.json or manifest.json: "
+                                    "neither a gush3r sequence nor a reconstruction")
         _sequence_info(p)
         return 0
     from gush3r.io.ply import load_ply

@@ -278,13 +278,13 @@ def _reconstructor(tiny, seq, body):
 
 def test_reconstructor_end_to_end(tiny, synth_seq, tmp_path):
     from gush3r.io.ply import load_ply
-    from gush3r.stream import StreamingReconstructor
+    from gush3r.stream import Reconstruction
 
     seq, body = synth_seq
     rec = _reconstructor(tiny, seq, body)
     results = [rec.step(i) for i in range(len(seq))]
     r = results[-1]
-    assert r.scene.num == len(rec.scene_map) > 1000
+    assert r.scene.num == len(rec.reconstruction.scene_map) > 1000
     assert r.track_ids and set(r.humans) == set(r.track_ids)
     for k, tid in enumerate(r.track_ids):
         g = r.humans[tid]
@@ -302,18 +302,20 @@ def test_reconstructor_end_to_end(tiny, synth_seq, tmp_path):
     saved = rec.save(tmp_path / "rec")
     assert load_ply(saved / "scene.ply").num == r.scene.num
     for tid in r.humans:
-        assert load_ply(saved / "humans" / f"frame_000005_track_{tid}.ply").num == body.num_vertices
-    assert set(StreamingReconstructor.load(saved).humans_at(5)) == set(r.humans)
-    loaded = StreamingReconstructor.load(saved, body_model=body)
+        assert load_ply(saved / "humans" / f"track_{tid}.ply").num == body.num_vertices
+    assert not (saved / "humans" / "posed").exists()  # posed PLYs only on request
+    assert set(Reconstruction.load(saved).humans_at(5)) == set(r.humans)  # builds its Anny
+    loaded = Reconstruction.load(saved, body_model=body)
     torch.testing.assert_close(loaded.scene_gaussians().means, r.scene.means)
     for tid, g in loaded.humans_at(5).items():
         torch.testing.assert_close(g.means, r.humans[tid].means, atol=1e-5, rtol=0)
     # re-posing with other body parameters moves the person
     tid = r.track_ids[0]
-    b = rec.frames[5]["humans"][0].body
+    b = rec.reconstruction.frame(5).humans[0].body
     moved = type(b)(b.rotations, b.shape, b.expression, b.translation + 0.5, b.model)
     g2 = rec.humans_at(5, {tid: moved})[tid]
-    shift = rec.frames[5]["humans"][0].c2w[:3, :3] @ torch.full((3,), 0.5).to(g2.means)
+    R = rec.reconstruction.camera(5).c2w[:3, :3].to(g2.means)
+    shift = R @ torch.full((3,), 0.5).to(g2.means)
     torch.testing.assert_close(g2.means - rec.humans_at(5)[tid].means,
                                shift.expand_as(g2.means), atol=1e-4, rtol=0)
 

@@ -64,6 +64,16 @@ class BodyParams:
     def num_joints(self) -> int:
         return self.rotations.shape[1]
 
+    def select(self, index: int | slice) -> BodyParams:
+        """The bodies at ``index`` of the batch (an int keeps a batch of 1)."""
+        sl = slice(index, index + 1) if isinstance(index, int) else index
+        return BodyParams(self.rotations[sl], self.shape[sl], self.expression[sl],
+                          self.translation[sl], self.model)
+
+    def detach(self) -> BodyParams:
+        return BodyParams(self.rotations.detach(), self.shape.detach(),
+                          self.expression.detach(), self.translation.detach(), self.model)
+
     def to(self, device=None, dtype=None) -> BodyParams:
         return BodyParams(*(getattr(self, f).to(device=device, dtype=dtype)
                             for f in ("rotations", "shape", "expression", "translation")),

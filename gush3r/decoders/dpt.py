@@ -23,6 +23,9 @@ class DPTFeatureDecoder(nn.Module):
         super().__init__()
         self.dpt = DPTHead(out_dim, token_dims, feature_dim=feature_dim, last_dim=out_dim,
                            layer_dims=layer_dims, patch_size=patch_size)
+        # the coarsest fusion block has no skip input, so its skip unit never runs (the
+        # foundation's heads keep it for the official state dict; a decoder has no use for it)
+        self.dpt.scratch.refinenet4.resConfUnit1 = None
 
     def forward(self, layers: list[Tensor], image_size: tuple[int, int]) -> Tensor:
         """layers: four ``(B, h*w, C_i)``. Returns ``(B, out_dim, H, W)``."""

@@ -64,7 +64,7 @@ from gush3r.eval.people import detection_metrics, head_radius, match_people, mpj
 from gush3r.eval.trajectory import trajectory_metrics
 from gush3r.gaussians import Gaussians
 from gush3r.render import rasterize
-from gush3r.stream.reconstructor import pose_track
+from gush3r.stream.reconstruction import pose_track
 from gush3r.stream.tracking import hungarian
 
 __all__ = [
@@ -232,16 +232,9 @@ def _prior_pass(model: EvalModel, seq, frames: list[int], body_model) -> dict:
         if len(h) and body is None:
             body = prior.body_params(h.rotations, h.shape, h.expression, h.transl,
                                      body_model=body_model)
-        people.append([(k, _select(body, k), h.vertices[k]) for k in range(len(h))]
+        people.append([(k, body.select(k), h.vertices[k]) for k in range(len(h))]
                       if len(h) else [])
     return {"c2w": torch.stack(c2w), "people": people}
-
-
-def _select(body, k: int):
-    from dataclasses import replace
-
-    return replace(body, rotations=body.rotations[k:k + 1], shape=body.shape[k:k + 1],
-                   expression=body.expression[k:k + 1], translation=body.translation[k:k + 1])
 
 
 def _gt_people(seq, frame, rec_body_model) -> dict[int, tuple]:
@@ -275,6 +268,7 @@ def nvs_window(model: EvalModel, seq, start: int, length: int, cfg: NVSConfig, l
     s, R, t = align_cameras(torch.stack(pred_c2w), gt_in)
     T = sim3_to_matrix(torch.tensor(s, dtype=torch.float64), R, t)
     scene = rec.scene_gaussians().transform(T)
+    canon = rec.reconstruction.canonical
     # tracks -> ground-truth people, by mask votes over the input frames
     votes: dict[int, Counter] = {}
     for i in inputs:
@@ -296,7 +290,7 @@ def nvs_window(model: EvalModel, seq, start: int, length: int, cfg: NVSConfig, l
         if track_of_slot and cfg.body == "gt":
             for slot, (params, m2w) in _gt_people(seq, fr, bm).items():
                 if slot in track_of_slot:
-                    people.append(pose_track(bm, rec.canonical[track_of_slot[slot]], params,
+                    people.append(pose_track(bm, canon(track_of_slot[slot]), params,
                                              m2w.double()))
         elif track_of_slot:
             dets = full["people"][f - start]
@@ -309,7 +303,7 @@ def nvs_window(model: EvalModel, seq, start: int, length: int, cfg: NVSConfig, l
             for k, body, _ in dets:
                 slot = slot_of_det.get(k)
                 if slot in track_of_slot:
-                    g = pose_track(bm, rec.canonical[track_of_slot[slot]], body, c2w_f)
+                    g = pose_track(bm, canon(track_of_slot[slot]), body, c2w_f)
                     people.append(g.transform(Tf))
         g_all = Gaussians.cat([scene] + [p.to(scene.means.device, scene.dtype) for p in people])
         with torch.no_grad():
@@ -319,7 +313,8 @@ def nvs_window(model: EvalModel, seq, start: int, length: int, cfg: NVSConfig, l
         row["frame"] = f
         rows["input" if f in inputs else "target"].append(row)
     return {"sequence": str(seq.path), "window": [start, length], "inputs": inputs,
-            "scale": s, "tracks": len(rec.canonical), "matched_people": len(track_of_slot),
+            "scale": s, "tracks": len(rec.reconstruction.tracks),
+            "matched_people": len(track_of_slot),
             "stream_fps": len(inputs) / stream_s if stream_s > 0 else math.inf,
             "input": _mean_scores(rows["input"]), "target": _mean_scores(rows["target"]),
             "frames": rows}
@@ -552,9 +547,10 @@ def speed(model: EvalModel, seq, frames: int | None = None) -> dict:
     st.wrap(prior, "step", "prior")
     st.wrap(model.scene_decoder, "forward", "scene decoder")
     st.wrap(rec, "_scene_keep", "filter+merge")
-    st.wrap(rec.scene_map, "merge", "filter+merge")
-    st.wrap(rec, "_humans", "humans")
-    st.wrap(rec, "_pose", "humans")
+    st.wrap(rec.reconstruction.scene_map, "merge", "filter+merge")
+    st.wrap(rec, "track", "humans")
+    st.wrap(rec.human_decoder, "forward", "humans")
+    st.wrap(rec, "pose", "humans")
     per_frame = []
     inputs = [model.prior_input(prior, seq, i) for i in range(n)]
     try:

@@ -288,13 +288,11 @@ class Human3R(Human3RNet):
         k = r.n_humans
         dd, bd = cfg.dec_dim, cfg.dino_dim
         J = cfg.body.n_joints
-        z = r.enc_feat.new_zeros
         if k == 0:
-            return HumanPriors(
-                track_ids=ids, scores=z(0), head_uv=z(0, 2), head_patch=r.head_rc,
-                tokens=z(0, dd), fused_tokens=z(0, dd), dino_tokens=z(0, bd),
-                rotations=z(0, J, 3, 3), pose6d=z(0, 6 * J), shape=z(0, cfg.body.n_shape),
-                expression=z(0, cfg.body.n_expression), transl=z(0, 3))
+            empty = HumanPriors.empty(token_dim=dd, dino_dim=bd, num_joints=J,
+                                      num_shape=cfg.body.n_shape,
+                                      num_expression=cfg.body.n_expression, like=r.enc_feat)
+            return replace(empty, track_ids=ids, head_patch=r.head_rc)
         b = r.body
         uv = mhmr_to_image(r.head_loc, cfg.mhmr_img_res, H, W)
         body, verts = None, None

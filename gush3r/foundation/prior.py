@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any, Protocol, runtime_checkable
 
+import torch
 from torch import Tensor
 
 from gush3r.body.base import BodyParams
@@ -49,6 +51,21 @@ class HumanPriors:
 
     def __len__(self) -> int:
         return int(self.track_ids.numel())
+
+    @classmethod
+    def empty(cls, *, token_dim: int, dino_dim: int, num_joints: int, num_shape: int,
+              num_expression: int, like: Tensor, num_vertices: int | None = None
+              ) -> HumanPriors:
+        """No humans (K = 0): every field with its size 0 batch, on ``like``'s device and
+        dtype (``vertices`` ``(0, V, 3)`` when ``num_vertices`` is given, else None)."""
+        z = like.new_zeros
+        return cls(
+            track_ids=torch.zeros(0, dtype=torch.int64, device=like.device), scores=z(0),
+            head_uv=z(0, 2), head_patch=torch.zeros(0, 2, dtype=torch.int64, device=like.device),
+            tokens=z(0, token_dim), fused_tokens=z(0, token_dim), dino_tokens=z(0, dino_dim),
+            rotations=z(0, num_joints, 3, 3), pose6d=z(0, 6 * num_joints),
+            shape=z(0, num_shape), expression=z(0, num_expression), transl=z(0, 3),
+            body=None, vertices=None if num_vertices is None else z(0, num_vertices, 3))
 
 
 @dataclass
@@ -100,3 +117,27 @@ class PriorFrame:
     def size(self) -> tuple[int, int]:
         """``(H, W)``."""
         return int(self.image.shape[-2]), int(self.image.shape[-1])
+
+
+@runtime_checkable
+class Prior(Protocol):
+    """What the streaming reconstructor needs of a prior: :class:`~gush3r.foundation.Human3R`
+    and :class:`~gush3r.stream.OraclePrior` both are one.
+
+    - ``init_state()``: the state of a new stream;
+    - ``step(frame, state) -> (PriorFrame, state)``: one frame (whatever input the prior takes:
+      an image, a :class:`~gush3r.foundation.preprocess.PreparedFrame`, a frame index);
+    - ``body_model``: the body model of its people's parameters (None without one);
+    - ``body_params(rotations, shape, expression, transl, body_model=None)``: body-head outputs
+      of K people -> camera-frame :class:`~gush3r.body.BodyParams`.
+    """
+
+    body_model: Any
+
+    def init_state(self) -> Any: ...
+
+    def step(self, frame: Any, state: Any) -> tuple[PriorFrame, Any]: ...
+
+    def body_params(self, rotations: Tensor, shape: Tensor, expression: Tensor,
+                    transl: Tensor, body_model: Any = None) -> BodyParams: ...
+

@@ -1,9 +1,11 @@
-"""Streaming reconstruction: the voxel scene map, tracking, the reconstructor, the oracle."""
+"""Streaming reconstruction: the voxel scene map, tracking, the reconstructor and its result,
+the oracle prior."""
 
 from gush3r.stream.oracle import OraclePrior
+from gush3r.stream.reconstruction import Reconstruction
 from gush3r.stream.reconstructor import (
+    DecodedFrame,
     FrameResult,
-    LoadedReconstruction,
     ReconstructorConfig,
     StreamingReconstructor,
 )
@@ -11,9 +13,10 @@ from gush3r.stream.scene_map import SceneMap, SceneMapConfig
 from gush3r.stream.tracking import Tracker, TrackerConfig
 
 __all__ = [
+    "DecodedFrame",
     "FrameResult",
-    "LoadedReconstruction",
     "OraclePrior",
+    "Reconstruction",
     "ReconstructorConfig",
     "SceneMap",
     "SceneMapConfig",

@@ -69,6 +69,13 @@ class OraclePrior:
     def init_state(self) -> OracleState:
         return OracleState(self.foundation.init_state())
 
+    def body_params(self, rotations: Tensor, shape: Tensor, expression: Tensor,
+                    transl: Tensor, body_model=None) -> BodyParams:
+        """The foundation's conversion of body-head outputs (the oracle's own people already
+        come with :class:`BodyParams`)."""
+        return self.foundation.body_params(rotations, shape, expression, transl,
+                                           body_model=body_model or self.body_model)
+
     def network_crop(self, height: int, width: int) -> tuple[int, int, int, int]:
         """``(x0, y0, W, H)``: the centred crop of a ``width x height`` frame to multiples of
         the patch size that the network image is."""
@@ -154,14 +161,10 @@ class OraclePrior:
             rows["transl"].append(root)
         J = self.body_model.num_joints
         if not rows["ids"]:
-            z = tokens.new_zeros
-            n_shape = self.body_model.rest_params(1).shape.shape[1]
-            return HumanPriors(
-                track_ids=torch.zeros(0, dtype=torch.int64), scores=z(0), head_uv=z(0, 2),
-                head_patch=torch.zeros(0, 2, dtype=torch.int64), tokens=z(0, C),
-                fused_tokens=z(0, C), dino_tokens=z(0, 0), rotations=z(0, J, 3, 3),
-                pose6d=z(0, 6 * J), shape=z(0, n_shape), expression=z(0, 0), transl=z(0, 3),
-                body=None, vertices=z(0, self.body_model.num_vertices, 3))
+            return HumanPriors.empty(
+                token_dim=C, dino_dim=0, num_joints=J,
+                num_shape=self.body_model.rest_params(1).shape.shape[1], num_expression=0,
+                like=tokens, num_vertices=self.body_model.num_vertices)
         params = rows["params"]
         body = BodyParams(torch.cat([q.rotations for q in params]),
                           torch.cat([q.shape for q in params]),

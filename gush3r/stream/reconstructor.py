@@ -1,36 +1,53 @@
 """The streaming reconstructor: a video in, a dynamic 3DGS scene out, one frame at a time.
 
-Per frame: the prior (the foundation model, or an :class:`~gush3r.stream.oracle.OraclePrior`)
-gives a :class:`~gush3r.foundation.PriorFrame`; the Scene Gaussian Decoder predicts one
-Gaussian per pixel; pixels with low confidence or on people are dropped and the rest merged
-into the metric voxel map; each detected person is tracked, decoded into canonical Gaussians
-with their memory token, and skinned to the frame's pose. Memory: the voxel map (bounded by the
-occupied voxels), one canonical Gaussian set and memory token per track, and per frame only
-cameras and body parameters.
+Per frame, :meth:`StreamingReconstructor.step`:
+
+1. the prior (the foundation model, or an :class:`~gush3r.stream.oracle.OraclePrior`) gives a
+   :class:`~gush3r.foundation.PriorFrame`;
+2. the tracker gives each detected person a track id and its memory token;
+3. :meth:`~StreamingReconstructor.decode_frame`, a pure and differentiable function of the
+   prior frame and the memory tokens (what training calls): the Scene Gaussian Decoder's
+   per-pixel Gaussians, the mask of the pixels kept for the scene (confident, not on people),
+   and each person's canonical Gaussians and new memory token from the Human Gaussian Decoder;
+4. :meth:`~StreamingReconstructor.accumulate` (no gradients): the kept Gaussians are merged
+   into the voxel map, canonical Gaussians and memory tokens stored per track, the frame's
+   camera and body parameters recorded in the :class:`~gush3r.stream.Reconstruction`.
+
+With ``out=DIR`` the result is saved every ``save_every`` frames (atomically; frames and
+retired tracks then leave memory), by :meth:`~StreamingReconstructor.run` also when the stream
+fails or is interrupted, and :meth:`~StreamingReconstructor.resume` continues it.
 """
 
 from __future__ import annotations
 
-import json
+import functools
 import os
+from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-import numpy as np
 import torch
 from torch import Tensor
 
 from gush3r.body.base import BodyParams
-from gush3r.body.skinning import skin_gaussians
 from gush3r.camera import Camera
 from gush3r.decoders.human import HumanGaussianDecoder
-from gush3r.decoders.scene import SceneGaussianDecoder
-from gush3r.foundation.prior import PriorFrame
+from gush3r.decoders.scene import PixelGaussians, SceneGaussianDecoder
+from gush3r.foundation.prior import Prior, PriorFrame
 from gush3r.gaussians import Gaussians
-from gush3r.stream.scene_map import SceneMap, SceneMapConfig
+from gush3r.io.state import load_state, state_files
+from gush3r.stream.reconstruction import (
+    FrameHuman,
+    Reconstruction,
+    check_writable,
+    pose_track,
+)
 from gush3r.stream.tracking import Observation, Tracker, TrackerConfig
 
-MANIFEST_FORMAT = "gush3r-reconstruction-v1"
+__all__ = ["DecodedFrame", "FrameResult", "ReconstructorConfig", "StreamingReconstructor"]
+
+#: voxel coordinates the keys can address (2^20), less a margin
+MAX_COORD_VOXELS = float(2 ** 20 - 2)
 
 
 @dataclass(frozen=True)
@@ -43,6 +60,9 @@ class ReconstructorConfig:
             vertex (0: off).
         voxel_size: metres.
         tracker: identity matching settings.
+        retire_after: with an output folder, a track unseen for this many frames has its
+            canonical Gaussians dropped from memory at the next save (read back from the
+            folder when needed; a re-identified person gets new ones from the decoder).
     """
 
     conf_threshold: float = 1.5
@@ -50,15 +70,48 @@ class ReconstructorConfig:
     human_vertex_margin: int = 2
     voxel_size: float = 0.02
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
+    retire_after: int = 30
+
+    def __post_init__(self) -> None:
+        if self.retire_after < 0:
+            raise ValueError(f"retire_after must be >= 0, got {self.retire_after}")
 
 
 @dataclass
-class FrameHuman:
-    """One person at one frame: track id, camera-frame body parameters, camera-to-world."""
+class DecodedFrame:
+    """What :meth:`StreamingReconstructor.decode_frame` returns (differentiable with respect
+    to the decoders' parameters).
 
-    track_id: int
-    body: BodyParams
-    c2w: Tensor
+    Attributes:
+        pixels: per-pixel scene Gaussians ``(H, W)``, world frame.
+        keep: ``(H, W)`` bool, the pixels that go to the scene.
+        humans: the K people's canonical Gaussians (detection order), body-model frame.
+        memory: ``(K, D)`` their new memory tokens.
+        body: their camera-frame body parameters (batch K; None when K = 0).
+        camera: the frame's camera (intrinsics and pose from the prior).
+    """
+
+    pixels: PixelGaussians
+    keep: Tensor
+    humans: list[Gaussians]
+    memory: Tensor
+    body: BodyParams | None
+    camera: Camera
+
+    def scene(self) -> Gaussians:
+        """The kept pixels' Gaussians."""
+        return self.pixels.select(self.keep)
+
+    def posed_humans(self, body_model, bodies: list[BodyParams] | None = None,
+                     c2w: Tensor | None = None) -> list[Gaussians]:
+        """The people posed in the world: with their own body parameters and camera, or with
+        ``bodies`` (one camera-frame batch-1 set per person) and ``c2w`` (another frame's)."""
+        c2w = self.camera.c2w if c2w is None else c2w
+        out = []
+        for k, g in enumerate(self.humans):
+            b = bodies[k] if bodies is not None else self.body.select(k)
+            out.append(pose_track(body_model, g, b, c2w))
+        return out
 
 
 @dataclass
@@ -70,80 +123,142 @@ class FrameResult:
         prior: the prior frame.
         camera: this frame's camera (intrinsics from the prior).
         scene: the accumulated scene Gaussians after this frame (G^s_t).
-        humans: posed human Gaussians at this frame, by track id (G^h_{t,k}).
         track_ids: this frame's track ids in the prior's detection order.
         new_scene_gaussians: how many per-pixel Gaussians were merged this frame.
+        humans: posed human Gaussians at this frame, by track id (G^h_{t,k}); posed on first
+            access (skinning costs as much as the rest of a frame), from the canonical
+            Gaussians of this frame.
     """
 
     index: int
     prior: PriorFrame
     camera: Camera
     scene: Gaussians
-    humans: dict[int, Gaussians]
     track_ids: list[int]
     new_scene_gaussians: int
+    _pose: Callable[[], dict[int, Gaussians]] = field(repr=False, default=dict)
+
+    @functools.cached_property
+    def humans(self) -> dict[int, Gaussians]:
+        return self._pose()
 
     def gaussians(self) -> Gaussians:
         """G_t: the scene and every person at this frame."""
         return Gaussians.cat([self.scene, *self.humans.values()])
 
 
+def _device_of(module) -> torch.device:
+    p = next(module.parameters(), None)
+    return p.device if p is not None else torch.device("cpu")
+
+
+def _config_from(d: dict) -> ReconstructorConfig:
+    """A :class:`ReconstructorConfig` from its JSON form in a manifest (unknown keys are
+    refused by the dataclass, naming them)."""
+    d = dict(d)
+    tracker = TrackerConfig(**d.pop("tracker", {}))
+    try:
+        return ReconstructorConfig(**d, tracker=tracker)
+    except TypeError as exc:
+        raise ValueError(f"the saved reconstructor config does not fit this gush3r: {exc}"
+                         ) from None
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {k: _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    return x
+
+
 class StreamingReconstructor:
     """GUSH3R's online reconstruction.
 
     Args:
-        foundation: the prior: anything with ``init_state()`` and ``step(frame, state) ->
-            (PriorFrame, state)`` (:class:`~gush3r.foundation.Human3R`, ``OraclePrior``).
+        prior: a :class:`~gush3r.foundation.prior.Prior` (:class:`~gush3r.foundation.Human3R`,
+            :class:`~gush3r.stream.OraclePrior`).
         scene_decoder, human_decoder: the two decoders (same SH degree).
-        config: thresholds, voxel size, tracking.
-        body_model: the body model of the prior's body head (default: the prior's
+        config: thresholds, voxel size, tracking, retirement.
+        body_model: the body model of the prior's people (default: the prior's
             ``body_model``); needed for human Gaussians.
+        out: folder to save the result into while streaming (see :meth:`run`).
+        save_every: frames between saves into ``out`` (0: only when :meth:`save` is called or
+            :meth:`run` ends).
+        posed_ply: also write posed people per frame when saving.
     """
 
-    def __init__(self, foundation, scene_decoder: SceneGaussianDecoder,
+    def __init__(self, prior: Prior, scene_decoder: SceneGaussianDecoder,
                  human_decoder: HumanGaussianDecoder, config: ReconstructorConfig | None = None,
-                 body_model=None) -> None:
+                 body_model=None, *, out: str | os.PathLike | None = None, save_every: int = 0,
+                 posed_ply: bool = False) -> None:
         if scene_decoder.cfg.sh_degree != human_decoder.cfg.sh_degree:
             raise ValueError(f"scene and human decoders must share an SH degree, got "
                              f"{scene_decoder.cfg.sh_degree} and {human_decoder.cfg.sh_degree}")
-        self.foundation = foundation
+        if save_every < 0:
+            raise ValueError(f"save_every must be >= 0, got {save_every}")
+        self.prior = prior
         self.scene_decoder = scene_decoder
         self.human_decoder = human_decoder
         self.config = config or ReconstructorConfig()
         self.body_model = body_model if body_model is not None else getattr(
-            foundation, "body_model", None)
+            prior, "body_model", None)
         self.sh_degree = scene_decoder.cfg.sh_degree
+        self.out = None if out is None else Path(out)
+        self.save_every = int(save_every)
+        self.posed_ply = posed_ply
+        if self.out is not None:
+            check_writable(self.out)  # fail now, not after the first frames
         self.reset()
+
+    @property
+    def foundation(self) -> Prior:
+        """The prior (the name of earlier versions)."""
+        return self.prior
 
     def reset(self) -> None:
         """Forget everything (a new video)."""
-        self.scene_map = SceneMap(SceneMapConfig(self.config.voxel_size), self.sh_degree,
-                                  device=_device_of(self.scene_decoder))
+        self.reconstruction = Reconstruction(
+            self.sh_degree, self.config.voxel_size, self.body_model,
+            device=_device_of(self.scene_decoder), config=_jsonable(asdict(self.config)))
         self.tracker = Tracker(self.config.tracker)
-        self.canonical: dict[int, Gaussians] = {}
-        self.frames: list[dict] = []  # per frame: camera, humans (FrameHuman list)
         self._prior_state = None
 
-    # -- streaming ----------------------------------------------------------------------------
-    @torch.no_grad()
-    def step(self, frame) -> FrameResult:
-        """Process the next frame (whatever the prior's ``step`` takes)."""
-        if self._prior_state is None:
-            self._prior_state = self.foundation.init_state()
-        prior, self._prior_state = self.foundation.step(frame, self._prior_state)
-        t = len(self.frames)
+    # -- the differentiable part ------------------------------------------------------------------
+    def decode_frame(self, prior: PriorFrame, memory: Tensor | None = None) -> DecodedFrame:
+        """Decode one prior frame: pure and differentiable with respect to the decoders
+        (nothing is stored; the prior's tensors are inputs).
+
+        Args:
+            prior: the frame's prior.
+            memory: ``(K, D)`` memory tokens of its K people (detection order); None: the
+                learned initial token for everyone (new tracks; differentiable).
+        """
         H, W = prior.size
         camera = Camera(prior.K[0].double(), prior.c2w[0].double(), W, H)
-        pix = self.scene_decoder(prior)
+        pixels = self.scene_decoder(prior)
         keep = self._scene_keep(prior, camera)
-        new = pix.select(keep)
-        conf = prior.conf_world[0][keep]
-        self.scene_map.merge(new, conf)
-        ids, humans = self._humans(prior, t)
-        self.frames.append({"camera": camera, "humans": humans})
-        posed = {h.track_id: self._pose(h.track_id, h.body, h.c2w) for h in humans}
-        return FrameResult(index=t, prior=prior, camera=camera, scene=self.scene_gaussians(),
-                           humans=posed, track_ids=ids, new_scene_gaussians=int(keep.sum()))
+        h = prior.humans
+        K = len(h)
+        if memory is None:
+            memory = self.human_decoder.initial_memory(K)
+        if K == 0:
+            return DecodedFrame(pixels, keep, [], memory, None, camera)
+        body = self._body(prior)
+        canon = self.body_model.canonical(body.shape, body.expression).vertices
+        out = self.human_decoder(prior.image_tokens, h.tokens, canon.to(memory), memory)
+        return DecodedFrame(pixels, keep, out.gaussians, out.memory, body, camera)
+
+    def _body(self, prior: PriorFrame) -> BodyParams:
+        if self.body_model is None:
+            raise RuntimeError("human Gaussians need a body model: give the foundation model "
+                               "body_model= (AnnyBody for tiny, SMPLXBody for released presets) "
+                               "or pass body_model= to StreamingReconstructor")
+        h = prior.humans
+        if h.body is not None:
+            return h.body
+        return self.prior.body_params(h.rotations, h.shape, h.expression, h.transl,
+                                      body_model=self.body_model)
 
     def _scene_keep(self, prior: PriorFrame, camera: Camera) -> Tensor:
         c = self.config
@@ -167,240 +282,148 @@ class StreamingReconstructor:
             keep &= occ[0, 0].to(keep.device) == 0
         return keep
 
-    def _humans(self, prior: PriorFrame, t: int) -> tuple[list[int], list[FrameHuman]]:
+    # -- streaming ----------------------------------------------------------------------------
+    def track(self, prior: PriorFrame, t: int) -> list[int]:
+        """Track ids of the frame's people (detection order), creating tracks as needed."""
         h = prior.humans
-        K = len(h)
-        if K == 0:
+        if len(h) == 0:
             self.tracker.assign(t, [], self.human_decoder.initial_memory)
-            return [], []
-        if self.body_model is None:
-            raise RuntimeError("human Gaussians need a body model: give the foundation model "
-                               "body_model= (AnnyBody for tiny, SMPLXBody for released presets) "
-                               "or pass body_model= to StreamingReconstructor")
-        body = h.body
-        if body is None:
-            if not hasattr(self.foundation, "body_params"):
-                raise RuntimeError("the prior gives no body parameters for its people")
-            body = self.foundation.body_params(h.rotations, h.shape, h.expression, h.transl,
-                                               body_model=self.body_model)
+            return []
+        body = self._body(prior)
         c2w = prior.c2w[0]
         R, tr = c2w[:3, :3], c2w[:3, 3]
-        obs = []
-        for k in range(K):
-            root = body.rotations[k, 0].to(R)
-            obs.append(Observation(position=R @ h.transl[k].to(R) + tr, rotation=R @ root,
-                                   shape=body.shape[k].float(),
-                                   prior_id=int(h.track_ids[k]) if h.track_ids.numel() else None))
-        ids = self.tracker.assign(t, obs, self.human_decoder.initial_memory)
-        canon = self.body_model.canonical(body.shape, body.expression).vertices
-        memory = self.tracker.memory(ids)
-        out = self.human_decoder(prior.image_tokens, h.tokens, canon.to(memory), memory)
-        self.tracker.update_memory(ids, out.memory)
+        obs = [Observation(position=R @ h.transl[k].to(R) + tr,
+                           rotation=R @ body.rotations[k, 0].to(R),
+                           shape=body.shape[k].float(),
+                           prior_id=int(h.track_ids[k]) if h.track_ids.numel() else None)
+               for k in range(len(h))]
+        return self.tracker.assign(t, obs, self.human_decoder.initial_memory)
+
+    @torch.no_grad()
+    def accumulate(self, prior: PriorFrame, decoded: DecodedFrame, track_ids: list[int]
+                   ) -> FrameResult:
+        """Merge a decoded frame into the reconstruction (no gradients)."""
+        rec = self.reconstruction
+        t = len(rec)
+        new = decoded.pixels.select(decoded.keep)
+        rec.scene_map.merge(new.detach(), prior.conf_world[0][decoded.keep])
         humans = []
-        for k, tid in enumerate(ids):
-            self.canonical[tid] = out.gaussians[k]
-            humans.append(FrameHuman(tid, _select_body(body, k), c2w.clone()))
-        return ids, humans
+        if track_ids:
+            self.tracker.update_memory(track_ids, decoded.memory)
+            for k, tid in enumerate(track_ids):
+                rec.set_track(tid, decoded.humans[k], decoded.memory[k], t)
+                humans.append(FrameHuman(tid, decoded.body.select(k).detach()))
+        rec.add_frame(decoded.camera, humans)
+        canon = {h.track_id: rec.canonical(h.track_id) for h in humans}
+        c2w = decoded.camera.c2w
 
-    def _pose(self, track_id: int, body: BodyParams, c2w: Tensor) -> Gaussians:
-        return pose_track(self.body_model, self.canonical[track_id], body, c2w)
+        def posed() -> dict[int, Gaussians]:
+            with torch.no_grad():
+                return self.pose(humans, c2w, canon)
 
-    # -- queries ------------------------------------------------------------------------------
+        return FrameResult(index=t, prior=prior, camera=decoded.camera,
+                           scene=rec.scene_gaussians(), track_ids=track_ids,
+                           new_scene_gaussians=int(decoded.keep.sum()), _pose=posed)
+
+    def pose(self, humans: list[FrameHuman], c2w: Tensor,
+             canonical: dict[int, Gaussians] | None = None) -> dict[int, Gaussians]:
+        """The people of a frame posed in the world, by track id (with the given canonical
+        Gaussians, default the tracks' current ones)."""
+        canon = canonical if canonical is not None else {
+            h.track_id: self.reconstruction.canonical(h.track_id) for h in humans}
+        return {h.track_id: pose_track(self.body_model, canon[h.track_id], h.body, c2w)
+                for h in humans}
+
+    @torch.no_grad()
+    def step(self, frame) -> FrameResult:
+        """Process the next frame (whatever the prior's ``step`` takes); saves into ``out``
+        every ``save_every`` frames."""
+        if self._prior_state is None:
+            self._prior_state = self.prior.init_state()
+        prior, self._prior_state = self.prior.step(frame, self._prior_state)
+        t = len(self.reconstruction)
+        ids = self.track(prior, t)
+        memory = self.tracker.memory(ids) if ids else None
+        result = self.accumulate(prior, self.decode_frame(prior, memory), ids)
+        if self.out is not None and self.save_every and len(self.reconstruction) \
+                % self.save_every == 0:
+            self.save(complete=False)
+        return result
+
+    def run(self, frames: Iterable, *, progress: Callable[[FrameResult], None] | None = None
+            ) -> Reconstruction:
+        """Stream ``frames`` (skipping the ones already reconstructed, after :meth:`resume`),
+        then save into ``out`` as complete. If the stream fails or is interrupted, the frames
+        done so far are saved (marked incomplete) before the error propagates, so a rerun can
+        :meth:`resume` from them."""
+        skip = len(self.reconstruction)
+        try:
+            for i, frame in enumerate(frames):
+                if i < skip:
+                    continue
+                r = self.step(frame)
+                if progress is not None:
+                    progress(r)
+        except BaseException:
+            if self.out is not None and len(self.reconstruction):
+                self.save(complete=False)
+            raise
+        if self.out is not None:
+            self.save(complete=True)
+        return self.reconstruction
+
+    # -- queries (the reconstruction's) ---------------------------------------------------------
     def scene_gaussians(self) -> Gaussians:
         """The accumulated scene Gaussians so far."""
-        return self.scene_map.gaussians()
+        return self.reconstruction.scene_gaussians()
 
     def humans_at(self, t: int, body_params: dict[int, BodyParams] | None = None
                   ) -> dict[int, Gaussians]:
-        """Posed human Gaussians of the people seen at frame ``t``, by track id.
-
-        Args:
-            t: frame index.
-            body_params: per track id, other camera-frame body parameters (batch 1) to pose
-                that person's canonical Gaussians with (novel poses for novel views).
-        """
-        if not 0 <= t < len(self.frames):
-            raise IndexError(f"frame {t} not reconstructed (have {len(self.frames)})")
-        if self.body_model is None:
-            raise RuntimeError("re-posing people needs the body model")
-        out = {}
-        for h in self.frames[t]["humans"]:
-            body = (body_params or {}).get(h.track_id, h.body)
-            out[h.track_id] = self._pose(h.track_id, body, h.c2w)
-        return out
+        """See :meth:`Reconstruction.humans_at`."""
+        return self.reconstruction.humans_at(t, body_params)
 
     def render(self, camera: Camera, t: int | None = None, **kw):
-        """Render the scene and the people at frame ``t`` (default: the last frame)."""
-        from gush3r.render import rasterize
+        """See :meth:`Reconstruction.render`."""
+        return self.reconstruction.render(camera, t, **kw)
 
-        t = len(self.frames) - 1 if t is None else t
-        parts = [self.scene_gaussians()]
-        if self.frames and self.frames[t]["humans"]:
-            parts += list(self.humans_at(t).values())
-        return rasterize(Gaussians.cat(parts), camera, sh_degree=self.sh_degree, **kw)
-
-    # -- files --------------------------------------------------------------------------------
-    def save(self, folder: str | os.PathLike) -> Path:
-        """Write ``scene.ply``, ``humans/frame_XXXXXX_track_K.ply`` (posed people per frame),
-        ``humans/track_K_canonical.ply``, ``cameras.npz``, ``bodies.npz``,
-        ``scene_map.pt`` and ``manifest.json``; finished atomically (a ``.partial`` folder
-        renamed at the end)."""
-        from gush3r.io.ply import save_ply
-
-        out = Path(folder)
-        tmp = out.with_name(out.name + ".partial")
-        if tmp.exists():
-            import shutil
-
-            shutil.rmtree(tmp)
-        (tmp / "humans").mkdir(parents=True)
-        save_ply(tmp / "scene.ply", self.scene_gaussians())
-        for tid, g in self.canonical.items():
-            save_ply(tmp / "humans" / f"track_{tid}_canonical.ply", g)
-        bodies: dict[str, list] = {"frame": [], "track": [], "rotations": [], "shape": [],
-                                   "expression": [], "translation": [], "c2w": []}
-        for t, fr in enumerate(self.frames):
-            if fr["humans"] and self.body_model is not None:
-                for tid, g in self.humans_at(t).items():
-                    save_ply(tmp / "humans" / f"frame_{t:06d}_track_{tid}.ply", g)
-            for h in fr["humans"]:
-                bodies["frame"].append(t)
-                bodies["track"].append(h.track_id)
-                bodies["rotations"].append(h.body.rotations[0].cpu().numpy())
-                bodies["shape"].append(h.body.shape[0].cpu().numpy())
-                bodies["expression"].append(h.body.expression[0].cpu().numpy())
-                bodies["translation"].append(h.body.translation[0].cpu().numpy())
-                bodies["c2w"].append(h.c2w.cpu().numpy())
-        np.savez(tmp / "bodies.npz", **{k: np.asarray(v) for k, v in bodies.items()})
-        cams = [fr["camera"] for fr in self.frames]
-        np.savez(tmp / "cameras.npz",
-                 K=np.stack([c.K.cpu().numpy() for c in cams]) if cams else np.zeros((0, 3, 3)),
-                 c2w=(np.stack([c.c2w.cpu().numpy() for c in cams]) if cams
-                      else np.zeros((0, 4, 4))),
-                 size=np.asarray([[c.width, c.height] for c in cams], dtype=np.int64))
-        torch.save({k: v.cpu() for k, v in self.scene_map.state_dict().items()},
-                   tmp / "scene_map.pt")
-        model = type(self.body_model).__name__ if self.body_model is not None else None
-        manifest = {"format": MANIFEST_FORMAT, "frames": len(self.frames),
-                    "scene_gaussians": len(self.scene_map), "tracks": sorted(self.canonical),
-                    "sh_degree": self.sh_degree, "body_model": model,
-                    "config": _jsonable(asdict(self.config))}
-        (tmp / "manifest.json").write_text(json.dumps(manifest, indent=1))
-        import shutil
-
-        old = out.with_name(out.name + ".old")
-        if old.exists():
-            shutil.rmtree(old)
-        if out.exists():
-            os.replace(out, old)  # the previous result survives until the new one is in place
-        os.replace(tmp, out)
-        if old.exists():
-            shutil.rmtree(old)
-        return out
+    # -- files ----------------------------------------------------------------------------------
+    def save(self, folder: str | os.PathLike | None = None, *, complete: bool = True) -> Path:
+        """Save the reconstruction (default: into ``out``) with what :meth:`resume` needs;
+        then retire tracks unseen for ``config.retire_after`` frames."""
+        target = Path(folder) if folder is not None else self.out
+        if target is None:
+            raise ValueError("save: no folder given and no out= folder set")
+        state = {"tracker": self.tracker}
+        if self._prior_state is not None:
+            state["prior"] = self._prior_state
+        path = self.reconstruction.save(target, posed_ply=self.posed_ply, complete=complete,
+                                        state=state)
+        if self.reconstruction.folder is not None and \
+                self.reconstruction.folder.resolve() == path.resolve():
+            self.reconstruction.retire(self.config.retire_after)
+        return path
 
     @classmethod
-    def load(cls, folder: str | os.PathLike, body_model=None) -> "LoadedReconstruction":
-        """Read a folder written by :meth:`save` (see :class:`LoadedReconstruction`)."""
-        return LoadedReconstruction(folder, body_model)
-
-
-#: voxel coordinates the keys can address (2^20), less a margin
-MAX_COORD_VOXELS = float(2 ** 20 - 2)
-
-
-def _device_of(module) -> torch.device:
-    p = next(module.parameters(), None)
-    return p.device if p is not None else torch.device("cpu")
-
-
-def pose_track(body_model, canonical: Gaussians, body: BodyParams, c2w: Tensor) -> Gaussians:
-    """A track's canonical Gaussians (one per vertex) posed with camera-frame ``body`` and the
-    camera's ``c2w``: the Gaussians are first moved onto the canonical vertices of ``body``'s
-    own shape (the transforms of a body model depend on its shape), then skinned."""
-    canon = body_model.canonical(body.shape, body.expression).vertices[0]
-    g = Gaussians(means=canon.to(canonical.means), quats=canonical.quats, scales=canonical.scales,
-                  opacities=canonical.opacities, sh=canonical.sh)
-    T = body_model(body).vertex_transforms[0]
-    world = c2w.to(T) @ T
-    return skin_gaussians(g, world.to(g.means))
-
-
-def _select_body(b: BodyParams, k: int) -> BodyParams:
-    return BodyParams(b.rotations[k:k + 1], b.shape[k:k + 1], b.expression[k:k + 1],
-                      b.translation[k:k + 1], b.model)
-
-
-def _jsonable(x):
-    if isinstance(x, dict):
-        return {k: _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    return x
-
-
-class LoadedReconstruction:
-    """A saved reconstruction: scene, per-track canonical people, cameras and bodies.
-
-    ``scene_gaussians()``, ``humans_at(t, body_params=None)`` (needs ``body_model`` to re-pose;
-    without it the saved posed PLY of frame ``t``), ``render(camera, t)``, ``cameras``.
-    """
-
-    def __init__(self, folder: str | os.PathLike, body_model=None) -> None:
-        from gush3r.io.ply import load_ply
-
-        self.folder = Path(folder)
-        mf = self.folder / "manifest.json"
-        if not mf.is_file():
-            raise FileNotFoundError(f"{self.folder}: no manifest.json, not a saved reconstruction")
-        self.manifest = json.loads(mf.read_text())
-        if self.manifest.get("format") != MANIFEST_FORMAT:
-            raise ValueError(f"{mf}: unknown format {self.manifest.get('format')!r}")
-        self.body_model = body_model
-        self.sh_degree = int(self.manifest["sh_degree"])
-        self.scene_map = SceneMap.from_state_dict(torch.load(
-            self.folder / "scene_map.pt", weights_only=True, map_location="cpu"))
-        self.canonical = {int(t): load_ply(self.folder / "humans" / f"track_{t}_canonical.ply")
-                          for t in self.manifest["tracks"]}
-        cams = np.load(self.folder / "cameras.npz")
-        self.cameras = [Camera(torch.from_numpy(K), torch.from_numpy(c), int(s[0]), int(s[1]))
-                        for K, c, s in zip(cams["K"], cams["c2w"], cams["size"], strict=True)]
-        self.bodies = dict(np.load(self.folder / "bodies.npz"))
-
-    def scene_gaussians(self) -> Gaussians:
-        return self.scene_map.gaussians()
-
-    def humans_at(self, t: int, body_params: dict[int, BodyParams] | None = None
-                  ) -> dict[int, Gaussians]:
-        from gush3r.io.ply import load_ply
-
-        if not 0 <= t < len(self.cameras):
-            raise IndexError(f"frame {t} not in {self.folder} ({len(self.cameras)} frames)")
-        rows = np.nonzero(self.bodies["frame"] == t)[0] if len(self.bodies["frame"]) else []
-        if self.body_model is None:  # the saved posed Gaussians of that frame
-            out = {}
-            for r in rows:
-                tid = int(self.bodies["track"][r])
-                path = self.folder / "humans" / f"frame_{t:06d}_track_{tid}.ply"
-                if path.is_file():
-                    out[tid] = load_ply(path)
-            if body_params:
-                raise RuntimeError("re-posing people needs the body model")
-            return out
-        out = {}
-        b = self.bodies
-        for r in rows:
-            tid = int(b["track"][r])
-            body = (body_params or {}).get(tid) or BodyParams(
-                torch.from_numpy(b["rotations"][r])[None], torch.from_numpy(b["shape"][r])[None],
-                torch.from_numpy(b["expression"][r])[None],
-                torch.from_numpy(b["translation"][r])[None],
-                "smplx" if "smplx" in type(self.body_model).__name__.lower() else "anny")
-            out[tid] = pose_track(self.body_model, self.canonical[tid], body,
-                                  torch.from_numpy(b["c2w"][r]))
-        return out
-
-    def render(self, camera: Camera, t: int, **kw):
-        from gush3r.render import rasterize
-
-        parts = [self.scene_gaussians(), *self.humans_at(t).values()]
-        return rasterize(Gaussians.cat(parts), camera, sh_degree=self.sh_degree, **kw)
+    def resume(cls, folder: str | os.PathLike, prior: Prior, scene_decoder: SceneGaussianDecoder,
+               human_decoder: HumanGaussianDecoder, config: ReconstructorConfig | None = None,
+               body_model=None, *, save_every: int = 0, posed_ply: bool = False
+               ) -> StreamingReconstructor:
+        """Continue a stream saved in ``folder`` (its reconstruction, tracker and prior state);
+        :meth:`run` then skips the frames already done. The decoders and prior must be the
+        ones that made it; ``config`` defaults to the one it was made with."""
+        out = Path(folder)
+        body_model = body_model if body_model is not None else getattr(prior, "body_model", None)
+        rec = Reconstruction.load(out, body_model)
+        if config is None:
+            config = _config_from(rec.config)
+        self = cls(prior, scene_decoder, human_decoder, config, body_model,
+                   save_every=save_every, posed_ply=posed_ply)
+        self.out = out
+        self.reconstruction = rec
+        tracker_file = state_files(out / "state" / "tracker")[0]
+        if tracker_file.is_file():
+            self.tracker = load_state(out / "state" / "tracker")
+        if state_files(out / "state" / "prior")[0].is_file():
+            self._prior_state = load_state(out / "state" / "prior",
+                                           map_location=_device_of(scene_decoder))
+        return self
