@@ -324,3 +324,19 @@ def test_memory_is_flat_over_2000_frames(tiny, tmp_path):
     for t in range(warm + 100, 2001, 100):
         assert nbytes[t] <= 1.1 * nbytes[warm], (t, nbytes[t], nbytes[warm])
         assert rss[t] <= 1.1 * rss[warm], (t, rss[t], rss[warm])
+
+
+def test_read_json_names_the_file(tmp_path):
+    from gush3r.io.jsonfile import read_json
+
+    good = tmp_path / "a.json"
+    good.write_text('{"x": [1, 2]}')
+    assert read_json(good) == {"x": [1, 2]}
+    bad = tmp_path / "b.json"
+    bad.write_bytes(b"{not json")
+    with pytest.raises(ValueError, match="b.json: not valid JSON"):
+        read_json(bad)
+    with pytest.raises(ValueError, match="not a gush3r reconstruction manifest"):
+        (tmp_path / "r").mkdir()
+        (tmp_path / "r" / "manifest.json").write_text('{"format": "other"}')
+        Reconstruction.load(tmp_path / "r")

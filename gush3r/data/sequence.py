@@ -39,6 +39,7 @@ from torch import Tensor
 from gush3r.body.base import BodyParams
 from gush3r.camera import Camera
 from gush3r.io.atomic import atomic_write_bytes
+from gush3r.io.jsonfile import read_json
 
 __all__ = [
     "DEPTH_UNIT_M",
@@ -656,10 +657,7 @@ class Sequence:
         meta_path = p / "meta.json"
         if not meta_path.is_file():
             raise FileNotFoundError(f"{meta_path} does not exist: {p} is not a gush3r sequence")
-        try:
-            data = json.loads(meta_path.read_text(encoding="utf-8"))
-        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise ValueError(f"{meta_path}: not valid JSON ({exc})") from None
+        data = read_json(meta_path)
         self.meta = SequenceMeta.from_dict(data, where=str(meta_path))
         F = self.meta.num_frames
         cams = _load_npz(p / "cameras.npz", {"K": ((F, 3, 3), None), "c2w": ((F, 4, 4), None)})

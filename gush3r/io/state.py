@@ -22,6 +22,7 @@ from safetensors.torch import load_file, save
 from torch import Tensor
 
 from gush3r.io.atomic import atomic_write_bytes
+from gush3r.io.jsonfile import read_json
 
 __all__ = ["load_state", "save_state", "state_files"]
 
@@ -121,10 +122,7 @@ def load_state(path: str | os.PathLike, map_location: str | torch.device = "cpu"
     for f in (js, st):
         if not f.is_file():
             raise FileNotFoundError(f"state file {f} does not exist")
-    try:
-        doc = json.loads(js.read_text(encoding="utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ValueError(f"{js}: not valid JSON ({exc})") from None
+    doc = read_json(js)
     if not isinstance(doc, dict) or doc.get("format") != "gush3r-state":
         raise ValueError(f"{js}: not a gush3r state file")
     try:

@@ -52,6 +52,7 @@ from gush3r.body.skinning import skin_gaussians
 from gush3r.camera import Camera
 from gush3r.gaussians import Gaussians
 from gush3r.io.atomic import atomic_write_bytes
+from gush3r.io.jsonfile import read_json
 from gush3r.io.ply import save_ply
 from gush3r.io.state import save_state
 from gush3r.render import rasterize
@@ -494,10 +495,7 @@ def read_manifest(folder: Path) -> dict:
     mf = folder / "manifest.json"
     if not mf.is_file():
         raise FileNotFoundError(f"{folder}: no manifest.json, not a gush3r reconstruction")
-    try:
-        m = json.loads(mf.read_text(encoding="utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ValueError(f"{mf}: not valid JSON ({exc})") from None
+    m = read_json(mf)
     if not isinstance(m, dict) or m.get("format") != MANIFEST_FORMAT:
         raise ValueError(f"{mf}: not a gush3r reconstruction manifest")
     if int(m.get("version", 0)) > MANIFEST_VERSION:
