@@ -322,3 +322,13 @@ def test_oracle_prior_with_another_body_model_is_refused(synth, monkeypatch):
     monkeypatch.setattr(seq.meta, "body_model", "smpl")
     with pytest.raises(ValueError, match="'smpl', with the model's body model, 'anny'"):
         m.prior(seq)
+
+
+def test_align_cameras_ignores_the_jitter_of_a_still_camera():
+    g = torch.Generator().manual_seed(11)
+    base = _random_poses(1, g)
+    for _ in range(10):
+        pred, gt = base.repeat(4, 1, 1), base.repeat(4, 1, 1)
+        pred[:, :3, 3] += 0.002 * torch.randn(4, 3, generator=g, dtype=torch.float64)
+        gt[:, :3, 3] += 0.002 * torch.randn(4, 3, generator=g, dtype=torch.float64)
+        assert align_cameras(pred, gt)[0] == 1.0

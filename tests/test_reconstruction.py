@@ -340,3 +340,125 @@ def test_read_json_names_the_file(tmp_path):
         (tmp_path / "r").mkdir()
         (tmp_path / "r" / "manifest.json").write_text('{"format": "other"}')
         Reconstruction.load(tmp_path / "r")
+
+
+def test_a_frame_that_fails_half_way_leaves_nothing_behind(tiny, synth, tmp_path, monkeypatch):
+    """A failure inside a frame (out of memory in a decoder, Ctrl-C): the saved result, the
+    tracker and the prior's state are those before the frame, and resuming gives the straight
+    run's result."""
+    seq, body = synth
+    want = _stream(_rec(tiny, synth), 8)[-1]
+    out = tmp_path / "mid"
+    rec = _rec(tiny, synth, out=out, save_every=2)
+    real = StreamingReconstructor.accumulate
+    calls = {"n": 0}
+
+    def flaky(self, prior, decoded, ids):
+        calls["n"] += 1
+        if calls["n"] == 6:  # frame 5: the scene map is merged, then the failure
+            real(self, prior, decoded, ids)
+            raise MemoryError("simulated out of memory")
+        return real(self, prior, decoded, ids)
+
+    monkeypatch.setattr(StreamingReconstructor, "accumulate", flaky)
+    with pytest.raises(MemoryError):
+        rec.run(range(8))
+    monkeypatch.setattr(StreamingReconstructor, "accumulate", real)
+    part = Reconstruction.load(out, body_model=body)
+    assert len(part) == 5
+    again = StreamingReconstructor.resume(out, OraclePrior(seq, tiny, body), rec.scene_decoder,
+                                          rec.human_decoder, body_model=body)
+    again.run(range(8))
+    got = Reconstruction.load(out, body_model=body).scene_gaussians()
+    assert got.num == want.scene.num
+    torch.testing.assert_close(got.means, want.scene.means, atol=1e-6, rtol=0)
+
+
+def test_loading_and_saving_again_keeps_what_resuming_needs(tiny, synth, tmp_path):
+    seq, body = synth
+    out = tmp_path / "k"
+    rec = _rec(tiny, synth, out=out)
+    with pytest.raises(_Crash):
+        rec.run(_frames_until(4))
+    Reconstruction.load(out, body_model=body).save(out, posed_ply=True)
+    assert sorted(p.name for p in (out / "state").iterdir()) == [
+        "prior.json", "prior.safetensors", "tracker.json", "tracker.safetensors"]
+    again = StreamingReconstructor.resume(out, OraclePrior(seq, tiny, body), rec.scene_decoder,
+                                          rec.human_decoder, body_model=body)
+    assert len(again.reconstruction) == 4
+    # a result without its state cannot be resumed, and says so
+    for f in (out / "state").iterdir():
+        f.unlink()
+    with pytest.raises(ValueError, match="cannot resume"):
+        StreamingReconstructor.resume(out, OraclePrior(seq, tiny, body), rec.scene_decoder,
+                                      rec.human_decoder, body_model=body)
+
+
+def test_a_copy_saved_elsewhere_does_not_take_over_the_stream(tiny, synth, tmp_path):
+    import shutil
+
+    rec = _rec(tiny, synth, out=tmp_path / "a", save_every=3)
+    _stream(rec, 2)
+    rec.save(tmp_path / "b")  # a snapshot
+    _stream_from(rec, 2, 6)
+    shutil.rmtree(tmp_path / "b")
+    assert rec.reconstruction.folder == (tmp_path / "a").resolve()
+    assert len(rec.reconstruction._frames) == 0  # saved at frame 6 into a and dropped
+    assert len(Reconstruction.load(tmp_path / "a")) == 6
+
+
+def _stream_from(rec, a, b):
+    return [rec.step(i) for i in range(a, b)]
+
+
+def test_symlinked_output_and_strangers_leftovers(tiny, synth, tmp_path):
+    real = tmp_path / "scratch" / "run"
+    real.mkdir(parents=True)
+    link = tmp_path / "out"
+    link.symlink_to(real, target_is_directory=True)
+    rec = _rec(tiny, synth, out=link, save_every=1)
+    _stream(rec, 2)
+    assert (real / "manifest.json").is_file() and link.is_symlink()
+    assert len(Reconstruction.load(link)) == 2
+    # folders named like our leftovers but not ours are never touched
+    theirs = tmp_path / ".res.old"
+    theirs.mkdir()
+    (theirs / "thesis.tex").write_text("mine")
+    with pytest.raises(FileExistsError, match="not a gush3r result"):
+        rec.save(tmp_path / "res")
+    assert (theirs / "thesis.tex").read_text() == "mine" and not (tmp_path / "res").exists()
+    blocker = tmp_path / ".res2.partial"
+    blocker.mkdir()
+    (blocker / "x").write_text("mine")
+    with pytest.raises(FileExistsError, match="not a gush3r partial save"):
+        rec.save(tmp_path / "res2")
+    assert (blocker / "x").read_text() == "mine"
+
+
+def test_manifest_chunks_are_checked(tiny, synth, tmp_path):
+    rec = _rec(tiny, synth)
+    _stream(rec, 2)
+    out = rec.save(tmp_path / "m")
+    mf = out / "manifest.json"
+    doc = json.loads(mf.read_text())
+    doc["chunks"][0][2] = "../../etc/passwd"
+    mf.write_text(json.dumps(doc))
+    with pytest.raises(ValueError, match="is not frames/000000-EEEEEE.npz"):
+        Reconstruction.load(out)
+    doc["chunks"][0][2] = "frames/000000-000002.npz"
+    doc["frames"] = 3
+    mf.write_text(json.dumps(doc))
+    with pytest.raises(ValueError, match="chunks end at frame 2, but it says 3"):
+        Reconstruction.load(out)
+
+
+def test_state_files_store_shared_tensors_once_and_detect_torn_pairs(tmp_path):
+    t = torch.arange(4.0)
+    save_state(tmp_path / "s", {"a": t, "b": t, "view": t[:2]})
+    back = load_state(tmp_path / "s")
+    assert torch.equal(back["a"], t) and torch.equal(back["view"], t[:2])
+    js = (tmp_path / "s.json").read_text()
+    save_state(tmp_path / "s", {"a": t + 1})
+    (tmp_path / "s.json").write_text(js)  # a crash between the two files
+    with pytest.raises(ValueError, match="not written together"):
+        load_state(tmp_path / "s")

@@ -131,13 +131,15 @@ def input_frames(start: int, length: int, views: int) -> list[int]:
     return idx
 
 
-def align_cameras(pred_c2w: Tensor, gt_c2w: Tensor) -> tuple[float, Tensor, Tensor]:
+def align_cameras(pred_c2w: Tensor, gt_c2w: Tensor, min_spread: float = 0.05
+                  ) -> tuple[float, Tensor, Tensor]:
     """The similarity ``x -> s R x + t`` that best maps predicted cameras onto ground truth.
 
     ``R`` is the rotation nearest to ``sum_i R_gt,i R_pred,i^T`` (so orientations agree, even
     for a camera moving on a line); given ``R``, ``s`` and ``t`` minimise
-    ``sum_i |s R c_pred,i + t - c_gt,i|^2`` over the camera centres (``s = 1`` when the
-    predicted centres do not spread, e.g. a tripod).
+    ``sum_i |s R c_pred,i + t - c_gt,i|^2`` over the camera centres. When the ground-truth
+    centres spread less than ``min_spread`` metres (RMS about their mean: a tripod, a camera
+    that barely moves) their jitter cannot fix a scale and ``s = 1`` (the priors are metric).
 
     Args:
         pred_c2w, gt_c2w: ``(N, 4, 4)``.
@@ -156,8 +158,8 @@ def align_cameras(pred_c2w: Tensor, gt_c2w: Tensor) -> tuple[float, Tensor, Tens
     cp, cg = P[:, :3, 3] @ R.T, G[:, :3, 3]
     cp0, cg0 = cp - cp.mean(0), cg - cg.mean(0)
     spread = float((cp0**2).sum())
-    scale_ref = max(float((cg0**2).sum()), 1e-12)
-    s = float((cp0 * cg0).sum()) / spread if spread > 1e-8 * scale_ref else 1.0
+    gt_rms = float((cg0**2).sum(-1).mean().sqrt())
+    s = float((cp0 * cg0).sum()) / spread if gt_rms >= min_spread and spread > 0 else 1.0
     if not s > 0:
         s = 1.0
     t = cg.mean(0) - s * cp.mean(0)
@@ -232,6 +234,9 @@ def _prior_pass(model: EvalModel, seq, frames: list[int], body_model) -> dict:
         if len(h) and body is None:
             body = prior.body_params(h.rotations, h.shape, h.expression, h.transl,
                                      body_model=body_model)
+        if len(h) and h.vertices is None:
+            raise ValueError("nvs with body='prior' needs the prior's posed vertices: give the "
+                             "foundation model a body model")
         people.append([(k, body.select(k), h.vertices[k]) for k in range(len(h))]
                       if len(h) else [])
     return {"c2w": torch.stack(c2w), "people": people}
@@ -356,8 +361,9 @@ def nvs(model: EvalModel, sequences: Iterable, cfg: NVSConfig | None = None,
 
 
 def _gt_people_in_camera(frame, body_model, crop) -> dict | None:
-    """The visible ground-truth people of ``frame`` in its camera: joints ``(G, J, 3)``,
-    vertices ``(G, V, 3)`` and head pixels ``(G, 2)`` in the network's pixels."""
+    """The visible ground-truth people of ``frame`` whose head is in front of the camera and
+    inside the network image (what the network could see): joints ``(G, J, 3)``, vertices
+    ``(G, V, 3)`` in its camera and head pixels ``(G, 2)`` in the network's pixels."""
     bodies = [b for b in frame.bodies if b.visible]
     if not bodies:
         return {"joints": None, "verts": None, "uv": torch.zeros(0, 2)}
@@ -372,9 +378,15 @@ def _gt_people_in_camera(frame, body_model, crop) -> dict | None:
         verts.append(out.vertices[0] @ A[:3, :3].T + A[:3, 3])
         K = frame.K.double()
         h = j[head].double()
-        uv.append(torch.stack([K[0, 0] * h[0] / h[2] + K[0, 2], K[1, 1] * h[1] / h[2] + K[1, 2]]))
-    return {"joints": torch.stack(joints), "verts": torch.stack(verts),
-            "uv": crop.map_pixels(torch.stack(uv))}
+        z = h[2] if h[2] > 0 else h.new_tensor(float("nan"))  # behind the camera: no pixel
+        uv.append(torch.stack([K[0, 0] * h[0] / z + K[0, 2], K[1, 1] * h[1] / z + K[1, 2]]))
+    uv = crop.map_pixels(torch.stack(uv))
+    H, W = crop.size
+    seen = (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)  # NaN: False
+    idx = torch.nonzero(seen).flatten()
+    if len(idx) == 0:
+        return {"joints": None, "verts": None, "uv": torch.zeros(0, 2)}
+    return {"joints": torch.stack(joints)[idx], "verts": torch.stack(verts)[idx], "uv": uv[idx]}
 
 
 def video_depth(model: EvalModel, sequences: Iterable, *, align: str = "scale",

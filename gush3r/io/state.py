@@ -2,9 +2,11 @@
 
 :func:`save_state` writes two files: ``NAME.safetensors`` with every tensor and ``NAME.json``
 with the structure, in which a dataclass is ``{"__dataclass__": "module.QualName", "fields":
-{...}}`` and a tensor ``{"__tensor__": key}``. :func:`load_state` rebuilds it, constructing
-only dataclasses defined in ``gush3r`` modules (``cls(**fields)``): nothing else is imported
-or called, so a state file cannot run code. Both files are written atomically, the JSON last.
+{...}}`` and a tensor ``{"__tensor__": key}`` (a tensor reached twice is stored once).
+:func:`load_state` rebuilds it, constructing only dataclasses defined in ``gush3r`` modules
+(``cls(**fields)``): nothing else is imported or called, so a state file cannot run code.
+Both files are written atomically, the JSON last, and carry the same random tag, so a pair
+cut by a crash is refused.
 """
 
 from __future__ import annotations
@@ -13,12 +15,13 @@ import dataclasses
 import importlib
 import json
 import os
+import secrets
 from pathlib import Path
 from typing import Any
 
 import torch
-from safetensors import SafetensorError
-from safetensors.torch import load_file, save
+from safetensors import SafetensorError, safe_open
+from safetensors.torch import save
 from torch import Tensor
 
 from gush3r.io.atomic import atomic_write_bytes
@@ -36,8 +39,9 @@ def state_files(path: str | os.PathLike) -> tuple[Path, Path]:
 
 def _encode(obj: Any, tensors: dict[str, Tensor], where: str) -> Any:
     if isinstance(obj, Tensor):
-        key = f"t{len(tensors)}"
-        tensors[key] = obj.detach().cpu().contiguous()
+        key = f"t{id(obj)}"  # a tensor reached twice is stored once
+        if key not in tensors:
+            tensors[key] = obj.detach().cpu().contiguous().clone()
         return {"__tensor__": key}
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
         cls = type(obj)
@@ -69,8 +73,9 @@ def save_state(path: str | os.PathLike, state: Any) -> tuple[Path, Path]:
     js, st = state_files(path)
     tensors: dict[str, Tensor] = {}
     tree = _encode(state, tensors, "state")
-    atomic_write_bytes(st, [save(tensors) if tensors else save({"_": torch.zeros(0)})])
-    atomic_write_bytes(js, [json.dumps({"format": "gush3r-state", "version": 1,
+    pair = secrets.token_hex(8)  # both files carry it: a crash between them is detected
+    atomic_write_bytes(st, [save(tensors or {"_": torch.zeros(0)}, metadata={"pair": pair})])
+    atomic_write_bytes(js, [json.dumps({"format": "gush3r-state", "version": 1, "pair": pair,
                                         "tree": tree}).encode()])
     return js, st
 
@@ -126,7 +131,11 @@ def load_state(path: str | os.PathLike, map_location: str | torch.device = "cpu"
     if not isinstance(doc, dict) or doc.get("format") != "gush3r-state":
         raise ValueError(f"{js}: not a gush3r state file")
     try:
-        tensors = load_file(str(st), device=str(map_location))
+        with safe_open(str(st), framework="pt", device=str(map_location)) as f:
+            pair = (f.metadata() or {}).get("pair")
+            tensors = {k: f.get_tensor(k) for k in f.keys()}
     except (SafetensorError, OSError) as exc:
         raise ValueError(f"{st}: not a readable safetensors file ({exc})") from None
+    if pair != doc.get("pair"):
+        raise ValueError(f"{js} and {st} were not written together (an interrupted save?)")
     return _decode(doc["tree"], tensors, str(js))

@@ -34,6 +34,7 @@ from __future__ import annotations
 import io
 import json
 import os
+import re
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
@@ -41,7 +42,7 @@ from typing import Any
 
 import numpy as np
 import torch
-from safetensors import safe_open
+from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file, save
 from torch import Tensor
 
@@ -115,6 +116,11 @@ def _npz(**arrays: np.ndarray) -> bytes:
     return buf.getvalue()
 
 
+def _resolved(folder: str | os.PathLike) -> Path:
+    """The folder with symbolic links resolved (a link to scratch space is written through)."""
+    return Path(folder).expanduser().resolve()
+
+
 def _partial(folder: Path) -> Path:
     return folder.with_name(f".{folder.name}.partial")
 
@@ -133,24 +139,35 @@ def _is_result(folder: Path) -> bool:
         return False
 
 
+#: written first into every ``.NAME.partial`` folder: only a folder with it is ever promoted
+#: to a result or removed as a leftover
+PARTIAL_MARK = ".gush3r-partial"
+
+
+def _is_our_partial(folder: Path) -> bool:
+    return folder.is_dir() and (folder / PARTIAL_MARK).is_file()
+
+
 def recover(folder: str | os.PathLike) -> None:
     """Finish or undo a save that was interrupted between its two renames (see the module
-    docstring), and remove stale leftovers."""
+    docstring), and remove our stale ``.NAME.old``; folders that are not gush3r's are never
+    touched."""
     out = Path(folder)
     partial, old = _partial(out), _old(out)
     if not out.exists():
-        if partial.is_dir() and _is_result(partial):
+        if _is_our_partial(partial) and _is_result(partial):
             os.replace(partial, out)
-        elif old.is_dir():
+            (out / PARTIAL_MARK).unlink(missing_ok=True)
+        elif old.is_dir() and _is_result(old):
             os.replace(old, out)
-    if old.is_dir() and out.exists():
+    if out.exists() and old.is_dir() and _is_result(old):
         shutil.rmtree(old)
 
 
 def check_writable(folder: str | os.PathLike) -> Path:
     """``folder`` if a reconstruction may be written there (absent, empty, or a previous
     result); otherwise an error naming what is in the way."""
-    out = Path(folder)
+    out = _resolved(folder)
     if out.exists() and not out.is_dir():
         raise FileExistsError(f"{out} is an existing file, not a reconstruction folder: "
                               "choose another output")
@@ -162,6 +179,16 @@ def check_writable(folder: str | os.PathLike) -> Path:
     if not out.parent.is_dir():
         raise FileNotFoundError(f"cannot write {out}: folder {out.parent} does not exist")
     return out
+
+
+def _load_tensors(path: Path) -> dict[str, Tensor]:
+    """A safetensors file of a result, errors naming it."""
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} is missing from the reconstruction")
+    try:
+        return load_file(str(path))
+    except (SafetensorError, OSError) as exc:
+        raise ValueError(f"{path}: not a readable safetensors file ({exc})") from None
 
 
 def _link_or_copy(src: Path, dst: Path) -> None:
@@ -263,6 +290,23 @@ class Reconstruction:
         self._last_seen[track_id] = int(frame)
         self._saved_tracks.discard(track_id)
 
+    def snapshot(self) -> tuple:
+        """What :meth:`restore` needs to undo a frame (references: cheap)."""
+        m = self.scene_map
+        return (m._arrays(), len(self._frames), dict(self._canonical), dict(self._memory),
+                dict(self._last_seen), set(self._saved_tracks))
+
+    def restore(self, snap: tuple) -> None:
+        """Undo everything since :meth:`snapshot` (a frame that failed half-way)."""
+        arrays, n, canon, memory, seen, saved = snap
+        names = ("keys", "center", "best_conf", "best_quat", "weight", "sum_quat",
+                 "sum_log_scale", "sum_opacity", "sum_sh")
+        for k, v in zip(names, arrays, strict=True):
+            setattr(self.scene_map, k, v)
+        del self._frames[n:]
+        self._canonical, self._memory, self._last_seen = canon, memory, seen
+        self._saved_tracks = saved
+
     def retire(self, unseen_for: int) -> list[int]:
         """Drop from memory the canonical Gaussians of tracks unseen for at least
         ``unseen_for`` frames whose current state is saved in :attr:`folder`; returns them."""
@@ -287,10 +331,7 @@ class Reconstruction:
         return self._memory.get(track_id)
 
     def _read_track(self, track_id: int) -> tuple[Gaussians, Tensor | None]:
-        path = self.folder / "humans" / f"track_{track_id}.safetensors"
-        if not path.is_file():
-            raise FileNotFoundError(f"{path}: track {track_id}'s Gaussians are missing")
-        t = load_file(str(path))
+        t = _load_tensors(self.folder / "humans" / f"track_{track_id}.safetensors")
         g = Gaussians(**{k: t[k] for k in ("means", "quats", "scales", "opacities", "sh")})
         return g.to(self.scene_map.center.device), t.get("memory")
 
@@ -303,8 +344,7 @@ class Reconstruction:
         for i, c in enumerate(self._chunks):
             if c.start <= t < c.end:
                 if self._chunk_cache is None or self._chunk_cache[0] != i:
-                    with np.load(self.folder / c.file) as z:
-                        self._chunk_cache = (i, {k: z[k] for k in z.files})
+                    self._chunk_cache = (i, _read_chunk(self.folder / c.file))
                 return _record(self._chunk_cache[1], t - c.start, t, self.body_model_name)
         raise IndexError(f"frame {t}: no saved chunk holds it")
 
@@ -348,27 +388,43 @@ class Reconstruction:
 
     # -- files ----------------------------------------------------------------------------------
     def save(self, folder: str | os.PathLike, *, posed_ply: bool = False,
-             complete: bool = True, state: dict[str, Any] | None = None) -> Path:
+             complete: bool = True, state: dict[str, Any] | None = None,
+             bind: bool | None = None) -> Path:
         """Write the reconstruction to ``folder`` (see the module docstring).
 
         Args:
             posed_ply: also write every frame's posed people as PLY files.
             complete: recorded in the manifest (False: a stream still running or interrupted).
             state: extra named states for resuming (written with :func:`gush3r.io.state.
-                save_state` under ``state/``).
-
-        After saving into :attr:`folder` (or the first save of a live result), frames in memory
-        move to a chunk file and are dropped from memory.
+                save_state` under ``state/``); None keeps those of a previous save into the
+                same folder.
+            bind: after saving, serve saved frames and retired tracks from ``folder`` and
+                drop them from memory (default: when this result is not bound yet, or is
+                bound to ``folder``).
         """
-        out = Path(folder)
+        out = _resolved(folder)
         recover(out)
         check_writable(out)
-        binds = self.folder is None or self.folder.resolve() == out.resolve()
-        tmp = _partial(out)
+        same = self.folder is not None and self.folder == out
+        binds = (self.folder is None or same) if bind is None else bind
+        tmp, old = _partial(out), _old(out)
+        if old.exists() and not _is_result(old):
+            raise FileExistsError(f"{old} is in the way and is not a gush3r result: move it "
+                                  "away")
         if tmp.exists():
+            if not _is_our_partial(tmp):
+                raise FileExistsError(f"{tmp} is in the way and is not a gush3r partial save: "
+                                      "move it away")
             shutil.rmtree(tmp)
+        tmp.mkdir()
+        (tmp / PARTIAL_MARK).write_text("an unfinished gush3r save\n")
         for sub in ("frames", "humans", "state"):
-            (tmp / sub).mkdir(parents=True)
+            (tmp / sub).mkdir()
+        kept_state: list[str] = []
+        if state is None and same:
+            for f in sorted((out / "state").glob("*")):
+                _link_or_copy(f, tmp / "state" / f.name)
+            kept_state = sorted({f.name.split(".")[0] for f in (tmp / "state").iterdir()})
         try:
             chunks = self._write_frames(tmp)
             self._write_scene(tmp)
@@ -384,7 +440,7 @@ class Reconstruction:
                 "scene_gaussians": len(self.scene_map),
                 "tracks": {str(t): v for t, v in tracks.items()},
                 "chunks": [[c.start, c.end, c.file] for c in chunks],
-                "posed_ply": bool(posed_ply), "state": sorted(state or {}),
+                "posed_ply": bool(posed_ply), "state": sorted(state or {}) or kept_state,
                 "canonical_ply_frame": "Y-down: the body model's canonical frame turned 180 "
                                        "degrees about x, (x, y, z) -> (x, -y, -z)",
                 "config": self.config,
@@ -394,11 +450,14 @@ class Reconstruction:
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
             raise
-        old = _old(out)
-        if out.exists():
+        if old.exists():  # ours (checked above): a stale copy
+            shutil.rmtree(old)
+        moved = out.exists()
+        if moved:
             os.replace(out, old)
         os.replace(tmp, out)
-        if old.exists():
+        (out / PARTIAL_MARK).unlink()
+        if moved:
             shutil.rmtree(old)
         self.complete = bool(complete)
         if binds:
@@ -453,12 +512,14 @@ class Reconstruction:
                          g.detach().to("cpu"))
 
     @classmethod
-    def load(cls, folder: str | os.PathLike, body_model=None) -> Reconstruction:
-        """Read a folder written by :meth:`save` (an interrupted save is finished or undone
-        first). ``body_model`` must be the result's (its ``name``); an Anny result builds its
-        own when needed."""
-        out = Path(folder)
-        recover(out)
+    def load(cls, folder: str | os.PathLike, body_model=None, *,
+             device: torch.device | str = "cpu") -> Reconstruction:
+        """Read a folder written by :meth:`save` (a save cut between its two renames is
+        finished or undone first). ``body_model`` must be the result's (its ``name``); an
+        Anny result builds its own when needed. ``device``: where the scene map goes."""
+        out = _resolved(folder)
+        if not out.exists():
+            recover(out)
         if not out.is_dir():
             raise FileNotFoundError(f"{out} does not exist (no reconstruction there)")
         manifest = read_manifest(out)
@@ -467,27 +528,54 @@ class Reconstruction:
             raise ValueError(f"{out} was reconstructed with the {name!r} body model, not "
                              f"{getattr(body_model, 'name', None)!r}")
         rec = cls(int(manifest["sh_degree"]), float(manifest["voxel_size"]), body_model,
-                  config=manifest.get("config"))
+                  device=device, config=manifest.get("config"))
         rec.body_model_name = name
         rec.complete = bool(manifest.get("complete", True))
-        sd = load_file(str(out / "scene_map.safetensors"))
-        rec.scene_map = SceneMap.from_state_dict(sd)
+        sd = _load_tensors(out / "scene_map.safetensors")
+        rec.scene_map = SceneMap.from_state_dict({k: v.to(device) for k, v in sd.items()})
         rec.folder = out
-        rec._chunks = [_Chunk(int(a), int(b), str(f)) for a, b, f in manifest["chunks"]]
         rec._first = int(manifest["frames"])
-        if rec._chunks and rec._chunks[-1].end != rec._first:
-            raise ValueError(f"{out}/manifest.json: chunks end at frame {rec._chunks[-1].end}, "
-                             f"but it says {rec._first} frames")
+        rec._chunks = _checked_chunks(manifest["chunks"], rec._first, out / "manifest.json")
         for tid, v in manifest["tracks"].items():
-            rec._last_seen[int(tid)] = int(v["last_seen"])
+            seen = int(v["last_seen"])
+            if not 0 <= seen < max(rec._first, 1):
+                raise ValueError(f"{out / 'manifest.json'}: track {tid} last seen at frame "
+                                 f"{seen} of {rec._first}")
+            rec._last_seen[int(tid)] = seen
         rec._saved_tracks = set(rec._last_seen)
         for tid in rec._last_seen:
             path = out / "humans" / f"track_{tid}.safetensors"
             if path.is_file():
-                with safe_open(str(path), framework="pt") as f:
-                    if "memory" in f.keys():
-                        rec._memory[tid] = f.get_tensor("memory")
+                try:
+                    with safe_open(str(path), framework="pt") as f:
+                        if "memory" in f.keys():
+                            rec._memory[tid] = f.get_tensor("memory")
+                except (SafetensorError, OSError) as exc:
+                    raise ValueError(f"{path}: not a readable safetensors file ({exc})") \
+                        from None
         return rec
+
+
+_CHUNK_NAME = re.compile(r"frames/(\d{6})-(\d{6})\.npz")
+
+
+def _checked_chunks(rows: list, frames: int, where: Path) -> list[_Chunk]:
+    """The manifest's chunk list: names ``frames/SSSSSS-EEEEEE.npz`` (never outside the
+    folder), contiguous from frame 0 to ``frames``."""
+    chunks, start = [], 0
+    for row in rows:
+        try:
+            a, b, f = int(row[0]), int(row[1]), str(row[2])
+        except (TypeError, ValueError, IndexError):
+            raise ValueError(f"{where}: malformed chunk entry {row!r}") from None
+        m = _CHUNK_NAME.fullmatch(f)
+        if m is None or (int(m[1]), int(m[2])) != (a, b) or a != start or b <= a:
+            raise ValueError(f"{where}: chunk {row!r} is not frames/{start:06d}-EEEEEE.npz")
+        chunks.append(_Chunk(a, b, f))
+        start = b
+    if start != frames:
+        raise ValueError(f"{where}: chunks end at frame {start}, but it says {frames} frames")
+    return chunks
 
 
 def read_manifest(folder: Path) -> dict:
@@ -507,6 +595,16 @@ def read_manifest(folder: Path) -> dict:
         if key not in m:
             raise ValueError(f"{mf}: missing {key!r}")
     return m
+
+
+def _read_chunk(path: Path) -> dict[str, np.ndarray]:
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} is missing from the reconstruction")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    except (OSError, ValueError, EOFError) as exc:
+        raise ValueError(f"{path}: not a readable frame chunk ({exc})") from None
 
 
 def _chunk_arrays(frames: list[FrameRecord], start: int) -> dict[str, np.ndarray]:

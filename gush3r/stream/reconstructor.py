@@ -20,6 +20,7 @@ fails or is interrupted, and :meth:`~StreamingReconstructor.resume` continues it
 
 from __future__ import annotations
 
+import copy
 import functools
 import os
 from collections.abc import Callable, Iterable
@@ -185,7 +186,8 @@ class StreamingReconstructor:
         out: folder to save the result into while streaming (see :meth:`run`).
         save_every: frames between saves into ``out`` (0: only when :meth:`save` is called or
             :meth:`run` ends).
-        posed_ply: also write posed people per frame when saving.
+        posed_ply: also write posed people per frame when saving (every save re-poses every
+            frame with the tracks' latest Gaussians: for short clips, or with ``save_every=0``).
     """
 
     def __init__(self, prior: Prior, scene_decoder: SceneGaussianDecoder,
@@ -223,6 +225,7 @@ class StreamingReconstructor:
             device=_device_of(self.scene_decoder), config=_jsonable(asdict(self.config)))
         self.tracker = Tracker(self.config.tracker)
         self._prior_state = None
+        self._resume_skip = 0
 
     # -- the differentiable part ------------------------------------------------------------------
     def decode_frame(self, prior: PriorFrame, memory: Tensor | None = None) -> DecodedFrame:
@@ -337,14 +340,24 @@ class StreamingReconstructor:
     @torch.no_grad()
     def step(self, frame) -> FrameResult:
         """Process the next frame (whatever the prior's ``step`` takes); saves into ``out``
-        every ``save_every`` frames."""
+        every ``save_every`` frames. A frame enters whole or not at all: if anything fails
+        (or is interrupted) inside, the reconstruction, the tracker and the prior's state are
+        as they were before it."""
         if self._prior_state is None:
             self._prior_state = self.prior.init_state()
-        prior, self._prior_state = self.prior.step(frame, self._prior_state)
-        t = len(self.reconstruction)
-        ids = self.track(prior, t)
-        memory = self.tracker.memory(ids) if ids else None
-        result = self.accumulate(prior, self.decode_frame(prior, memory), ids)
+        snapshot = self.reconstruction.snapshot()
+        tracker = copy.deepcopy(self.tracker)
+        try:
+            prior, state = self.prior.step(frame, self._prior_state)
+            t = len(self.reconstruction)
+            ids = self.track(prior, t)
+            memory = self.tracker.memory(ids) if ids else None
+            result = self.accumulate(prior, self.decode_frame(prior, memory), ids)
+        except BaseException:
+            self.reconstruction.restore(snapshot)
+            self.tracker = tracker
+            raise
+        self._prior_state = state
         if self.out is not None and self.save_every and len(self.reconstruction) \
                 % self.save_every == 0:
             self.save(complete=False)
@@ -352,11 +365,11 @@ class StreamingReconstructor:
 
     def run(self, frames: Iterable, *, progress: Callable[[FrameResult], None] | None = None
             ) -> Reconstruction:
-        """Stream ``frames`` (skipping the ones already reconstructed, after :meth:`resume`),
-        then save into ``out`` as complete. If the stream fails or is interrupted, the frames
-        done so far are saved (marked incomplete) before the error propagates, so a rerun can
-        :meth:`resume` from them."""
-        skip = len(self.reconstruction)
+        """Stream ``frames`` (after :meth:`resume`, the ones already reconstructed are skipped:
+        give the same source from its start), then save into ``out`` as complete. If the
+        stream fails or is interrupted, the frames done so far are saved (marked incomplete)
+        before the error propagates, so a rerun can :meth:`resume` from them."""
+        skip, self._resume_skip = self._resume_skip, 0
         try:
             for i, frame in enumerate(frames):
                 if i < skip:
@@ -396,8 +409,9 @@ class StreamingReconstructor:
         state = {"tracker": self.tracker}
         if self._prior_state is not None:
             state["prior"] = self._prior_state
+        bind = self.out is not None and target.resolve() == self.out.resolve()
         path = self.reconstruction.save(target, posed_ply=self.posed_ply, complete=complete,
-                                        state=state)
+                                        state=state, bind=bind or self.out is None)
         if self.reconstruction.folder is not None and \
                 self.reconstruction.folder.resolve() == path.resolve():
             self.reconstruction.retire(self.config.retire_after)
@@ -413,17 +427,21 @@ class StreamingReconstructor:
         ones that made it; ``config`` defaults to the one it was made with."""
         out = Path(folder)
         body_model = body_model if body_model is not None else getattr(prior, "body_model", None)
-        rec = Reconstruction.load(out, body_model)
+        device = _device_of(scene_decoder)
+        rec = Reconstruction.load(out, body_model, device=device)
         if config is None:
             config = _config_from(rec.config)
         self = cls(prior, scene_decoder, human_decoder, config, body_model,
                    save_every=save_every, posed_ply=posed_ply)
         self.out = out
         self.reconstruction = rec
-        tracker_file = state_files(out / "state" / "tracker")[0]
-        if tracker_file.is_file():
-            self.tracker = load_state(out / "state" / "tracker")
-        if state_files(out / "state" / "prior")[0].is_file():
-            self._prior_state = load_state(out / "state" / "prior",
-                                           map_location=_device_of(scene_decoder))
+        self._resume_skip = len(rec)
+        missing = [n for n in ("tracker", "prior")
+                   if not state_files(out / "state" / n)[0].is_file()]
+        if missing and len(rec):
+            raise ValueError(f"{out}: cannot resume, the result holds no {' and no '.join(missing)}"
+                             f" state (state/); reconstruct again")
+        if len(rec):
+            self.tracker = load_state(out / "state" / "tracker", map_location=device)
+            self._prior_state = load_state(out / "state" / "prior", map_location=device)
         return self
