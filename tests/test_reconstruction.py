@@ -213,6 +213,7 @@ def test_unseen_tracks_are_retired_and_read_back(tiny, synth, tmp_path):
     assert not r._canonical and r.tracks
     for t, m in canon.items():
         torch.testing.assert_close(r.canonical(t).means, m)
+        assert r.canonical(t) is r.canonical(t)  # read back once, then kept (a few tracks)
     rec.step(2)  # seen again: new canonical Gaussians from the decoder, in memory
     assert set(r._canonical) == {h.track_id for h in r.frame(2).humans}
 

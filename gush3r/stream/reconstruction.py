@@ -36,6 +36,7 @@ import json
 import os
 import re
 import shutil
+from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -63,6 +64,8 @@ __all__ = ["FrameHuman", "FrameRecord", "MANIFEST_FORMAT", "Reconstruction", "po
            "reconstruction_info"]
 
 MANIFEST_FORMAT = "gush3r-reconstruction"
+#: retired tracks kept in memory once read back (least recently used go first)
+READ_BACK_TRACKS = 4
 MANIFEST_VERSION = 2
 
 #: canonical (body model, Y-up, facing +Z) -> the Y-down frame of the canonical PLYs
@@ -233,6 +236,7 @@ class Reconstruction:
         self._memory: dict[int, Tensor] = {}
         self._last_seen: dict[int, int] = {}
         self._saved_tracks: set[int] = set()  # canonical on disk in self.folder, unchanged since
+        self._read_back: OrderedDict[int, Gaussians] = OrderedDict()  # retired, read back
 
     # -- structure ------------------------------------------------------------------------------
     def __len__(self) -> int:
@@ -264,11 +268,12 @@ class Reconstruction:
         return len(self)
 
     def nbytes(self) -> int:
-        """Bytes this object holds in memory: scene map, canonical Gaussians in memory, memory
-        tokens and the frames not yet saved."""
+        """Bytes this object holds in memory: scene map, canonical Gaussians in memory (and the
+        few retired ones read back), memory tokens and the frames not yet saved."""
         n = self.scene_map.nbytes()
-        for g in self._canonical.values():
-            n += sum(t.numel() * t.element_size() for t in _gaussian_tensors(g).values())
+        for g in [*self._canonical.values(), *self._read_back.values()]:
+            n += sum(t.numel() * t.element_size()
+                     for t in (g.means, g.quats, g.scales, g.opacities, g.sh))
         n += sum(m.numel() * m.element_size() for m in self._memory.values())
         return n + sum(f.nbytes() for f in self._frames)
 
@@ -285,6 +290,7 @@ class Reconstruction:
                   frame: int) -> None:
         """The latest canonical Gaussians (and memory token) of a track seen at ``frame``."""
         self._canonical[track_id] = canonical.detach()
+        self._read_back.pop(track_id, None)
         if memory is not None:
             self._memory[track_id] = memory.detach().cpu().clone()
         self._last_seen[track_id] = int(frame)
@@ -325,7 +331,14 @@ class Reconstruction:
             return g
         if track_id not in self._last_seen:
             raise KeyError(f"no track {track_id} (tracks {self.tracks})")
-        return self._read_track(track_id)[0]
+        g = self._read_back.get(track_id)
+        if g is None:
+            g = self._read_track(track_id)[0]
+            self._read_back[track_id] = g
+            while len(self._read_back) > READ_BACK_TRACKS:
+                self._read_back.popitem(last=False)
+        self._read_back.move_to_end(track_id)
+        return g
 
     def memory(self, track_id: int) -> Tensor | None:
         return self._memory.get(track_id)
