@@ -287,6 +287,8 @@ def synth(
         help="train, val or test: seeds come from that split's disjoint range (a seed outside "
              "it counts from the range's start) and the split is recorded in meta.json")] = None,
     progress: Annotated[bool, typer.Option(help="show a progress bar")] = True,
+    workers: Annotated[int, typer.Option(
+        min=1, help="sequences generated at a time, in worker processes")] = 1,
 ) -> int:
     try:
         from gush3r.data.synth import generate_sequences
@@ -300,7 +302,7 @@ def synth(
     paths = generate_sequences(
         out_dir=Path(out), num_sequences=sequences, num_frames=frames, width=w, height=h,
         seed=seed, people=(lo, hi), split=None if split is None else Split(split).value,
-        progress=progress,
+        progress=progress, workers=workers,
     )
     dt = time.perf_counter() - t0
     print(f"gush3r synth: {len(paths)} sequences of {frames} frames ({w}x{h}) in {dt:.1f} s "

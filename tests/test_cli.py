@@ -103,10 +103,10 @@ def test_synth_calls_the_generator(tmp_path, monkeypatch, capsys):
     calls = []
 
     def generate_sequences(out_dir, num_sequences, num_frames, width, height, seed, people,
-                           split, progress=True):
+                           split, progress=True, workers=1):
         calls.append(dict(out_dir=out_dir, num_sequences=num_sequences, num_frames=num_frames,
                           width=width, height=height, seed=seed, people=people, split=split,
-                          progress=progress))
+                          progress=progress, workers=workers))
         return [out_dir / f"seq_{i:04d}" for i in range(num_sequences)]
 
     fake = types.ModuleType("gush3r.data.synth")
@@ -114,9 +114,10 @@ def test_synth_calls_the_generator(tmp_path, monkeypatch, capsys):
     monkeypatch.setitem(sys.modules, "gush3r.data.synth", fake)
     assert main(["synth", "--out", str(tmp_path), "--sequences", "2", "--frames", "5",
                  "--size", "40x30", "--seed", "7", "--people", "1-3", "--split", "val",
-                 "--no-progress"]) == 0
+                 "--no-progress", "--workers", "3"]) == 0
     assert calls[-1] == dict(out_dir=tmp_path, num_sequences=2, num_frames=5, width=40,
-                             height=30, seed=7, people=(1, 3), split="val", progress=False)
+                             height=30, seed=7, people=(1, 3), split="val", progress=False,
+                             workers=3)
     assert "seq_0001" in capsys.readouterr().out
     assert main(["synth", "--out", str(tmp_path), "--people", "2"]) == 0
     assert calls[-1]["people"] == (2, 2) and calls[-1]["split"] is None

@@ -311,3 +311,24 @@ def test_rest_bone_frames_follow_the_bones(body):
                         ("spine04", "spine03")):
         d = j[names.index(child)] - j[names.index(bone)]
         assert frames[names.index(bone)][:, 1] @ (d / np.linalg.norm(d)) > 0.95
+
+
+def test_worker_processes_write_the_same_bytes(tmp_path):
+    from gush3r.data.synth import generate_sequences
+
+    kw = dict(num_sequences=2, num_frames=2, width=48, height=32, seed=40, people=(1, 1),
+              progress=False)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # workers run one thread each: float sums depend on the count
+    try:
+        one = generate_sequences(tmp_path / "one", workers=1, **kw)
+    finally:
+        torch.set_num_threads(threads)
+    two = generate_sequences(tmp_path / "two", workers=2, **kw)
+    for a, b in zip(one, two, strict=True):
+        files = sorted(p.relative_to(a) for p in a.rglob("*") if p.is_file())
+        assert files == sorted(p.relative_to(b) for p in b.rglob("*") if p.is_file())
+        for f in files:
+            assert (a / f).read_bytes() == (b / f).read_bytes(), f
+    with pytest.raises(ValueError, match="workers must be >= 1"):
+        generate_sequences(tmp_path / "x", workers=0, **kw)

@@ -308,20 +308,39 @@ def _seeds(seed: int, n: int, split: str | None) -> list[int]:
     return [first + i for i in range(n)]
 
 
+def _worker_init() -> None:
+    import torch
+
+    torch.set_num_threads(1)  # the processes share the cores; threads inside would oversubscribe
+
+
+def _generate_one(job: tuple) -> Path:
+    """One sequence in a worker process (module level, so it can be sent to a pool)."""
+    path, num_frames, width, height, seed, people, split, kwargs = job
+    return generate_sequence(path, num_frames, width, height, seed, people, split,
+                             progress=False, **kwargs)
+
+
 def generate_sequences(out_dir: str | Path, num_sequences: int, num_frames: int, width: int,
                        height: int, seed: int, people: tuple[int, int] = (1, 2),
-                       split: str | None = None, progress: bool = True, **kwargs) -> list[Path]:
+                       split: str | None = None, progress: bool = True, workers: int = 1,
+                       **kwargs) -> list[Path]:
     """Generates ``num_sequences`` sequences into ``out_dir/seq_{seed:07d}/``.
 
     Seeds: ``seed + i`` without ``split``. With ``split``, the seeds stay in the split's
     range (:data:`~.splits.SPLIT_SEEDS`): a ``seed`` inside the range is taken as it is,
     any other is an index into the range (``split_seed(split, seed + i)``), so
     ``split="val", seed=0`` gives seeds 1000000, 1000001, ... Finished sequences are
-    skipped, so an interrupted run resumes. Keyword arguments go to
+    skipped, so an interrupted run resumes. ``workers > 1`` generates that many sequences at
+    a time in worker processes of one thread each (each sequence is fully determined by its
+    seed: the files are the same bytes as a one-thread run's; float sums inside torch depend
+    on the thread count, so a many-thread run may differ in the last bits). Keyword arguments go to
     :func:`generate_sequence`. Returns the sequence folders in order.
     """
     if num_sequences < 0:
         raise ValueError(f"num_sequences must be >= 0, got {num_sequences}")
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
     _check_people(people)
     out_dir = Path(out_dir)
     seeds = _seeds(seed, num_sequences, split)
@@ -330,20 +349,31 @@ def generate_sequences(out_dir: str | Path, num_sequences: int, num_frames: int,
     if progress:
         from tqdm import tqdm
         bar = tqdm(total=num_sequences, desc="synth", unit="seq")
-    skipped = 0
     settings = _settings(people, kwargs.get("supersample", 1), kwargs.get("fps", FPS),
                          kwargs.get("scene_kind"), kwargs.get("camera_kind"),
                          kwargs.get("cull_back_faces", True))
-    for s, p in zip(seeds, paths, strict=True):
-        if not kwargs.get("overwrite") and _is_complete(p, num_frames, width, height, s,
-                                                        settings):
-            skipped += 1
-        else:
-            generate_sequence(p, num_frames, width, height, s, people, split, progress=progress,
-                              **kwargs)
-        if bar is not None:
-            bar.set_postfix(skipped=skipped)
-            bar.update(1)
+    todo = [(p, s) for s, p in zip(seeds, paths, strict=True)
+            if kwargs.get("overwrite") or not _is_complete(p, num_frames, width, height, s,
+                                                           settings)]
+    skipped = num_sequences - len(todo)
+    if bar is not None:
+        bar.set_postfix(skipped=skipped)
+        bar.update(skipped)
+    if workers == 1 or len(todo) <= 1:
+        for p, s in todo:
+            generate_sequence(p, num_frames, width, height, s, people, split,
+                              progress=progress, **kwargs)
+            if bar is not None:
+                bar.update(1)
+    else:
+        import multiprocessing as mp
+
+        jobs = [(p, num_frames, width, height, s, people, split,
+                 {k: v for k, v in kwargs.items() if k != "body"}) for p, s in todo]
+        with mp.get_context("spawn").Pool(min(workers, len(jobs)), _worker_init) as pool:
+            for _ in pool.imap_unordered(_generate_one, jobs):
+                if bar is not None:
+                    bar.update(1)
     if bar is not None:
         bar.close()
     return paths
