@@ -1,0 +1,178 @@
+"""The prior's losses against hand computations and float64 numpy re-derivations."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from gush3r.rotation import quat_to_rotmat
+from gush3r.train.prior_losses import (
+    body_losses,
+    conf_regression,
+    focal_score_loss,
+    mask_loss,
+    pointmap_losses,
+    pointmap_scale,
+    pose_loss,
+    relative_poses,
+    rgb_loss,
+)
+
+
+def _gen(seed):
+    return torch.Generator().manual_seed(seed)
+
+
+def test_conf_regression_hand_case():
+    pred = torch.tensor([[[0.0, 0, 0], [1, 1, 1]]], dtype=torch.float64)
+    gt = torch.tensor([[[3.0, 4, 0], [1, 1, 1]]], dtype=torch.float64)
+    conf = torch.tensor([[2.0, math.e]], dtype=torch.float64)
+    valid = torch.tensor([[True, True]])
+    want = ((2 * 5 - 0.2 * math.log(2)) + (0 - 0.2 * 1)) / 2
+    assert conf_regression(pred, gt, conf, valid).item() == pytest.approx(want)
+    only_first = conf_regression(pred, gt, conf, torch.tensor([[True, False]]))
+    assert only_first.item() == pytest.approx(10 - 0.2 * math.log(2))
+    assert conf_regression(pred, gt, conf, torch.zeros(1, 2, dtype=torch.bool)).item() == 0
+    with pytest.raises(ValueError, match="do not match"):
+        conf_regression(pred, gt[:, :1], conf, valid)
+
+
+def test_pointmap_scale_matches_numpy():
+    g = _gen(1)
+    maps = [torch.randn(2, 3, 4, 3, generator=g, dtype=torch.float64) for _ in range(2)]
+    confs = [1 + torch.rand(2, 3, 4, generator=g, dtype=torch.float64) * 3 for _ in range(2)]
+    valids = [torch.rand(2, 3, 4, generator=g) > 0.3 for _ in range(2)]
+    got = pointmap_scale(maps, valids, confs)
+    for b in range(2):
+        num = den = 0.0
+        for x, c, v in zip(maps, confs, valids, strict=True):
+            w = np.maximum(np.log(c[b].numpy()), 1e-3) * v[b].numpy()
+            num += (w * np.linalg.norm(x[b].numpy(), axis=-1)).sum()
+            den += w.sum()
+        assert got[b].item() == pytest.approx(num / (den + 1e-8), rel=1e-12)
+
+
+def test_pointmap_losses_are_scale_invariant_unless_metric():
+    g = _gen(2)
+    gt = torch.randn(1, 2, 3, 4, 3, generator=g, dtype=torch.float64)
+    gtw = torch.randn(1, 2, 3, 4, 3, generator=g, dtype=torch.float64)
+    conf = 1 + torch.rand(1, 2, 3, 4, generator=g, dtype=torch.float64)
+    valid = torch.ones(1, 2, 3, 4, dtype=torch.bool)
+    # a prediction that is the ground truth at another scale: perfect up to scale only
+    rel = pointmap_losses(3 * gt, 3 * gtw, conf, conf, gt, gtw, valid, metric=False)
+    floor = (-0.2 * torch.log(conf)).mean().item()
+    assert rel["self"].item() == pytest.approx(floor) and rel["world"].item() == pytest.approx(
+        floor)
+    assert "self_metric" not in rel
+    met = pointmap_losses(3 * gt, 3 * gtw, conf, conf, gt, gtw, valid, metric=True)
+    assert met["self"].item() > floor + 0.1 and met["self_metric"].item() > met["self"].item()
+    torch.testing.assert_close(met["scale_pred"], met["scale_gt"])
+    exact = pointmap_losses(gt, gtw, conf, conf, gt, gtw, valid, metric=True)
+    assert exact["self_metric"].item() == pytest.approx(floor)
+
+
+def _poses(n, g):
+    q = torch.randn(1, n, 4, generator=g, dtype=torch.float64)
+    T = torch.eye(4, dtype=torch.float64).repeat(1, n, 1, 1)
+    T[..., :3, :3] = quat_to_rotmat(q / q.norm(dim=-1, keepdim=True))
+    T[..., :3, 3] = torch.randn(1, n, 3, generator=g, dtype=torch.float64)
+    return T
+
+
+def test_pose_loss_relative_to_the_first_frame():
+    g = _gen(3)
+    gt = _poses(4, g)
+    assert pose_loss(gt, gt).item() == pytest.approx(0.0, abs=1e-12)
+    # a rigid change of the world does not change poses relative to the first frame
+    A = _poses(1, g)[:, 0]
+    assert pose_loss(A @ gt, gt).item() == pytest.approx(0.0, abs=1e-9)
+    t, q = relative_poses(gt)
+    assert torch.allclose(t[:, 0], torch.zeros(3, dtype=torch.float64), atol=1e-12)
+    assert (q[..., 0] >= 0).all()
+    moved = gt.clone()
+    moved[:, 2, :3, 3] += torch.tensor([0.3, 0.0, 0.4], dtype=torch.float64)
+    # the third frame moved by 0.5 in the world: its translation relative to the first
+    # frame moves by 0.5 too (a rotation keeps lengths), the other frames not at all
+    d = pose_loss(moved, gt).item()
+    assert d == pytest.approx(0.5 / 4, rel=1e-9)
+    s = torch.tensor([2.0], dtype=torch.float64)
+    scaled = gt.clone()
+    scaled[..., :3, 3] *= 2
+    assert pose_loss(scaled, gt, s, torch.ones(1, dtype=torch.float64)).item() == \
+        pytest.approx(0.0, abs=1e-9)
+
+
+def test_rgb_mask_and_focal_losses():
+    g = _gen(4)
+    a, b = torch.rand(2, 3, 8, 8, generator=g), torch.rand(2, 3, 8, 8, generator=g)
+    assert rgb_loss(a, b).item() == pytest.approx(((a - b) ** 2).mean().item())
+    p = torch.tensor([0.9, 0.2, 0.6])
+    m = torch.tensor([1.0, 0.0, 1.0])
+    want = -(math.log(0.9) + math.log(0.8) + math.log(0.6)) / 3
+    assert mask_loss(p, m).item() == pytest.approx(want, rel=1e-5)
+    prob = torch.tensor([[0.8, 0.1], [0.3, 0.05]], dtype=torch.float64)
+    gt = torch.tensor([[1.0, 0.0], [0.0, 0.0]], dtype=torch.float64)
+    want = -((0.2**2) * math.log(0.8) + 0.1**2 * math.log(0.9) + 0.3**2 * math.log(0.7)
+             + 0.05**2 * math.log(0.95)) / 1
+    assert focal_score_loss(prob, gt).item() == pytest.approx(want, rel=1e-9)
+    no_pos = focal_score_loss(prob, torch.zeros_like(gt)).item()
+    assert no_pos == pytest.approx(-(0.8**2 * math.log(0.2) + 0.1**2 * math.log(0.9)
+                                     + 0.3**2 * math.log(0.7) + 0.05**2 * math.log(0.95)))
+    x = prob.clone().requires_grad_(True)
+    focal_score_loss(x, gt).backward()
+    assert torch.isfinite(x.grad).all() and x.grad[0, 0] < 0 < x.grad[0, 1]
+
+
+def test_body_losses_zero_at_the_truth_and_geodesic_angle():
+    pytest.importorskip("anny")
+    from gush3r.body import AnnyBody
+
+    body = AnnyBody()
+    gt = body.rest_params(2)
+    gt.translation[:] = torch.tensor([0.0, 0.0, 3.0])
+    K = torch.tensor([[200.0, 0, 64], [0, 200, 48], [0, 0, 1]])
+    same = body_losses(body, gt, gt, K, (96, 128))
+    for k, v in same.items():
+        assert v.item() == pytest.approx(0.0, abs=1e-5), k
+    turned = body.rest_params(2)
+    turned.translation[:] = gt.translation
+    a = 0.3
+    Rz = torch.tensor([[math.cos(a), -math.sin(a), 0], [math.sin(a), math.cos(a), 0],
+                       [0, 0, 1.0]])
+    turned.rotations[:, 5] = Rz @ turned.rotations[:, 5]
+    out = body_losses(body, turned, gt, K, (96, 128))
+    J = gt.rotations.shape[1]
+    assert out["rotation"].item() == pytest.approx(a / J, rel=1e-3)
+    assert out["vertices"].item() > 0 and out["translation"].item() == pytest.approx(0, abs=1e-6)
+    shifted = body.rest_params(2)
+    shifted.translation[:] = gt.translation + torch.tensor([0.1, 0.0, 0.0])
+    sh = body_losses(body, shifted, gt, K, (96, 128))
+    assert sh["translation"].item() == pytest.approx(0.1 / 3, rel=1e-4)
+    assert sh["joints"].item() == pytest.approx(0.0, abs=1e-5)  # pelvis-relative
+    assert sh["joints_2d"].item() > 1.0  # pixels
+    p = body.rest_params(2)
+    p.rotations.requires_grad_(True)
+    body_losses(body, p, gt, K, (96, 128))["vertices_cam"].backward()
+    assert torch.isfinite(p.rotations.grad).all()
+    with pytest.raises(ValueError, match="predicted and"):
+        body_losses(body, body.rest_params(1), gt, K, (96, 128))
+
+
+def test_geodesic_angle_is_exact_from_0_to_pi():
+    from gush3r.train.prior_losses import _geodesic
+
+    g = _gen(9)
+    q = torch.randn(4, generator=g, dtype=torch.float64)
+    R = quat_to_rotmat(q / q.norm())
+    for a in (1e-5, 0.3, 2.0, 3.14):
+        axis = torch.randn(3, generator=g, dtype=torch.float64)
+        axis = axis / axis.norm()
+        dq = torch.cat([torch.tensor([math.cos(a / 2)], dtype=torch.float64),
+                        math.sin(a / 2) * axis])
+        assert _geodesic(R, R @ quat_to_rotmat(dq)).item() == pytest.approx(a, rel=1e-6)
+    x = R.clone().requires_grad_(True)
+    _geodesic(x, R).backward()
+    assert torch.isfinite(x.grad).all()
