@@ -283,8 +283,7 @@ def nvs_window(model: EvalModel, seq, start: int, length: int, cfg: NVSConfig, l
     track_of_slot = {slot: k for k, slot in _assign(votes).items()}
     if cfg.body == "prior" and track_of_slot:
         full = _prior_pass(model, seq, list(range(start, start + length)), bm)
-        gt_all = torch.stack([seq.frame(f).c2w.double() if f not in frames else frames[f].c2w
-                              for f in range(start, start + length)])
+        gt_all = seq.poses()[start:start + length].double()
         sf, Rf, tf = align_cameras(full["c2w"], gt_all)
         Tf = sim3_to_matrix(torch.tensor(sf, dtype=torch.float64), Rf, tf)
     rows = {"input": [], "target": []}

@@ -298,17 +298,13 @@ class Reconstruction:
 
     def snapshot(self) -> tuple:
         """What :meth:`restore` needs to undo a frame (references: cheap)."""
-        m = self.scene_map
-        return (m._arrays(), len(self._frames), dict(self._canonical), dict(self._memory),
-                dict(self._last_seen), set(self._saved_tracks))
+        return (self.scene_map.state_dict(), len(self._frames), dict(self._canonical),
+                dict(self._memory), dict(self._last_seen), set(self._saved_tracks))
 
     def restore(self, snap: tuple) -> None:
         """Undo everything since :meth:`snapshot` (a frame that failed half-way)."""
-        arrays, n, canon, memory, seen, saved = snap
-        names = ("keys", "center", "best_conf", "best_quat", "weight", "sum_quat",
-                 "sum_log_scale", "sum_opacity", "sum_sh")
-        for k, v in zip(names, arrays, strict=True):
-            setattr(self.scene_map, k, v)
+        scene, n, canon, memory, seen, saved = snap
+        self.scene_map.load_state_dict(scene)  # merges replace the arrays: these are intact
         del self._frames[n:]
         self._canonical, self._memory, self._last_seen = canon, memory, seen
         self._saved_tracks = saved

@@ -95,9 +95,11 @@ class SceneMap:
     def nbytes(self) -> int:
         return sum(t.numel() * t.element_size() for t in self._arrays())
 
+    _NAMES = ("keys", "center", "best_conf", "best_quat", "weight", "sum_quat",
+              "sum_log_scale", "sum_opacity", "sum_sh")
+
     def _arrays(self) -> list[Tensor]:
-        return [self.keys, self.center, self.best_conf, self.best_quat, self.weight,
-                self.sum_quat, self.sum_log_scale, self.sum_opacity, self.sum_sh]
+        return [getattr(self, k) for k in self._NAMES]
 
     def merge(self, gaussians: Gaussians, confidence: Tensor) -> None:
         """Fold new Gaussians into the map.
@@ -174,11 +176,15 @@ class SceneMap:
                          sh=self.sum_sh[keep] / w[:, :, None])
 
     def state_dict(self) -> dict[str, Tensor]:
-        names = ["keys", "center", "best_conf", "best_quat", "weight", "sum_quat",
-                 "sum_log_scale", "sum_opacity", "sum_sh"]
-        return dict(zip(names, self._arrays(), strict=True)) | {
+        """The map's arrays (references, not copies) and its settings."""
+        return dict(zip(self._NAMES, self._arrays(), strict=True)) | {
             "voxel_size": torch.tensor(self.voxel_size, dtype=torch.float64),
             "min_weight": torch.tensor(self.config.min_weight, dtype=torch.float64)}
+
+    def load_state_dict(self, sd: dict[str, Tensor]) -> None:
+        """Take the arrays of ``sd`` (from :meth:`state_dict`; kept, not copied)."""
+        for k in self._NAMES:
+            setattr(self, k, sd[k])
 
     @classmethod
     def from_state_dict(cls, sd: dict[str, Tensor]) -> "SceneMap":
@@ -186,7 +192,5 @@ class SceneMap:
         deg = int(round(K ** 0.5)) - 1
         m = cls(SceneMapConfig(float(sd["voxel_size"]), float(sd["min_weight"])), deg,
                 device=sd["center"].device, dtype=sd["center"].dtype)
-        for k in ("keys", "center", "best_conf", "best_quat", "weight", "sum_quat",
-                  "sum_log_scale", "sum_opacity", "sum_sh"):
-            setattr(m, k, sd[k])
+        m.load_state_dict(sd)
         return m
