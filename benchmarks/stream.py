@@ -138,13 +138,7 @@ def main(argv=None) -> int:
                                  out=out_dir, save_every=args.save_every,
                                  body_model=body)
     st = StageTimer()
-    st.wrap(prior, "step", "prior")
-    st.wrap(sd, "forward", "scene decoder")
-    st.wrap(rec, "_scene_keep", "filter+merge")
-    st.wrap(rec.reconstruction.scene_map, "merge", "filter+merge")
-    st.wrap(rec, "track", "humans")
-    st.wrap(rec.human_decoder, "forward", "humans")
-    st.wrap(rec, "pose", "humans")
+    st.wrap_stream(rec)
     per_frame: list[dict[str, float]] = []
     marks = sorted({1, 5, args.frames // 4, args.frames // 2, args.frames})
     rows, merged, memory = [], [], []

@@ -368,20 +368,18 @@ def _gt_people_in_camera(frame, body_model, crop) -> dict | None:
         return {"joints": None, "verts": None, "uv": torch.zeros(0, 2)}
     w2c = torch.linalg.inv(frame.c2w.double())
     head = body_model.joint_names.index("head")
-    joints, verts, uv = [], [], []
+    joints, verts, heads = [], [], []
     for b in bodies:
         out = body_model(b.params)
-        A = (w2c @ b.model_to_world.double()).to(out.joints)
-        j = out.joints[0] @ A[:3, :3].T + A[:3, 3]
-        joints.append(j)
+        m2w = b.model_to_world.double()
+        A = (w2c @ m2w).to(out.joints)
+        joints.append(out.joints[0] @ A[:3, :3].T + A[:3, 3])
         verts.append(out.vertices[0] @ A[:3, :3].T + A[:3, 3])
-        K = frame.K.double()
-        h = j[head].double()
-        z = h[2] if h[2] > 0 else h.new_tensor(float("nan"))  # behind the camera: no pixel
-        uv.append(torch.stack([K[0, 0] * h[0] / z + K[0, 2], K[1, 1] * h[1] / z + K[1, 2]]))
-    uv = crop.map_pixels(torch.stack(uv))
+        heads.append(out.joints[0, head].double() @ m2w[:3, :3].T + m2w[:3, 3])
+    uv, z = frame.camera.project(torch.stack(heads))
+    uv = crop.map_pixels(uv)
     H, W = crop.size
-    seen = (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)  # NaN: False
+    seen = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
     idx = torch.nonzero(seen).flatten()
     if len(idx) == 0:
         return {"joints": None, "verts": None, "uv": torch.zeros(0, 2)}
@@ -525,6 +523,17 @@ class StageTimer:
         self._undo.append((obj, attr, obj.__dict__.get(attr, None)))
         setattr(obj, attr, timed)
 
+    def wrap_stream(self, rec) -> None:
+        """Time a :class:`~gush3r.stream.StreamingReconstructor`'s stages: ``prior``,
+        ``scene decoder``, ``filter+merge``, ``humans`` (tracking, the HGT, posing)."""
+        self.wrap(rec.prior, "step", "prior")
+        self.wrap(rec.scene_decoder, "forward", "scene decoder")
+        self.wrap(rec, "_scene_keep", "filter+merge")
+        self.wrap(rec.reconstruction.scene_map, "merge", "filter+merge")
+        self.wrap(rec, "track", "humans")
+        self.wrap(rec.human_decoder, "forward", "humans")
+        self.wrap(rec, "pose", "humans")
+
     def restore(self) -> None:
         for obj, attr, old in reversed(self._undo):
             if old is None:
@@ -555,13 +564,7 @@ def speed(model: EvalModel, seq, frames: int | None = None) -> dict:
     rec = model.reconstructor(prior)
     cuda = next(model.scene_decoder.parameters()).is_cuda
     st = StageTimer(cuda)
-    st.wrap(prior, "step", "prior")
-    st.wrap(model.scene_decoder, "forward", "scene decoder")
-    st.wrap(rec, "_scene_keep", "filter+merge")
-    st.wrap(rec.reconstruction.scene_map, "merge", "filter+merge")
-    st.wrap(rec, "track", "humans")
-    st.wrap(rec.human_decoder, "forward", "humans")
-    st.wrap(rec, "pose", "humans")
+    st.wrap_stream(rec)
     per_frame = []
     inputs = [model.prior_input(prior, seq, i) for i in range(n)]
     try:

@@ -137,9 +137,10 @@ def _is_result(folder: Path) -> bool:
     if not mf.is_file():
         return False
     try:
-        return json.loads(mf.read_text(encoding="utf-8")).get("format") == MANIFEST_FORMAT
-    except (UnicodeDecodeError, json.JSONDecodeError, AttributeError):
+        m = read_json(mf)
+    except ValueError:
         return False
+    return isinstance(m, dict) and m.get("format") == MANIFEST_FORMAT
 
 
 #: written first into every ``.NAME.partial`` folder: only a folder with it is ever promoted
