@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 import os
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 from typing import Literal
 
 import torch
@@ -137,6 +138,29 @@ class Human3R(Human3RNet):
         else:
             model = cls(cfg, stream, body_model)
         return model.eval()
+
+    @classmethod
+    def from_pretrained(cls, name: str = "tiny", stream: StreamConfig | None = None,
+                        body_model=None, *, map_location: str | torch.device = "cpu"
+                        ) -> "Human3R":
+        """The trained weights that ship with the package (no network access): ``"tiny"``
+        (trained by gush3r on synthetic sequences, Anny body head; see docs/models.md).
+        Float16 files are loaded into float32.
+
+        Raises:
+            ValueError: a name with no shipped weights (the released Human3R checkpoints do
+                not ship: load them with :meth:`from_official`).
+        """
+        from gush3r.foundation.presets import PRESET_IMAGE_SIZE
+
+        path = pretrained_path(name)
+        if not path.is_file():
+            raise ValueError(f"no shipped weights for {name!r} ({path} is missing); shipped: "
+                             f"{shipped_pretrained() or 'none'}; the released Human3R "
+                             "checkpoints load with Human3R.from_official(path)")
+        if stream is None:
+            stream = StreamConfig(image_size=PRESET_IMAGE_SIZE.get(name, 512))
+        return cls.from_official(path, stream, body_model, map_location=map_location)
 
     @classmethod
     def from_official(cls, path: str | os.PathLike, stream: StreamConfig | None = None,
@@ -317,8 +341,36 @@ class Human3R(Human3RNet):
             raise RuntimeError("no body model: pass body_model= (SMPLXBody or AnnyBody)")
         if self.cfg.body.model == "smplx":
             return body_model.from_human3r(rotations, shape, expression, transl)
-        return BodyParams(rotations=rotations, shape=shape.clamp(0.0, 1.0),
-                          expression=expression, translation=transl, model="anny")
+        return anny_params_from_head(body_model, rotations, shape, expression, transl)
+
+
+def anny_params_from_head(body_model, rotations: Tensor, shape: Tensor, expression: Tensor,
+                          head: Tensor) -> BodyParams:
+    """Anny body-head outputs -> camera-frame :class:`BodyParams`: phenotypes clamped to
+    ``[0, 1]``, and the root translation that puts the posed head joint at ``head``.
+
+    Args:
+        rotations: ``(K, J, 3, 3)``; shape: ``(K, 6)``; expression: ``(K, 0)``;
+        head: ``(K, 3)`` camera-frame head-joint position (the ``deccam`` output).
+    """
+    params = BodyParams(rotations=rotations, shape=shape.clamp(0.0, 1.0),
+                        expression=expression, translation=torch.zeros_like(head),
+                        model="anny")
+    i = body_model.joint_names.index("head")
+    at_zero = body_model.posed_joints(params)[:, i].to(head)
+    return replace(params, translation=head - at_zero)
+
+
+def pretrained_path(name: str) -> Path:
+    """Where the shipped weights of ``name`` live: ``gush3r/weights/prior-{name}.safetensors``."""
+    return Path(__file__).resolve().parent.parent / "weights" / f"prior-{name}.safetensors"
+
+
+def shipped_pretrained() -> list[str]:
+    """The names :meth:`Human3R.from_pretrained` can load."""
+    folder = pretrained_path("x").parent
+    return sorted(p.name[len("prior-"):-len(".safetensors")]
+                  for p in folder.glob("prior-*.safetensors"))
 
 
 def load_official(path: str | os.PathLike, *, stream: StreamConfig | None = None,

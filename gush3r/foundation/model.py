@@ -203,7 +203,8 @@ class Human3RNet(nn.Module):
     # -- one frame ----------------------------------------------------------------------------
     def forward_frame(self, img: Tensor, img_mhmr: Tensor, state: Tensor, mem: Tensor, *,
                       fresh: bool, use_ttt3r: bool = True, update: bool = True,
-                      with_features: bool = False, full_logits: bool = False) -> NetOutputs:
+                      with_features: bool = False, full_logits: bool = False,
+                      detections: Detections | None = None) -> NetOutputs:
         """Run one frame.
 
         Args:
@@ -217,6 +218,10 @@ class Human3RNet(nn.Module):
             with_features: also return the self DPT head's finest features.
             full_logits: keep the state blocks' full cross-attention logits (inspection; the
                 gate only needs their mean, computed without forming them).
+            detections: the DINOv2 cells of the people to run the body branch on, instead of
+                the thresholded scores (training: the ground-truth heads' cells, so that every
+                person gets a body and the outputs line up with the targets); their ``score``
+                is replaced by the predicted score at each cell.
         """
         cfg = self.cfg
         B, _, H, W = img.shape
@@ -237,7 +242,12 @@ class Human3RNet(nn.Module):
         scores = scores.permute(0, 2, 3, 1)
         mask = head.segment(dino).transpose(1, 2).reshape(B, cfg.dino_patch ** 2, n, n)
         mask = torch.nn.functional.pixel_shuffle(mask, cfg.dino_patch).permute(0, 2, 3, 1)
-        dets = detect(scores, cfg.det_threshold)
+        if detections is None:
+            dets = detect(scores, cfg.det_threshold)
+        else:
+            dets = Detections(detections.image, detections.row, detections.col,
+                              raw_scores.reshape(B, n, n)[detections.image, detections.row,
+                                                          detections.col])
         dino_grid = dino.reshape(B, n, n, -1)
         dino_tok = dino_grid[dets.image, dets.row, dets.col]
         offset = head.mlp_offset(dino_tok)

@@ -27,8 +27,8 @@ class HumanPriors:
         pose6d: ``(K, 6 J)`` the same as raw 6D values.
         shape: ``(K, n_shape)`` betas (SMPL-X) or phenotypes (Anny).
         expression: ``(K, n_expression)``.
-        transl: ``(K, 3)`` camera-frame position of the head joint (SMPL-X layout) or of the
-            root (Anny layout), metres.
+        transl: ``(K, 3)`` camera-frame position of the head joint, metres (both layouts, as
+            Human3R's ``deccam``: the head is where the person was detected).
         body: the same as :class:`BodyParams` of the model's body model, camera frame (None
             without a body model).
         vertices: ``(K, V, 3)`` posed vertices in the world frame (None without a body model).

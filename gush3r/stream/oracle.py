@@ -152,13 +152,13 @@ class OraclePrior:
             A = w2c @ b.model_to_world.double()
             cam = rigid_body_params(self.body_model, b.params, A)
             out = self.body_model(cam)
-            root = out.joints[0, 0]
+            head = out.joints[0, self.body_model.joint_names.index("head")]
             rows["ids"].append(b.person_id)
             rows["tok"].append(tok)
             rows["params"].append(cam)
             rows["verts"].append(out.vertices[0] @ c2w[:3, :3].T.to(out.vertices)
                                  + c2w[:3, 3].to(out.vertices))
-            rows["transl"].append(root)
+            rows["transl"].append(head)
         J = self.body_model.num_joints
         if not rows["ids"]:
             return HumanPriors.empty(

@@ -100,10 +100,12 @@ class DownstreamHead(nn.Module):
                               if body.n_expression else None)
         # Initial values the body head's outputs are residuals on. The released checkpoints
         # store them (SMPL mean pose for the first 24 joints); built from scratch they are the
-        # identity rotation and zero shape.
+        # identity rotation and the mean shape (zero betas; Anny's phenotypes at 0.5, the
+        # middle of their [0, 1] range, where the clamp of body_params lets gradients through).
         eye6 = torch.eye(3)[:, :2].reshape(1, 6).repeat(1, body.n_joints)
         self.register_buffer("init_body_pose", eye6)
-        self.register_buffer("init_betas", torch.zeros(1, body.n_shape))
+        mean_shape = 0.5 if body.model == "anny" else 0.0
+        self.register_buffer("init_betas", torch.full((1, body.n_shape), mean_shape))
         self.register_buffer("init_betas_kid", torch.zeros(1, body.n_shape + 1))
         self.register_buffer("init_cam", torch.zeros(1, 3))
         self.register_buffer("init_expression", torch.zeros(1, body.n_expression))
