@@ -87,8 +87,10 @@ class _LastRun:
     code: int | None = None
 
 
-def _command(name: str, help: str):
-    """Register a command whose errors print ``gush3r NAME: error: ...`` and give code 2."""
+def _command(name: str, help: str, parent: typer.Typer | None = None, group: str = ""):
+    """Register a command (on ``parent``, default the root) whose errors print ``gush3r
+    [GROUP] NAME: error: ...`` and give code 2."""
+    label = f"{group} {name}".strip()
 
     def register(fn):
         @functools.wraps(fn)
@@ -96,17 +98,17 @@ def _command(name: str, help: str):
             try:
                 code = int(fn(*args, **kwargs) or 0)
             except (ValueError, FileNotFoundError, RuntimeError, OSError) as exc:
-                print(f"gush3r {name}: error: {exc}", file=sys.stderr)
+                print(f"gush3r {label}: error: {exc}", file=sys.stderr)
                 code = 2
             except KeyboardInterrupt:
-                print(f"gush3r {name}: interrupted", file=sys.stderr)
+                print(f"gush3r {label}: interrupted", file=sys.stderr)
                 code = 130
             _LastRun.code = code
             if code:
                 raise typer.Exit(code)
             return code
 
-        app.command(name, help=help)(run)
+        (parent or app).command(name, help=help)(run)
         return fn
 
     return register
@@ -405,6 +407,11 @@ def evaluate(
         = DepthAlign.scale,
     max_frames: Annotated[int | None, typer.Option(
         min=1, help="depth and speed: the first N frames of each sequence")] = None,
+    render: Annotated[bool, typer.Option(
+        help="depth: also reconstruct and score the rendered Gaussians' depth "
+             "(--no-render: the prior alone, much faster)")] = True,
+    random_weights: Annotated[bool, typer.Option(
+        help="use random weights even where a preset ships trained ones")] = False,
     limit: Annotated[int | None, typer.Option(
         min=1, help="evaluate the first N sequences only (a quick run)")] = None,
     out: Annotated[str, typer.Option(
@@ -450,13 +457,13 @@ def evaluate(
     for oracle in oracles:
         m = load_eval_model(model, oracle=oracle, body=BodyModelName(body_model).value,
                             smplx=smplx, device=Device(device).value, seed=seed,
-                            image_size=image_size)
+                            image_size=image_size, pretrained=not random_weights)
         bar = tqdm(seqs, desc=f"{proto}: {m.name}", unit="seq")
         if proto == "nvs":
             rows.append(nvs(m, bar, cfg, progress=bar.write))
         elif proto == "depth":
             rows.append(video_depth(m, bar, align=DepthAlign(align).value,
-                                    max_frames=max_frames, progress=bar.write))
+                                    max_frames=max_frames, progress=bar.write, render=render))
         else:
             rows.append(speed(m, seqs[0], frames=max_frames))
         bar.close()
@@ -495,6 +502,72 @@ def fetch(
     return 0
 
 
+train_app = typer.Typer(help="train gush3r's models (resumable; data-parallel under torchrun)",
+                        no_args_is_help=True)
+app.add_typer(train_app, name="train")
+
+
+@_command("prior", help="train the foundation prior (tiny) on synthetic sequences",
+          parent=train_app, group="train")
+def train_prior_cmd(
+    out: Annotated[str, typer.Option(help="the run folder (checkpoint, logs, config)")],
+    data: Annotated[str | None, typer.Option(
+        help="a folder of `gush3r synth` sequences (default: generate them on the fly into "
+             "OUT/synth)")] = None,
+    preset: Annotated[str, typer.Option(help="the layout to train")] = "tiny",
+    steps: Annotated[int, typer.Option(min=1, help="optimiser steps in all")] = 1800,
+    val: Annotated[str | None, typer.Option(help="a folder of validation sequences")] = None,
+    generate: Annotated[int, typer.Option(
+        min=1, help="without --data: sequences to generate on the fly")] = 64,
+    resume: Annotated[bool, typer.Option(help="continue OUT/checkpoint.pt")] = False,
+    hours: Annotated[float | None, typer.Option(
+        min=0.0, help="stop after this many hours at a checkpoint (resume to go on)")] = None,
+    stop_at: Annotated[int | None, typer.Option(
+        min=1, help="stop at this step (resume to go on)")] = None,
+    set_: Annotated[list[str] | None, typer.Option(
+        "--set", help="override a setting: NAME=VALUE (lr=3e-4, batch_size=4, "
+                      "task.clip_max=8, ...); repeatable")] = None,
+    device: Annotated[Device, typer.Option(help="cpu or cuda")] = Device.cpu,
+    progress: Annotated[bool, typer.Option(help="show a progress bar")] = True,
+) -> int:
+    from dataclasses import replace
+
+    from gush3r.train.config import apply_overrides
+    from gush3r.train.prior_run import default_config, train_prior
+
+    cfg = default_config(steps)
+    cfg = replace(cfg, task=replace(cfg.task, preset=preset))
+    cfg = apply_overrides(cfg, list(set_ or []))
+    t0 = time.perf_counter()
+    trainer = train_prior(out, data, cfg, val=val, generate=generate, resume=resume,
+                          device=Device(device).value,
+                          time_limit_s=None if hours is None else hours * 3600.0,
+                          stop_at=stop_at, progress=progress)
+    if trainer.info.is_main:
+        print(f"gush3r train prior: step {trainer.step} of {cfg.steps} in "
+              f"{time.perf_counter() - t0:.0f} s -> {Path(out) / 'checkpoint.pt'}")
+        if trainer.step < cfg.steps:
+            print("  (stopped early: add --resume to continue)")
+    return 0
+
+
+@_command("export", help="write a training run's prior weights as safetensors (float16 by "
+                         "default), loadable with Human3R.from_official / --model",
+          parent=train_app, group="train")
+def train_export_cmd(
+    run: Annotated[str, typer.Argument(help="the run folder (or its checkpoint.pt)")],
+    out: Annotated[str, typer.Argument(help="the .safetensors file to write")],
+    half: Annotated[bool, typer.Option(help="store float16 weights")] = True,
+) -> int:
+    from gush3r.train.prior_run import export_prior
+
+    if not out.endswith(".safetensors"):
+        raise ValueError(f"{out}: the output must end in .safetensors")
+    path = export_prior(run, out, half=half)
+    print(f"gush3r train export: {path} ({path.stat().st_size / 1e6:.1f} MB)")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the command line on ``argv`` (default ``sys.argv[1:]``); return the exit code."""
     command = typer.main.get_command(app)
@@ -510,3 +583,4 @@ def main(argv: list[str] | None = None) -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
+

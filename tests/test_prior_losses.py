@@ -105,6 +105,18 @@ def test_pose_loss_relative_to_the_first_frame():
         pytest.approx(0.0, abs=1e-9)
 
 
+def test_pose_loss_in_the_first_cameras_frame():
+    g = _gen(13)
+    gt = _poses(4, g)
+    A = _poses(1, g)[:, 0]
+    # as given: a rigid change of the world is an error now, the relative form ignores it
+    assert pose_loss(A @ gt, gt, relative=False).item() > 0.1
+    assert pose_loss(A @ gt, gt).item() == pytest.approx(0.0, abs=1e-9)
+    moved = gt.clone()
+    moved[:, 1, :3, 3] += torch.tensor([0.0, 0.6, 0.8], dtype=torch.float64)
+    assert pose_loss(moved, gt, relative=False).item() == pytest.approx(1.0 / 4, rel=1e-9)
+
+
 def test_rgb_mask_and_focal_losses():
     g = _gen(4)
     a, b = torch.rand(2, 3, 8, 8, generator=g), torch.rand(2, 3, 8, 8, generator=g)
@@ -153,6 +165,8 @@ def test_body_losses_zero_at_the_truth_and_geodesic_angle():
     assert sh["translation"].item() == pytest.approx(0.1 / 3, rel=1e-4)
     assert sh["joints"].item() == pytest.approx(0.0, abs=1e-5)  # pelvis-relative
     assert sh["joints_2d"].item() > 1.0  # pixels
+    capped = body_losses(body, shifted, gt, K, (96, 128), max_error_px=0.5)
+    assert 0 < capped["joints_2d"].item() <= 0.5 + 1e-6 < sh["joints_2d"].item()
     p = body.rest_params(2)
     p.rotations.requires_grad_(True)
     body_losses(body, p, gt, K, (96, 128))["vertices_cam"].backward()

@@ -180,3 +180,25 @@ def test_two_processes_equal_one_with_the_doubled_batch(tmp_path):
         assert math.isclose(a, b, rel_tol=1e-5, abs_tol=1e-7), (ha, hb)
     for k in wa:
         torch.testing.assert_close(wa[k], wb[k], atol=1e-5, rtol=1e-5)
+
+
+def test_time_limit_stops_at_a_checkpoint_and_set_step_sees_every_step(tmp_path):
+    class Counting:
+        def __init__(self) -> None:
+            self.seen: list[int] = []
+
+        def set_step(self, step: int) -> None:
+            self.seen.append(step)
+
+        def __call__(self, model, batch):
+            return toy_loss(model, batch)
+
+    loss = Counting()
+    trainer = Trainer(toy_model(), loss, ToyData(), toy_config(4, 50), tmp_path, progress=False)
+    hist = trainer.fit(time_limit_s=0.0)  # the first step passes the limit
+    assert len(hist) == 1 and trainer.step == 1
+    assert (tmp_path / "checkpoint.pt").is_file()
+    again = Trainer(toy_model(), loss, ToyData(), toy_config(4, 50), tmp_path, resume=True,
+                    progress=False)
+    again.fit(stop_at=4)
+    assert loss.seen == [0, 1, 2, 3]  # resumed at step 1, told each step before it runs

@@ -28,6 +28,8 @@ Every function takes batched tensors and returns scalars that autograd different
 
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor
@@ -136,12 +138,21 @@ def relative_poses(c2w: Tensor) -> tuple[Tensor, Tensor]:
     return rel[..., :3, 3], q
 
 
+def _pose_tq(c2w: Tensor) -> tuple[Tensor, Tensor]:
+    _check(c2w, (4, 4), "c2w")
+    q = rotmat_to_quat(c2w[..., :3, :3])
+    return c2w[..., :3, 3], torch.where(q[..., :1] < 0, -q, q)
+
+
 def pose_loss(pred_c2w: Tensor, gt_c2w: Tensor, scale_pred: Tensor | None = None,
-              scale_gt: Tensor | None = None) -> Tensor:
+              scale_gt: Tensor | None = None, *, relative: bool = True) -> Tensor:
     """``mean |t_hat / s_pr - t / s_gt|_2 + mean |q_hat - q|_2`` over the clip's poses
-    relative to its first frame (``(B, T, 4, 4)``; scales ``(B,)``, default 1)."""
-    tp, qp = relative_poses(pred_c2w)
-    tg, qg = relative_poses(gt_c2w)
+    relative to its first frame (``(B, T, 4, 4)``; scales ``(B,)``, default 1).
+
+    ``relative=False`` compares the poses as given: both already in the first camera's frame
+    (the streaming model's world), so the first predicted pose is held to the identity too."""
+    tp, qp = relative_poses(pred_c2w) if relative else _pose_tq(pred_c2w)
+    tg, qg = relative_poses(gt_c2w) if relative else _pose_tq(gt_c2w)
     if scale_pred is not None:
         tp = tp / scale_pred.view(-1, 1, 1)
     if scale_gt is not None:
@@ -192,13 +203,17 @@ def _geodesic(a: Tensor, b: Tensor) -> Tensor:
 
 
 def body_losses(body_model, pred: BodyParams, gt: BodyParams, K: Tensor,
-                image_size: tuple[int, int]) -> dict[str, Tensor]:
+                image_size: tuple[int, int], *, min_depth: float = 1e-3,
+                max_error_px: float = math.inf) -> dict[str, Tensor]:
     """Losses of N matched people's camera-frame body parameters (batch N each).
 
     Args:
         body_model: the model both belong to (``AnnyBody`` for the ``tiny`` prior).
         K: ``(N, 3, 3)`` or ``(3, 3)`` intrinsics of each person's image (pixels).
         image_size: ``(H, W)``; 2D terms count the ground-truth joints inside it.
+        min_depth: predicted joints are projected from at least this depth (metres).
+        max_error_px: each joint's 2D error is capped here (a joint that far off gives no
+            gradient: an untrained body behind the camera would otherwise dominate).
 
     Returns:
         ``rotation`` (mean geodesic angle, radians), ``shape``, ``translation`` (L1),
@@ -223,7 +238,7 @@ def body_losses(body_model, pred: BodyParams, gt: BodyParams, K: Tensor,
     K = K.to(jp).expand(jp.shape[0], 3, 3) if K.ndim == 2 else K.to(jp)
 
     def project(x: Tensor) -> tuple[Tensor, Tensor]:
-        z = x[..., 2:3].clamp(min=1e-3)
+        z = x[..., 2:3].clamp(min=min_depth)
         uv = (x[..., :2] / z) * torch.stack([K[:, 0, 0], K[:, 1, 1]], -1)[:, None] \
             + torch.stack([K[:, 0, 2], K[:, 1, 2]], -1)[:, None]
         return uv, x[..., 2] > 1e-3
@@ -232,6 +247,6 @@ def body_losses(body_model, pred: BodyParams, gt: BodyParams, K: Tensor,
     ug, front = project(jg)
     H, W = image_size
     seen = front & (ug[..., 0] > 0) & (ug[..., 0] < W) & (ug[..., 1] > 0) & (ug[..., 1] < H)
-    out["joints_2d"] = ((up - ug).abs().sum(-1)[seen].mean() / 2 if seen.any()
-                        else jp.sum() * 0.0)
+    err = ((up - ug).abs().sum(-1) / 2).clamp(max=max_error_px)
+    out["joints_2d"] = err[seen].mean() if seen.any() else jp.sum() * 0.0
     return out

@@ -121,12 +121,19 @@ class Trainer:
             main process.
         resume: continue from ``out/checkpoint.pt`` when it exists.
         progress: show a tqdm bar (main process).
+        find_unused_parameters: let DDP handle parameters a step does not use (a task whose
+            graph changes from batch to batch, e.g. no person in a clip).
+
+    A ``loss_fn`` with a ``set_step(step)`` method is told the step before each one (a
+    curriculum: the clip length as a function of the step), so a resumed run continues the
+    curriculum where it stopped.
     """
 
     def __init__(self, model: nn.Module, loss_fn: LossFn, dataset: Dataset, cfg: TrainConfig,
                  out: str | Path, *, device: str = "cpu", collate: Callable | None = None,
                  val_fn: Callable[[nn.Module, int], tuple[dict, dict]] | None = None,
-                 resume: bool = False, progress: bool = True) -> None:
+                 resume: bool = False, progress: bool = True,
+                 find_unused_parameters: bool = False) -> None:
         self.cfg = cfg
         self.out = Path(out)
         self.info = init_distributed(device)
@@ -143,8 +150,9 @@ class Trainer:
         params = [p for p in self.model.parameters() if p.requires_grad]
         if not params:
             raise ValueError("the model has no trainable parameters")
-        self.net = (nn.parallel.DistributedDataParallel(self.model) if self.info.distributed
-                    else self.model)
+        self.net = (nn.parallel.DistributedDataParallel(
+            self.model, find_unused_parameters=find_unused_parameters)
+            if self.info.distributed else self.model)
         self.optimizer = torch.optim.AdamW(params, lr=cfg.lr, betas=cfg.betas,
                                            weight_decay=cfg.weight_decay)
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(
@@ -232,6 +240,9 @@ class Trainer:
         cuda = self.info.device.type == "cuda"
         ctx = (torch.autocast("cuda", dtype=torch.bfloat16)
                if cuda and self.cfg.precision == "bf16" else nullcontext())
+        set_step = getattr(self.loss_fn, "set_step", None)
+        if set_step is not None:
+            set_step(self.step)
         with ctx:
             loss, logs = self.loss_fn(self.net, self._to_device(batch))
         if loss.ndim != 0:
@@ -255,10 +266,12 @@ class Trainer:
             out["grad_norm"] = gnorm
         return out
 
-    def fit(self, stop_at: int | None = None) -> list[dict[str, float]]:
-        """Train until ``cfg.steps`` (or, for a session with a time budget, until step
-        ``stop_at``; ``resume=True`` continues from there); a checkpoint is written at the
-        end. Returns the logged values of every step of this call."""
+    def fit(self, stop_at: int | None = None, time_limit_s: float | None = None
+            ) -> list[dict[str, float]]:
+        """Train until ``cfg.steps`` (or, for a session with a budget, until step
+        ``stop_at`` or after the step that passes ``time_limit_s`` seconds of this call;
+        ``resume=True`` continues from there); a checkpoint is written at the end. Returns the
+        logged values of every step of this call."""
         end = self.cfg.steps if stop_at is None else min(int(stop_at), self.cfg.steps)
         from tqdm import tqdm
 
@@ -282,6 +295,14 @@ class Trainer:
                         self.validate()
                     if c.checkpoint_every and self.step % c.checkpoint_every == 0:
                         self.save()
+                    if time_limit_s is not None:
+                        over = float(time.perf_counter() - t0 >= time_limit_s)
+                        if self.info.distributed:  # every process stops at the same step
+                            flag = torch.tensor([over], device=self.info.device)
+                            dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+                            over = float(flag)
+                        if over:
+                            end = self.step
                     if self.step >= end:
                         break
                 else:

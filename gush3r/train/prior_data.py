@@ -1,0 +1,321 @@
+"""Training clips for the prior: consecutive frames of synthetic sequences and their targets.
+
+A clip is ``T`` frames of one :class:`~gush3r.data.sequence.Sequence` (frames ``s, s + k, ...,
+s + (T - 1) k`` with a stride ``k``), prepared exactly as the streaming model prepares frames
+(:func:`~gush3r.foundation.preprocess.prepare_frame`), with every target the prior's losses
+need in the network's pixels:
+
+- ``pts_self`` / ``pts_world``: the metric depth back-projected through the intrinsics of the
+  network image, in the frame's own camera and in the clip's first camera (the streaming
+  model's world); ``valid`` where the depth is;
+- ``c2w``: the cameras relative to the first frame; ``K``: the network image's intrinsics;
+- ``mask``: the human mask in the human branch's padded square (``R x R``);
+- people (per frame, the visible ones whose head is in front of the camera and inside the
+  image, at most one per DINOv2 cell, the nearest kept): their head cell and sub-cell offset
+  (the detection targets), and camera-frame Anny parameters (rotations, phenotypes, root
+  translation) with their head position.
+
+:class:`PriorClips` indexes the clips of a folder of sequences (``gush3r synth`` output), or,
+without a folder, generates its sequences on the fly the first time a clip of theirs is asked
+for (into a cache folder, so later epochs read them back).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor
+from torch.utils.data import Dataset
+
+from gush3r.data.sequence import Sequence, is_sequence
+from gush3r.data.transforms import crop_intrinsics, resize_nearest, scale_intrinsics
+from gush3r.eval.model import NetworkCrop
+from gush3r.foundation.preprocess import prepare_frame
+
+__all__ = ["ClipSpec", "PriorClips", "clip_length_at", "clip_targets", "collate_clips",
+           "find_sequences"]
+
+
+@dataclass(frozen=True)
+class ClipSpec:
+    """What a clip holds and how it is drawn.
+
+    Attributes:
+        length: frames per clip (the most the curriculum asks for).
+        max_stride: strides ``1..max_stride`` between the clip's frames, drawn per clip.
+        start_every: a clip starts every this many frames of a sequence.
+        image_size: the network image's long edge (the preset's).
+        mhmr_res: the human branch's square input side (the model's ``mhmr_img_res``).
+        dino_patch: the human branch's patch size (cells of the detection map).
+        min_person_pixels: a person counts when at least this many of their pixels are in
+            the network image.
+    """
+
+    length: int = 8
+    max_stride: int = 2
+    start_every: int = 2
+    image_size: int = 256
+    mhmr_res: int = 112
+    dino_patch: int = 14
+    min_person_pixels: int = 40
+
+    def __post_init__(self) -> None:
+        for name in ("length", "max_stride", "start_every", "image_size", "mhmr_res",
+                     "dino_patch"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"ClipSpec.{name} = {getattr(self, name)}: must be >= 1")
+        if self.mhmr_res % self.dino_patch:
+            raise ValueError(f"ClipSpec.mhmr_res {self.mhmr_res} is not a multiple of "
+                             f"dino_patch {self.dino_patch}")
+
+
+def find_sequences(root: str | Path) -> list[Path]:
+    """The sequence folders under ``root`` (``root`` itself when it is one), sorted.
+
+    Raises:
+        FileNotFoundError: ``root`` does not exist or holds no sequence.
+    """
+    root = Path(root)
+    if not root.is_dir():
+        raise FileNotFoundError(f"training data folder {root} does not exist")
+    if is_sequence(root):
+        return [root]
+    found = sorted(p for p in root.iterdir() if p.is_dir() and is_sequence(p))
+    if not found:
+        raise FileNotFoundError(f"{root}: no gush3r sequence in it (write some with "
+                                f"`gush3r synth --out {root} ...`)")
+    return found
+
+
+def _backproject(depth: Tensor, K: Tensor) -> Tensor:
+    """``(H, W)`` z-depth, ``(3, 3)`` K (pixel centres at +0.5) -> ``(H, W, 3)`` points."""
+    H, W = depth.shape
+    v, u = torch.meshgrid(torch.arange(H, dtype=K.dtype) + 0.5,
+                          torch.arange(W, dtype=K.dtype) + 0.5, indexing="ij")
+    x = (u - K[0, 2]) / K[0, 0]
+    y = (v - K[1, 2]) / K[1, 1]
+    z = depth.to(K.dtype)
+    return torch.stack((x * z, y * z, z), -1)
+
+
+def _mask_to_square(mask: Tensor, box: tuple[int, int, int, int], res: int) -> Tensor:
+    """``(H, W)`` 0/1 mask of the network image -> ``(res, res)`` in the padded square."""
+    left, top, w, h = box
+    out = torch.zeros(res, res)
+    out[top:top + h, left:left + w] = resize_nearest(mask.float(), w, h)
+    return out
+
+
+def _people(frame, body_model, K: Tensor, w2c: Tensor, instance: Tensor, size, spec: ClipSpec
+            ) -> dict[str, Tensor]:
+    """One frame's visible people (see the module docstring)."""
+    from gush3r.stream.oracle import rigid_body_params
+
+    H, W = size
+    R, p = spec.mhmr_res, spec.dino_patch
+    n = R // p
+    m = max(H, W)
+    pad = torch.tensor([(m - W) // 2, (m - H) // 2], dtype=torch.float64)
+    head_j = body_model.joint_names.index("head")
+    ids = list(frame.person_ids)
+    rows: list[tuple] = []
+    for b in frame.bodies:
+        if not b.visible:
+            continue
+        slot = ids.index(b.person_id) + 1
+        if int((instance == slot).sum()) < spec.min_person_pixels:
+            continue
+        with torch.no_grad():
+            cam = rigid_body_params(body_model, b.params, w2c @ b.model_to_world.double())
+            head = body_model.posed_joints(cam)[0, head_j].double()
+        if head[2] < 0.1:
+            continue
+        uv = (head[:2] / head[2]) * torch.stack([K[0, 0], K[1, 1]]) + K[:2, 2]
+        if not (0 <= uv[0] < W and 0 <= uv[1] < H):
+            continue
+        uv_m = (uv + pad) * (R / m)
+        cell = torch.div(uv_m, p, rounding_mode="floor").clamp(0, n - 1)
+        offset = uv_m / p - cell - 0.5
+        rows.append((float(head[2]), int(cell[1]), int(cell[0]), offset, cam, head))
+    rows.sort(key=lambda r: r[0])
+    seen, kept = set(), []
+    for r in rows:
+        if (r[1], r[2]) not in seen:
+            seen.add((r[1], r[2]))
+            kept.append(r)
+    kept.sort(key=lambda r: (r[1], r[2]))  # row-major, as detections come
+    J = body_model.num_joints
+    if not kept:
+        z = torch.zeros
+        return {"cell": z(0, 2, dtype=torch.int64), "offset": z(0, 2), "rotations": z(0, J, 3, 3),
+                "shape": z(0, 6), "translation": z(0, 3), "head": z(0, 3)}
+    return {
+        "cell": torch.tensor([[r[1], r[2]] for r in kept], dtype=torch.int64),
+        "offset": torch.stack([r[3] for r in kept]).float(),
+        "rotations": torch.cat([r[4].rotations for r in kept]).float(),
+        "shape": torch.cat([r[4].shape for r in kept]).float(),
+        "translation": torch.cat([r[4].translation for r in kept]).float(),
+        "head": torch.stack([r[5] for r in kept]).float(),
+    }
+
+
+class _FrameView:
+    """A sequence frame with its sequence's person ids (what :func:`_people` reads)."""
+
+    def __init__(self, frame, person_ids) -> None:
+        self.bodies = frame.bodies
+        self.person_ids = person_ids
+
+
+def clip_targets(seq: Sequence, frames: list[int], spec: ClipSpec, body_model) -> dict:
+    """The network inputs and targets of ``frames`` of ``seq`` (see the module docstring).
+
+    Returns a dict: ``img (T, 3, H, W)`` and ``img_mhmr (T, 3, R, R)`` in [-1, 1];
+    ``pts_self``, ``pts_world (T, H, W, 3)``; ``valid (T, H, W)`` bool; ``c2w (T, 4, 4)``;
+    ``K (T, 3, 3)``; ``mask (T, R, R)``; ``people``: a list of ``T`` dicts with ``cell (k, 2)``
+    (row, col), ``offset (k, 2)`` (x, y, in cells), ``rotations (k, J, 3, 3)``,
+    ``shape (k, 6)``, ``translation (k, 3)``, ``head (k, 3)``; ``source`` (path, frames).
+    """
+    out: dict[str, list] = {k: [] for k in ("img", "img_mhmr", "pts_self", "pts_world",
+                                            "valid", "c2w", "K", "mask", "people")}
+    w_first = None
+    for i in frames:
+        fr = seq.frame(i)
+        prep = prepare_frame(fr.rgb, spec.image_size, spec.mhmr_res)
+        (H0, W0), (Hr, Wr), (x0, y0) = prep.source_size, prep.resized_size, prep.crop_box
+        H, W = prep.size
+        K = crop_intrinsics(scale_intrinsics(fr.K.double(), Wr / W0, Hr / H0), x0, y0)
+
+        crop = NetworkCrop(prep.source_size, prep.resized_size, prep.crop_box, prep.size)
+        depth = crop.apply(torch.where(fr.depth_valid, fr.depth, torch.zeros_like(fr.depth)))
+        instance = crop.apply(fr.instance_mask)
+        c2w = fr.c2w.double()
+        if w_first is None:
+            w_first = torch.linalg.inv(c2w)
+        rel = w_first @ c2w
+        pts = _backproject(depth, K)
+        out["img"].append(prep.img[0])
+        out["img_mhmr"].append(prep.img_mhmr[0])
+        out["pts_self"].append(pts.float())
+        out["pts_world"].append((pts @ rel[:3, :3].T + rel[:3, 3]).float())
+        out["valid"].append(depth > 0)
+        out["c2w"].append(rel.float())
+        out["K"].append(K.float())
+        out["mask"].append(_mask_to_square(instance > 0, prep.mhmr_box, spec.mhmr_res))
+        out["people"].append(_people(_FrameView(fr, seq.meta.person_ids), body_model, K,
+                                     torch.linalg.inv(c2w), instance, (H, W), spec))
+    clip = {k: (torch.stack(v) if k != "people" else v) for k, v in out.items()}
+    clip["source"] = (str(seq.path), list(frames))
+    return clip
+
+
+def collate_clips(samples: list[dict]) -> list[dict]:
+    """Clips keep their own people, so a batch is the list of its clips."""
+    return list(samples)
+
+
+class PriorClips(Dataset):
+    """The clips of a set of sequences (see the module docstring).
+
+    Args:
+        root: a folder of sequences (or one sequence); None generates them (``generate``).
+        spec: clip settings.
+        generate: without ``root``: how many sequences to generate on the fly (train-split
+            seeds ``0..generate-1``), each the first time one of its clips is read, into
+            ``cache`` (kept: a later run or epoch reads them back).
+        cache: where generated sequences go.
+        frames, size, people: the generated sequences' length, ``(width, height)`` and
+            people range.
+        seed: seeds each clip's stride draw.
+        body_model: the sequences' body model (default: :class:`~gush3r.body.AnnyBody`,
+            built in each process on first use).
+    """
+
+    def __init__(self, root: str | Path | None, spec: ClipSpec | None = None, *,
+                 generate: int = 0, cache: str | Path | None = None, frames: int = 32,
+                 size: tuple[int, int] = (256, 192), people: tuple[int, int] = (1, 3),
+                 seed: int = 0, body_model=None) -> None:
+        self.spec = spec or ClipSpec()
+        self.seed = seed
+        self._body = body_model
+        self._gen = None
+        if root is not None:
+            paths = find_sequences(root)
+            lengths = []
+            for p in paths:
+                s = Sequence(p)
+                if s.has_bodies and s.meta.body_model != "anny":
+                    raise ValueError(f"{p}: bodies of {s.meta.body_model!r}; the prior trains "
+                                     "on Anny bodies (gush3r synth sequences)")
+                lengths.append(len(s))
+        else:
+            if generate < 1 or cache is None:
+                raise ValueError("PriorClips: give a data folder, or generate >= 1 and a "
+                                 "cache folder for sequences generated on the fly")
+            from gush3r.data.synth import sequence_name, split_seed
+
+            seeds = [split_seed("train", i) for i in range(generate)]
+            paths = [Path(cache) / sequence_name(s) for s in seeds]
+            lengths = [frames] * generate
+            self._gen = {"seeds": seeds, "frames": frames, "size": size, "people": people}
+        self.paths = paths
+        L = self.spec.length
+        self.index = [(k, s) for k, n in enumerate(lengths)
+                      for s in range(0, max(n - L + 1, 0), self.spec.start_every)]
+        if not self.index:
+            raise ValueError(f"no sequence has {L} frames for a clip (lengths "
+                             f"{sorted(set(lengths))})")
+        self._open: dict[int, Sequence] = {}
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def body_model(self):
+        if self._body is None:
+            from gush3r.body import AnnyBody
+
+            self._body = AnnyBody()
+        return self._body
+
+    def _sequence(self, k: int) -> Sequence:
+        seq = self._open.get(k)
+        if seq is None:
+            if self._gen is not None:
+                from gush3r.data.synth import generate_sequence
+
+                g = self._gen
+                generate_sequence(self.paths[k], g["frames"], g["size"][0], g["size"][1],
+                                  g["seeds"][k], people=g["people"], split="train",
+                                  body=self.body_model())
+            seq = Sequence(self.paths[k])
+            if len(self._open) > 64:
+                self._open.clear()
+            self._open[k] = seq
+        return seq
+
+    def frames_of(self, i: int, num_frames: int) -> list[int]:
+        """The frame indices of clip ``i`` (its stride drawn from ``seed`` and ``i``)."""
+        _, start = self.index[i]
+        L = self.spec.length
+        room = (num_frames - 1 - start) // max(L - 1, 1)
+        top = max(1, min(self.spec.max_stride, room))
+        stride = 1 + int(np.random.default_rng([self.seed, i]).integers(top))
+        return [start + t * stride for t in range(L)]
+
+    def __getitem__(self, i: int) -> dict:
+        if not 0 <= i < len(self.index):
+            raise IndexError(f"clip {i} of {len(self.index)}")
+        k, _ = self.index[i]
+        seq = self._sequence(k)
+        return clip_targets(seq, self.frames_of(i, len(seq)), self.spec, self.body_model())
+
+
+def clip_length_at(step: int, lo: int, hi: int, ramp: int) -> int:
+    """The curriculum: ``lo`` frames at step 0, rising linearly to ``hi`` at ``ramp``."""
+    if ramp <= 0 or step >= ramp:
+        return hi
+    return lo + int(math.floor((hi - lo + 1) * step / ramp))
