@@ -250,12 +250,24 @@ def test_video_depth_people_and_camera_metrics(synth, monkeypatch):
 
 def test_video_depth_untrained_model_reports_instead_of_crashing(synth):
     _, seq = synth
-    m = load_eval_model("tiny", oracle=False, image_size=96)
+    m = load_eval_model("tiny", oracle=False, image_size=96, pretrained=False)
     r = video_depth(m, [seq], align="median", max_frames=3)
     assert r["settings"]["max_frames"] == 3
     assert "failed_sequences" in r["prior"]
     assert r["camera"]["ate"] >= 0 and r["camera"]["sequences"] == 1
     assert r["people"]["tp"] + r["people"]["fn"] == 3  # one visible person, 3 frames
+
+
+def test_video_depth_prior_only_scores_the_same_prior(synth):
+    _, seq = synth
+    m = load_eval_model("tiny", oracle=False, image_size=96, pretrained=False)
+    full = video_depth(m, [seq], align="metric", max_frames=3)
+    alone = video_depth(m, [seq], align="metric", max_frames=3, render=False)
+    assert "render" not in alone and "render" in full
+    for k in ("abs_rel", "delta_1.25", "rmse"):
+        assert alone["prior"][k] == pytest.approx(full["prior"][k], rel=1e-6), k
+    assert alone["camera"]["ate"] == pytest.approx(full["camera"]["ate"], rel=1e-6, abs=1e-9)
+    assert alone["people"]["tp"] == full["people"]["tp"]
 
 
 def test_speed_reports_every_stage(synth, oracle_model):

@@ -124,20 +124,22 @@ class EvalModel:
 
 def load_eval_model(model: str = "tiny", *, oracle: bool = False, body: str = "anny",
                     smplx: str | None = None, device: str = "cpu", seed: int = 0,
-                    image_size: int | None = None) -> EvalModel:
+                    image_size: int | None = None, pretrained: bool = True) -> EvalModel:
     """Build an :class:`EvalModel` from a command-line style description.
 
     Args:
-        model: ``"tiny"`` (the tiny preset; random weights until trained ones ship), a preset
-            name (``672S``, ...; random weights), or a checkpoint path (an official Human3R
-            ``.pth`` or our ``.safetensors``; its body head is SMPL-X).
+        model: ``"tiny"`` (the shipped trained weights, :meth:`Human3R.from_pretrained`), a
+            preset name (``672S``, ...; random weights), or a checkpoint path (an official
+            Human3R ``.pth`` or our ``.safetensors``).
         oracle: use the oracle prior (ground truth) on that model's tokens.
         body: ``"anny"`` or ``"smplx"`` (with ``smplx`` the path of ``SMPLX_NEUTRAL.npz``).
         device: ``"cpu"`` or ``"cuda"``.
         seed: seeds the random initialisation of whatever has no trained weights.
         image_size: the network image's long side (default: the preset's).
+        pretrained: use a preset's shipped weights when there are some (False: random).
     """
     from gush3r.foundation import Human3R, StreamConfig
+    from gush3r.foundation.human3r import shipped_pretrained
     from gush3r.foundation.presets import PRESETS
 
     torch.manual_seed(seed)
@@ -152,7 +154,10 @@ def load_eval_model(model: str = "tiny", *, oracle: bool = False, body: str = "a
     else:
         raise ValueError(f"body must be 'anny' or 'smplx', got {body!r}")
     stream = None if image_size is None else StreamConfig(image_size=image_size)
-    if model in PRESETS:
+    if model in PRESETS and pretrained and model in shipped_pretrained():
+        foundation = Human3R.from_pretrained(model, stream, body_model=body_model)
+        label = f"{model} (trained)"
+    elif model in PRESETS:
         foundation = Human3R.from_preset(model, stream, body_model=body_model)
         label = f"{model} (random weights)"
     else:

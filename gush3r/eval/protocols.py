@@ -388,7 +388,7 @@ def _gt_people_in_camera(frame, body_model, crop) -> dict | None:
 
 def video_depth(model: EvalModel, sequences: Iterable, *, align: str = "scale",
                 max_depth: float = 70.0, max_frames: int | None = None,
-                progress: Callable[[str], None] | None = None) -> dict:
+                progress: Callable[[str], None] | None = None, render: bool = True) -> dict:
     """The video-depth protocol (see the module docstring) for the prior's depth
     (``"prior"``) and the rendered reconstruction's (``"render"``), with, from the same pass,
     the prior's camera trajectory (``"camera"``: ATE / RPE after sim(3) alignment, plain mean
@@ -402,6 +402,8 @@ def video_depth(model: EvalModel, sequences: Iterable, *, align: str = "scale",
             ``"median"``, ``"scale_shift"`` or ``"metric"``
             (:func:`~gush3r.eval.depth.video_depth_metrics`).
         max_frames: the first frames of each sequence only.
+        render: also reconstruct and score the rendered depth (False: the prior alone, which
+            is all a foundation model's evaluation needs, and much faster).
 
     A sequence whose prediction cannot be aligned (e.g. no positive depth for a median or
     scale fit: an untrained model) is reported with its ``error`` and left out of the
@@ -415,24 +417,31 @@ def video_depth(model: EvalModel, sequences: Iterable, *, align: str = "scale",
     for seq in sequences:
         n = len(seq) if max_frames is None else min(len(seq), max_frames)
         prior = model.prior(seq)
-        rec = model.reconstructor(prior)
+        rec = model.reconstructor(prior) if render else None
+        pstate = None if render else prior.init_state()
         same_body = seq.has_bodies and seq.meta.body_model == getattr(bm, "name", None)
         pd, rd, gd, pc, gc = [], [], [], [], []
         for i in range(n):
             fr = seq.frame(i)
             inp, crop = model.prior_input(prior, seq, i, fr.rgb)
-            r = rec.step(inp)
-            with torch.no_grad():
-                out = rec.render(r.camera, i)
-            pd.append(r.prior.pts_self[0, ..., 2].float().cpu())
-            rd.append(torch.where(out.alpha > 0.5, out.depth, torch.zeros_like(out.depth))
-                      .float().cpu())
+            if rec is not None:
+                r = rec.step(inp)
+                pf, c2w = r.prior, r.camera.c2w
+                with torch.no_grad():
+                    out = rec.render(r.camera, i)
+                rd.append(torch.where(out.alpha > 0.5, out.depth, torch.zeros_like(out.depth))
+                          .float().cpu())
+            else:
+                with torch.no_grad():
+                    pf, pstate = prior.step(inp, pstate)
+                c2w = pf.c2w[0]
+            pd.append(pf.pts_self[0, ..., 2].float().cpu())
             gd.append(crop.apply(torch.where(fr.depth_valid, fr.depth, torch.zeros_like(fr.depth))))
-            pc.append(r.camera.c2w.double().cpu())
+            pc.append(c2w.double().cpu())
             gc.append(fr.c2w.double())
             if not model.oracle and same_body:
                 with torch.no_grad():
-                    _people_errors(r.prior, _gt_people_in_camera(fr, bm, crop), bm, crop, det,
+                    _people_errors(pf, _gt_people_in_camera(fr, bm, crop), bm, crop, det,
                                    errs)
         gt = torch.stack(gd)
         if n >= 3:
@@ -441,7 +450,8 @@ def video_depth(model: EvalModel, sequences: Iterable, *, align: str = "scale",
             if progress:
                 progress(f"skip {seq.path}: no ground-truth depth")
             continue
-        for name, pred in (("prior", torch.stack(pd)), ("render", torch.stack(rd))):
+        preds = [("prior", torch.stack(pd))] + ([("render", torch.stack(rd))] if rd else [])
+        for name, pred in preds:
             try:
                 m = video_depth_metrics(pred, gt, align=align, max_depth=max_depth)
             except ValueError as exc:  # e.g. a median alignment of a non-positive prediction
@@ -455,6 +465,8 @@ def video_depth(model: EvalModel, sequences: Iterable, *, align: str = "scale",
     out = {"protocol": "depth", "model": model.name,
            "settings": {"align": align, "max_depth": max_depth, "max_frames": max_frames},
            "sequences": per}
+    if not render:
+        del per["render"]
     for name, rows in per.items():
         ok = [r for r in rows if "error" not in r]
         out[name] = aggregate(ok) if ok else {"error": "no sequence could be scored"}

@@ -34,6 +34,8 @@ def depth_table(rows: list[dict]) -> str:
              "|---|---|---|---|---|---|"]
     for r in rows:
         for source, label in (("prior", "prior depth"), ("render", "rendered Gaussians")):
+            if source not in r:  # a prior-only evaluation
+                continue
             m = r[source]
             if "error" in m:
                 lines.append(f"| {r['model']}: {label} | - | - | - | - | 0 |")
