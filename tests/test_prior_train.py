@@ -233,6 +233,7 @@ def test_train_prior_command_resumes_and_exports(tmp_path, seq_dir):
     dst = tmp_path / "prior.safetensors"
     assert main(["train", "export", str(run), str(dst)]) == 0
     model = Human3R.from_official(dst)
+    assert model.stream.image_size == 256  # the tiny layout's size, read from the file's config
     sd = load_checkpoint(run / "checkpoint.pt")["model"]
     w = sd["model.enc_blocks.0.attn.qkv.weight"]
     got = model.state_dict()["enc_blocks.0.attn.qkv.weight"]
@@ -278,6 +279,16 @@ def test_shipped_tiny_weights_load_and_stream(seq_a, body):
     assert torch.isfinite(prior.pts_self).all()
     with pytest.raises(ValueError, match="no shipped weights"):
         Human3R.from_pretrained("672S")
+
+
+def test_preset_names_of_layouts():
+    from gush3r.foundation.presets import PRESETS, image_size_for, preset_name_of
+
+    for name, cfg in PRESETS.items():
+        assert preset_name_of(cfg) == name
+    other = replace(PRESETS["tiny"], dec_depth=2)
+    assert preset_name_of(other) is None and image_size_for(other) == 512
+    assert image_size_for(PRESETS["tiny"]) == 256
 
 
 def test_task_refuses_a_smplx_head(body):

@@ -151,15 +151,11 @@ class Human3R(Human3RNet):
             ValueError: a name with no shipped weights (the released Human3R checkpoints do
                 not ship: load them with :meth:`from_official`).
         """
-        from gush3r.foundation.presets import PRESET_IMAGE_SIZE
-
         path = pretrained_path(name)
         if not path.is_file():
             raise ValueError(f"no shipped weights for {name!r} ({path} is missing); shipped: "
                              f"{shipped_pretrained() or 'none'}; the released Human3R "
                              "checkpoints load with Human3R.from_official(path)")
-        if stream is None:
-            stream = StreamConfig(image_size=PRESET_IMAGE_SIZE.get(name, 512))
         return cls.from_official(path, stream, body_model, map_location=map_location)
 
     @classmethod
@@ -171,6 +167,8 @@ class Human3R(Human3RNet):
 
         Args:
             path: the checkpoint.
+            stream: how it streams (default: at the image size its layout is meant for:
+                256 for ``tiny``, 512 for the released presets).
             preset: the layout to use when the file has no config (or to override it).
             map_location: the device the weights are loaded on.
 
@@ -178,6 +176,10 @@ class Human3R(Human3RNet):
             CheckpointError: unreadable files, or weights that do not fit the layout.
         """
         cfg, sd = read_checkpoint(path, preset=preset)
+        if stream is None:
+            from gush3r.foundation.presets import image_size_for
+
+            stream = StreamConfig(image_size=image_size_for(cfg))
         model = materialize(lambda: cls(cfg, stream, None), sd, str(path), map_location)
         if body_model is not None:
             model.set_body_model(body_model)

@@ -62,3 +62,13 @@ def preset(name: str) -> Human3RConfig:
         return PRESETS[name]
     except KeyError:
         raise ValueError(f"unknown Human3R preset {name!r}; known: {sorted(PRESETS)}") from None
+
+
+def preset_name_of(cfg: Human3RConfig) -> str | None:
+    """The name of the preset whose layout ``cfg`` is (None for another layout)."""
+    return next((name for name, c in PRESETS.items() if c == cfg), None)
+
+
+def image_size_for(cfg: Human3RConfig) -> int:
+    """The network-image long edge a layout is meant to run at (512 for unnamed layouts)."""
+    return PRESET_IMAGE_SIZE.get(preset_name_of(cfg) or "", 512)
