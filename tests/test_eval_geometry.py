@@ -273,6 +273,18 @@ def test_ate_with_known_offsets():
     assert T.ate(moved, gt) == pytest.approx(T.ate(pred, gt), rel=1e-9)
 
 
+def test_ate_of_a_static_camera_falls_back_to_the_rigid_fit():
+    gt = np.stack([pose(np.eye(3), [1.0, 2.0, 3.0]) for _ in range(6)])  # never moves
+    pred = gt.copy()
+    jitter = rng(21).normal(scale=0.02, size=(6, 3))
+    pred[:, :3, 3] += jitter
+    want = math.sqrt(np.mean(np.sum((jitter - jitter.mean(0)) ** 2, axis=1)))
+    m = T.trajectory_metrics(pred, gt)
+    assert m["scale"] == 1.0
+    assert m["ate"] == pytest.approx(want, rel=1e-9)
+    assert T.ate(pred, gt, align="sim3") == pytest.approx(T.ate(pred, gt, align="se3"))
+
+
 def test_rpe_hand_computed():
     gt = np.stack([pose(np.eye(3), [i, 0.0, 0.0]) for i in range(3)])
     pred = gt.copy()

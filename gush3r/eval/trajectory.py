@@ -157,6 +157,10 @@ def _aligned(
     scale = 1.0
     if align != "none":
         s, R, t = umeyama_sim3(P[:, :3, 3], Q[:, :3, 3], with_scale=align == "sim3")
+        if align == "sim3" and not float(s) > 1e-9:
+            # a camera that does not move (in the ground truth or the prediction) has no
+            # scale to fit: the rigid fit instead
+            s, R, t = umeyama_sim3(P[:, :3, 3], Q[:, :3, 3], with_scale=False)
         P = transform_poses(P, s, R, t)
         scale = float(s)
     return P, Q, scale
