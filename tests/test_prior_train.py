@@ -175,6 +175,14 @@ def test_task_loss_is_finite_and_reaches_every_trained_part(seq_dir, body):
     for term in ("self", "world", "self_metric", "pose", "rgb", "score", "mask", "rotation",
                  "joints_cam", "joints_2d", "head", "offset"):
         assert term in logs and logs[term] == logs[term]
+    # the first T frames of a longer stream score as a T-frame stream (the validation reuses
+    # one full-length pass per clip)
+    with torch.no_grad():
+        batch = [clips[0], clips[3]]
+        longer = [task.run_clip(c, 4) for c in batch]
+        again, logs2 = task.losses(batch, longer, 2)
+    assert torch.allclose(again, loss.detach(), rtol=1e-5)
+    assert logs2.keys() == logs.keys()
     loss.backward()
     for part in ("enc_blocks.0", "dec_blocks.3", "dec_blocks_state.0", "pose_retriever",
                  "downstream_head.dpt_self", "downstream_head.dpt_cross",
@@ -184,6 +192,32 @@ def test_task_loss_is_finite_and_reaches_every_trained_part(seq_dir, body):
                  "downstream_head.deccam", "backbone"):
         grads = [p.grad for n, p in net.named_parameters() if n.startswith(part)]
         assert grads and any(g is not None and g.abs().sum() > 0 for g in grads), part
+
+
+def test_validation_scores_and_images(seq_a, body):
+    from gush3r.train.prior_run import _val_fn
+
+    net = Human3R.from_preset("tiny", body_model=body).eval()
+    task = PriorTask(net, body, PriorTaskConfig(clip_min=2, clip_max=3))
+    task.clip_length = 2
+    clips = [clip_targets(seq_a, [0, 1, 2], SPEC, body), clip_targets(seq_a, [3, 4, 5], SPEC, body)]
+    with torch.no_grad():
+        scalars, images = _val_fn(task, clips)(task, 0)
+        _, first = task([clips[0]])
+        _, second = task([clips[1]])
+    assert scalars["self"] == pytest.approx((first["self"] + second["self"]) / 2, rel=1e-5)
+    rel = []
+    for c in clips:  # median-aligned AbsRel per frame, written out here
+        with torch.no_grad():
+            out = task.run_clip(c, 3)
+        for t in range(3):
+            v = c["valid"][t]
+            p, g = out["pts_self"][t, ..., 2][v], c["pts_self"][t, ..., 2][v]
+            p = p * g.median() / p.median().clamp(min=1e-6)  # untrained: medians may be <= 0
+            rel.append(float(((p - g).abs() / g).mean()))
+    assert scalars["depth_abs_rel"] == pytest.approx(sum(rel) / len(rel), rel=1e-5)
+    assert images["val/depth_pred_gt"].shape == (96, 256, 3)
+    assert images["val/rgb_pred_gt"].shape == (96, 256, 3)
 
 
 def test_curriculum():

@@ -31,13 +31,13 @@ import torch
 from torch import Tensor
 from torch.utils.data import Dataset
 
-from gush3r.data.sequence import Sequence, is_sequence
+from gush3r.data.open import open_dataset
+from gush3r.data.sequence import Sequence
 from gush3r.data.transforms import crop_intrinsics, resize_nearest, scale_intrinsics
 from gush3r.eval.model import NetworkCrop
 from gush3r.foundation.preprocess import prepare_frame
 
-__all__ = ["ClipSpec", "PriorClips", "clip_length_at", "clip_targets", "collate_clips",
-           "find_sequences"]
+__all__ = ["ClipSpec", "PriorClips", "clip_length_at", "clip_targets", "collate_clips"]
 
 
 @dataclass(frozen=True)
@@ -73,24 +73,6 @@ class ClipSpec:
                              f"dino_patch {self.dino_patch}")
 
 
-def find_sequences(root: str | Path) -> list[Path]:
-    """The sequence folders under ``root`` (``root`` itself when it is one), sorted.
-
-    Raises:
-        FileNotFoundError: ``root`` does not exist or holds no sequence.
-    """
-    root = Path(root)
-    if not root.is_dir():
-        raise FileNotFoundError(f"training data folder {root} does not exist")
-    if is_sequence(root):
-        return [root]
-    found = sorted(p for p in root.iterdir() if p.is_dir() and is_sequence(p))
-    if not found:
-        raise FileNotFoundError(f"{root}: no gush3r sequence in it (write some with "
-                                f"`gush3r synth --out {root} ...`)")
-    return found
-
-
 def _backproject(depth: Tensor, K: Tensor) -> Tensor:
     """``(H, W)`` z-depth, ``(3, 3)`` K (pixel centres at +0.5) -> ``(H, W, 3)`` points."""
     H, W = depth.shape
@@ -110,9 +92,10 @@ def _mask_to_square(mask: Tensor, box: tuple[int, int, int, int], res: int) -> T
     return out
 
 
-def _people(frame, body_model, K: Tensor, w2c: Tensor, instance: Tensor, size, spec: ClipSpec
-            ) -> dict[str, Tensor]:
-    """One frame's visible people (see the module docstring)."""
+def _people(bodies, person_ids: list[int], body_model, K: Tensor, w2c: Tensor,
+            instance: Tensor, size, spec: ClipSpec) -> dict[str, Tensor]:
+    """One frame's visible people (see the module docstring): ``bodies`` its
+    :class:`~gush3r.data.sequence.FrameBody` list, ``person_ids`` the sequence's."""
     from gush3r.stream.oracle import rigid_body_params
 
     H, W = size
@@ -121,9 +104,9 @@ def _people(frame, body_model, K: Tensor, w2c: Tensor, instance: Tensor, size, s
     m = max(H, W)
     pad = torch.tensor([(m - W) // 2, (m - H) // 2], dtype=torch.float64)
     head_j = body_model.joint_names.index("head")
-    ids = list(frame.person_ids)
+    ids = list(person_ids)
     rows: list[tuple] = []
-    for b in frame.bodies:
+    for b in bodies:
         if not b.visible:
             continue
         slot = ids.index(b.person_id) + 1
@@ -163,14 +146,6 @@ def _people(frame, body_model, K: Tensor, w2c: Tensor, instance: Tensor, size, s
     }
 
 
-class _FrameView:
-    """A sequence frame with its sequence's person ids (what :func:`_people` reads)."""
-
-    def __init__(self, frame, person_ids) -> None:
-        self.bodies = frame.bodies
-        self.person_ids = person_ids
-
-
 def clip_targets(seq: Sequence, frames: list[int], spec: ClipSpec, body_model) -> dict:
     """The network inputs and targets of ``frames`` of ``seq`` (see the module docstring).
 
@@ -206,7 +181,7 @@ def clip_targets(seq: Sequence, frames: list[int], spec: ClipSpec, body_model) -
         out["c2w"].append(rel.float())
         out["K"].append(K.float())
         out["mask"].append(_mask_to_square(instance > 0, prep.mhmr_box, spec.mhmr_res))
-        out["people"].append(_people(_FrameView(fr, seq.meta.person_ids), body_model, K,
+        out["people"].append(_people(fr.bodies, seq.meta.person_ids, body_model, K,
                                      torch.linalg.inv(c2w), instance, (H, W), spec))
     clip = {k: (torch.stack(v) if k != "people" else v) for k, v in out.items()}
     clip["source"] = (str(seq.path), list(frames))
@@ -222,7 +197,8 @@ class PriorClips(Dataset):
     """The clips of a set of sequences (see the module docstring).
 
     Args:
-        root: a folder of sequences (or one sequence); None generates them (``generate``).
+        root: a folder of sequences (or one sequence), found by
+            :func:`~gush3r.data.open.open_dataset`; None generates them (``generate``).
         spec: clip settings.
         generate: without ``root``: how many sequences to generate on the fly (train-split
             seeds ``0..generate-1``), each the first time one of its clips is read, into
@@ -243,15 +219,15 @@ class PriorClips(Dataset):
         self.seed = seed
         self._body = body_model
         self._gen = None
+        opened: list[Sequence] = []
         if root is not None:
-            paths = find_sequences(root)
-            lengths = []
-            for p in paths:
-                s = Sequence(p)
+            opened = open_dataset(root, "synth")
+            for s in opened:
                 if s.has_bodies and s.meta.body_model != "anny":
-                    raise ValueError(f"{p}: bodies of {s.meta.body_model!r}; the prior trains "
-                                     "on Anny bodies (gush3r synth sequences)")
-                lengths.append(len(s))
+                    raise ValueError(f"{s.path}: bodies of {s.meta.body_model!r}; the prior "
+                                     "trains on Anny bodies (gush3r synth sequences)")
+            paths = [Path(s.path) for s in opened]
+            lengths = [len(s) for s in opened]
         else:
             if generate < 1 or cache is None:
                 raise ValueError("PriorClips: give a data folder, or generate >= 1 and a "
@@ -269,7 +245,7 @@ class PriorClips(Dataset):
         if not self.index:
             raise ValueError(f"no sequence has {L} frames for a clip (lengths "
                              f"{sorted(set(lengths))})")
-        self._open: dict[int, Sequence] = {}
+        self._open: dict[int, Sequence] = dict(enumerate(opened))
 
     def __len__(self) -> int:
         return len(self.index)

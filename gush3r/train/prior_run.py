@@ -46,17 +46,19 @@ def _val_fn(task: PriorTask, clips: list[dict]):
     def run(module, step: int) -> tuple[dict, dict]:
         sums: dict[str, float] = {}
         rel = []
-        for clip in clips:
-            _, logs = task([clip])
+        outs = []
+        for clip in clips:  # one streamed pass per clip serves the losses, depth and images
+            n = clip["img"].shape[0]
+            out = task.run_clip(clip, n)
+            outs.append(out)
+            _, logs = task.losses([clip], [out], min(task.clip_length, n))
             for k, v in logs.items():
                 sums[k] = sums.get(k, 0.0) + v / len(clips)
-            out = task.run_clip(clip, clip["img"].shape[0])
-            for t in range(out["pts_self"].shape[0]):
+            for t in range(n):
                 rel.append(depth_abs_rel(out["pts_self"][t, ..., 2], clip["pts_self"][t, ..., 2],
                                          clip["valid"][t]))
         sums["depth_abs_rel"] = float(sum(r for r in rel if math.isfinite(r)) / max(len(rel), 1))
-        clip = clips[0]
-        out = task.run_clip(clip, 1)
+        clip, out = clips[0], outs[0]
         z, zg = out["pts_self"][0, ..., 2], clip["pts_self"][0, ..., 2]
         top = float(zg[clip["valid"][0]].max()) if clip["valid"][0].any() else 1.0
 
@@ -108,12 +110,10 @@ def train_prior(out: str | Path, data: str | Path | None, cfg: TrainConfig, *,
     task = PriorTask(model, bm, task_cfg)
     val_fn = None
     if val is not None:
-        from gush3r.data.sequence import Sequence
-        from gush3r.train.prior_data import find_sequences
+        from gush3r.data.open import open_dataset
 
         vclips = []
-        for p in find_sequences(val)[:4]:
-            s = Sequence(p)
+        for s in open_dataset(val, "synth")[:4]:
             n = min(len(s), task_cfg.clip_max)
             vclips.append(clip_targets(s, list(range(n)), spec, bm))
         val_fn = _val_fn(task, vclips)

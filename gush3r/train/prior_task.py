@@ -155,9 +155,15 @@ class PriorTask(nn.Module):
         return {k: (v if k in ("body", "offset") else torch.stack(v)) for k, v in out.items()}
 
     def forward(self, batch: list[dict]) -> tuple[Tensor, dict[str, float]]:
-        c = self.cfg
         T = min(self.clip_length, min(clip["img"].shape[0] for clip in batch))
-        runs = [self.run_clip(clip, T) for clip in batch]
+        return self.losses(batch, [self.run_clip(clip, T) for clip in batch], T)
+
+    def losses(self, batch: list[dict], runs: list[dict], T: int
+               ) -> tuple[Tensor, dict[str, float]]:
+        """The loss and its logged terms over the first ``T`` frames of ``runs`` (the
+        :meth:`run_clip` outputs of ``batch``'s clips, which may be longer: a stream is causal,
+        so their first ``T`` frames are what a ``T``-frame run gives)."""
+        c = self.cfg
 
         def stack(src: list[dict], key: str) -> Tensor:
             return torch.stack([x[key][:T] for x in src])
