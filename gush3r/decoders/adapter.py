@@ -5,7 +5,7 @@ Channel layout of a raw vector: ``[opacity (1), rotation (4), scale (3), SH (3 K
 
 - opacity: ``sigmoid(x + opacity_bias)`` in (0, 1);
 - rotation: ``normalize(x + [1, 0, 0, 0])`` (wxyz; starts near the identity, never zero);
-- scale: ``unit * exp(log_min + (log_max - log_min) * sigmoid(x))``, so within
+- scale: ``unit * exp(log_min + (log_max - log_min) * sigmoid(x + logit(scale_init)))``, so within
   ``[scale_min, scale_max] * unit``; ``unit`` is the pixel footprint ``depth / focal`` for
   scene Gaussians (right at any metric depth) and a length in metres for human Gaussians;
 - SH: linear (colour = 0.5 + C0 * DC + ...), higher bands scaled by ``sh_rest_scale``.
@@ -27,17 +27,21 @@ class GaussianRanges:
         scale_min, scale_max: scale range in units of the adapter's ``unit``.
         opacity_bias: added before the sigmoid (initial opacity ``sigmoid(bias)``).
         sh_rest_scale: factor on the non-DC SH bands.
+        scale_init: where a raw 0 lies in the log scale range (0.5: its geometric middle).
     """
 
     scale_min: float = 0.25
     scale_max: float = 4.0
     opacity_bias: float = 0.0
     sh_rest_scale: float = 0.1
+    scale_init: float = 0.5
 
     def __post_init__(self) -> None:
         if not 0 < self.scale_min < self.scale_max:
             raise ValueError(f"need 0 < scale_min < scale_max, got {self.scale_min}, "
                              f"{self.scale_max}")
+        if not 0 < self.scale_init < 1:
+            raise ValueError(f"need 0 < scale_init < 1, got {self.scale_init}")
 
 
 def raw_channels(sh_degree: int) -> int:
@@ -69,7 +73,8 @@ class GaussianAdapter(torch.nn.Module):
         op = torch.sigmoid(raw[..., 0] + r.opacity_bias)
         quat = F.normalize(raw[..., 1:5] + self._quat_bias.to(raw), dim=-1)
         lo, hi = math.log(r.scale_min), math.log(r.scale_max)
-        s = torch.exp(lo + (hi - lo) * torch.sigmoid(raw[..., 5:8]))
+        shift = math.log(r.scale_init / (1 - r.scale_init))
+        s = torch.exp(lo + (hi - lo) * torch.sigmoid(raw[..., 5:8] + shift))
         unit = torch.as_tensor(unit, dtype=raw.dtype, device=raw.device)
         scales = s * unit[..., None]
         K = (self.sh_degree + 1) ** 2

@@ -42,6 +42,10 @@ class HumanDecoderConfig:
         mlp_hidden: width of F_H.
         sh_degree: SH degree of the Gaussians.
         base_scale: scale unit in metres (scales lie in ``ranges`` times this).
+        cross_attention: the vertex queries read the image tokens (False: the ablation of the
+            paper's Table 4, keys and values are the human and memory tokens only).
+        memory: use the appearance memory token (False: the ablation; no memory query, and
+            the memory passed in is handed back unchanged).
     """
 
     token_dim: int
@@ -54,6 +58,8 @@ class HumanDecoderConfig:
     sh_degree: int = 1
     base_scale: float = 0.01
     ranges: GaussianRanges = field(default_factory=lambda: GaussianRanges(0.3, 3.0))
+    cross_attention: bool = True
+    memory: bool = True
 
     @classmethod
     def for_foundation(cls, fcfg, **kw) -> "HumanDecoderConfig":
@@ -137,13 +143,17 @@ class HumanGaussianDecoder(nn.Module):
         img = self.image_proj(image_tokens).expand(K, -1, -1)
         h = self.human_proj(human_tokens)[:, None]
         verts = self.vertex_embed(fourier_encode(canonical_vertices, self.cfg.fourier_bands))
-        x = torch.cat((h, verts, memory[:, None]), dim=1)
+        c = self.cfg
+        parts = [h, verts] + ([memory[:, None]] if c.memory else [])
+        x = torch.cat(parts, dim=1)
         for layer in self.layers:
-            ctx = torch.cat((img, x[:, :1], x[:, -1:]), dim=1)
-            x = layer(x, ctx)
+            ctx = [x[:, :1]] + ([x[:, -1:]] if c.memory else [])
+            if c.cross_attention:
+                ctx.insert(0, img)
+            x = layer(x, torch.cat(ctx, dim=1))
         x = self.norm(x)
         raw = self.head(x[:, 1:1 + V])
-        op, q, s, sh = self.adapter(raw, self.cfg.base_scale)
+        op, q, s, sh = self.adapter(raw, c.base_scale)
         out = [Gaussians(means=canonical_vertices[k], quats=q[k], scales=s[k], opacities=op[k],
                          sh=sh[k]) for k in range(K)]
-        return HumanDecoderOutput(out, x[:, -1])
+        return HumanDecoderOutput(out, x[:, -1] if c.memory else memory)

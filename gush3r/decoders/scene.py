@@ -2,7 +2,9 @@
 
 ``C^D = DPT(hook layers of F'_t)``, ``C^I = CNN(I_t)``, ``(alpha, q, s, c) = F_G([C^D, C^I])``
 per pixel (1x1 convolutions), centres ``mu = X_t`` (the prior's world pointmap). Scales are in
-units of the pixel footprint ``depth / focal`` so they are right at any metric depth.
+units of the pixel footprint ``depth / focal`` so they are right at any metric depth. With
+``color_residual`` (the default) F_G's colour is a residual on the pixel's own colour: the DC
+coefficient is ``rgb_to_sh(I_t) + c`` (see docs/architecture.md).
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ from gush3r.decoders.adapter import GaussianAdapter, GaussianRanges, raw_channel
 from gush3r.decoders.dpt import DPTFeatureDecoder
 from gush3r.foundation.prior import PriorFrame
 from gush3r.gaussians import Gaussians
+from gush3r.sh import rgb_to_sh
 
 
 @dataclass(frozen=True)
@@ -28,6 +31,8 @@ class SceneDecoderConfig:
         mlp_hidden: width of F_G.
         sh_degree: SH degree of the Gaussians.
         ranges: activation ranges (scale in pixel footprints).
+        color_residual: the colour is the pixel's colour plus F_G's output (False: F_G's
+            output alone, as eq. 4 reads).
     """
 
     token_dims: tuple[int, int, int, int]
@@ -38,7 +43,9 @@ class SceneDecoderConfig:
     cnn_dims: tuple[int, ...] = (16, 32)
     mlp_hidden: int = 64
     sh_degree: int = 1
-    ranges: GaussianRanges = field(default_factory=lambda: GaussianRanges(0.5, 3.0))
+    ranges: GaussianRanges = field(
+        default_factory=lambda: GaussianRanges(0.5, 3.0, opacity_bias=2.0, scale_init=0.15))
+    color_residual: bool = True
 
     @classmethod
     def for_foundation(cls, fcfg, **kw) -> "SceneDecoderConfig":
@@ -95,4 +102,7 @@ class SceneGaussianDecoder(nn.Module):
         depth = prior.pts_self[0, ..., 2].clamp(min=1e-4)
         unit = depth / prior.K[0, 0, 0]
         op, q, s, sh = self.adapter(raw, unit)
+        if self.cfg.color_residual:
+            dc = sh[..., 0, :] + rgb_to_sh(prior.image[0].permute(1, 2, 0).to(sh))
+            sh = torch.cat((dc[..., None, :], sh[..., 1:, :]), dim=-2)
         return PixelGaussians(means=prior.pts_world[0], quats=q, scales=s, opacities=op, sh=sh)

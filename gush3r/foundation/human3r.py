@@ -212,13 +212,17 @@ class Human3R(Human3RNet):
         return Human3RState(tokens=tokens, mem=mem,
                             base_c2w=torch.eye(4, dtype=tokens.dtype, device=dev))
 
-    def step(self, frame, state: Human3RState | None = None) -> tuple[PriorFrame, Human3RState]:
+    def step(self, frame, state: Human3RState | None = None, *,
+             detections=None) -> tuple[PriorFrame, Human3RState]:
         """Process the next frame.
 
         Args:
             frame: ``(H, W, 3)`` RGB (uint8, or float in [0, 1]), a PIL image, or a
                 :class:`PreparedFrame`.
             state: the state returned by the previous call (None: a new stream).
+            detections: a :class:`~gush3r.foundation.detection.Detections` of DINOv2 cells to
+                run the body branch on instead of the thresholded scores (training the
+                decoders on ground-truth people, as Human3R trains; None: the model's own).
 
         Returns:
             The :class:`PriorFrame` of this frame and the state for the next one.
@@ -230,13 +234,13 @@ class Human3R(Human3RNet):
         img = prep.img.to(dev, self.pose_token.dtype)
         img_mhmr = prep.img_mhmr.to(dev, self.pose_token.dtype)
         with torch.set_grad_enabled(self.stream.grad):
-            return self._step(prep, img, img_mhmr, state)
+            return self._step(prep, img, img_mhmr, state, detections)
 
-    def _step(self, prep: PreparedFrame, img: Tensor, img_mhmr: Tensor, state: Human3RState
-              ) -> tuple[PriorFrame, Human3RState]:
+    def _step(self, prep: PreparedFrame, img: Tensor, img_mhmr: Tensor, state: Human3RState,
+              detections=None) -> tuple[PriorFrame, Human3RState]:
         sc = self.stream
         r = self.forward_frame(img, img_mhmr, state.tokens, state.mem, fresh=state.fresh,
-                               use_ttt3r=sc.use_ttt3r)
+                               use_ttt3r=sc.use_ttt3r, detections=detections)
         tracks = state.tracks
         if r.n_humans:
             ids, tracks, _ = self._track(tracks, r)

@@ -7,7 +7,8 @@ on the same frames (the decoders need them):
   moved with the crop);
 - pointmaps: depth back-projected through the ground-truth intrinsics, in the first camera's
   frame (the world of CUT3R/Human3R); confidence ``valid_conf`` where the depth is valid, 1
-  elsewhere;
+  elsewhere, where the depth is the sequence's ``max_depth_m`` (no surface within the range
+  a sequence stores: the sky), so that a threshold of 1 keeps the sky and one above drops it;
 - camera: the ground-truth pose relative to the first frame, the ground-truth K;
 - humans: every visible person, with their ground-truth body parameters moved into the camera
   frame, their person id as track id, and as human token the mean of the foundation's image
@@ -120,7 +121,8 @@ class OraclePrior:
         v, u = torch.meshgrid(torch.arange(H, dtype=torch.float64, device=dev) + 0.5,
                               torch.arange(W, dtype=torch.float64, device=dev) + 0.5,
                               indexing="ij")
-        z = depth.double()
+        # no depth (sky: nothing within the sequence's depth range): at that range's end
+        z = torch.where(valid, depth.double(), float(self.sequence.meta.max_depth_m))
         pts_self = torch.stack(((u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z), -1)
         pts_world = pts_self @ c2w[:3, :3].T + c2w[:3, 3]
         conf = torch.where(valid, self.valid_conf, 1.0).float()

@@ -24,7 +24,7 @@ import copy
 import functools
 import os
 from collections.abc import Callable, Iterable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import torch
@@ -84,16 +84,17 @@ class DecodedFrame:
     to the decoders' parameters).
 
     Attributes:
-        pixels: per-pixel scene Gaussians ``(H, W)``, world frame.
-        keep: ``(H, W)`` bool, the pixels that go to the scene.
+        pixels: per-pixel scene Gaussians ``(H, W)``, world frame (None when the scene was
+            not decoded).
+        keep: ``(H, W)`` bool, the pixels that go to the scene (None likewise).
         humans: the K people's canonical Gaussians (detection order), body-model frame.
         memory: ``(K, D)`` their new memory tokens.
         body: their camera-frame body parameters (batch K; None when K = 0).
         camera: the frame's camera (intrinsics and pose from the prior).
     """
 
-    pixels: PixelGaussians
-    keep: Tensor
+    pixels: PixelGaussians | None
+    keep: Tensor | None
     humans: list[Gaussians]
     memory: Tensor
     body: BodyParams | None
@@ -213,6 +214,34 @@ class StreamingReconstructor:
             check_writable(self.out)  # fail now, not after the first frames
         self.reset()
 
+    @classmethod
+    def from_pretrained(cls, name: str = "tiny", *, device: str | torch.device = "cpu",
+                        config: ReconstructorConfig | None = None, decoders: str | None = None,
+                        **kw) -> StreamingReconstructor:
+        """GUSH3R with the weights that ship with the package (no network access): the
+        trained prior ``name`` (:meth:`Human3R.from_pretrained`), the decoders trained on it
+        (``gush3r/weights/gush3r-NAME.safetensors``, or the file ``decoders``) and the body
+        model (:class:`~gush3r.body.AnnyBody` for ``tiny``). ``config`` defaults to the
+        settings the decoders were trained with; other keyword arguments go to the
+        constructor (``out=``, ``save_every=``, ...). See docs/models.md.
+
+        Raises:
+            ValueError: a name with no shipped prior or decoders.
+        """
+        from gush3r.body import AnnyBody
+        from gush3r.decoders.weights import load_decoders, shipped_decoders_path
+        from gush3r.foundation import Human3R
+
+        path = shipped_decoders_path(name) if decoders is None else decoders
+        if decoders is None and not Path(path).is_file():
+            raise ValueError(f"no shipped decoders for {name!r} ({path} is missing)")
+        body = AnnyBody()
+        prior = Human3R.from_pretrained(name, body_model=body).to(device)
+        scene, human, meta = load_decoders(path, device)
+        if config is None:
+            config = replace(ReconstructorConfig(), **meta["reconstructor"])
+        return cls(prior, scene, human, config, body_model=body, **kw)
+
     @property
     def foundation(self) -> Prior:
         """The prior (the name of earlier versions)."""
@@ -228,7 +257,8 @@ class StreamingReconstructor:
         self._resume_skip = 0
 
     # -- the differentiable part ------------------------------------------------------------------
-    def decode_frame(self, prior: PriorFrame, memory: Tensor | None = None) -> DecodedFrame:
+    def decode_frame(self, prior: PriorFrame, memory: Tensor | None = None, *,
+                     scene: bool = True, humans: bool = True) -> DecodedFrame:
         """Decode one prior frame: pure and differentiable with respect to the decoders
         (nothing is stored; the prior's tensors are inputs).
 
@@ -236,13 +266,15 @@ class StreamingReconstructor:
             prior: the frame's prior.
             memory: ``(K, D)`` memory tokens of its K people (detection order); None: the
                 learned initial token for everyone (new tracks; differentiable).
+            scene, humans: run the Scene / Human Gaussian Decoder (training one decoder
+                skips the other: its outputs are then None, and an empty list of people).
         """
         H, W = prior.size
         camera = Camera(prior.K[0].double(), prior.c2w[0].double(), W, H)
-        pixels = self.scene_decoder(prior)
-        keep = self._scene_keep(prior, camera)
+        pixels = self.scene_decoder(prior) if scene else None
+        keep = self._scene_keep(prior, camera) if scene else None
         h = prior.humans
-        K = len(h)
+        K = len(h) if humans else 0
         if memory is None:
             memory = self.human_decoder.initial_memory(K)
         if K == 0:

@@ -1,0 +1,113 @@
+"""The decoders' weight files: both decoders in one safetensors file with their settings.
+
+Layout: tensors ``scene.NAME`` and ``human.NAME`` (the two state dicts); metadata
+``format = "gush3r-decoders"``, ``version``, ``scene_config`` / ``human_config`` (the
+configs as JSON), ``reconstructor`` (the :class:`~gush3r.stream.ReconstructorConfig` fields
+the decoders were trained with, JSON) and free-form ``info`` (JSON: prior, steps, ...).
+:meth:`~gush3r.stream.StreamingReconstructor.from_pretrained` reads the shipped file.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from pathlib import Path
+
+import torch
+from safetensors import SafetensorError, safe_open
+from safetensors.torch import save
+
+from gush3r.decoders.adapter import GaussianRanges
+from gush3r.decoders.human import HumanDecoderConfig, HumanGaussianDecoder
+from gush3r.decoders.scene import SceneDecoderConfig, SceneGaussianDecoder
+from gush3r.io.atomic import atomic_write_bytes
+
+__all__ = ["DECODERS_FORMAT", "config_from_dict", "config_to_dict", "load_decoders",
+           "save_decoders", "shipped_decoders_path"]
+
+DECODERS_FORMAT = "gush3r-decoders"
+DECODERS_VERSION = 1
+
+
+def config_to_dict(cfg) -> dict:
+    """A decoder config as JSON-ready values (tuples become lists)."""
+    return json.loads(json.dumps(dataclasses.asdict(cfg)))
+
+
+def config_from_dict(cls, data: dict):
+    """The inverse of :func:`config_to_dict` for ``cls`` (``SceneDecoderConfig`` or
+    ``HumanDecoderConfig``); unknown fields are refused naming them."""
+    names = {f.name: f for f in dataclasses.fields(cls)}
+    extra = sorted(set(data) - set(names))
+    if extra:
+        raise ValueError(f"{cls.__name__}: unknown settings {extra} (a newer gush3r's file?)")
+    kw = {}
+    for k, v in data.items():
+        if k == "ranges":
+            v = GaussianRanges(**v)
+        elif isinstance(v, list):
+            v = tuple(v)
+        kw[k] = v
+    return cls(**kw)
+
+
+def shipped_decoders_path(name: str) -> Path:
+    """Where the package keeps the decoders trained for preset ``name``."""
+    return Path(__file__).resolve().parent.parent / "weights" / f"gush3r-{name}.safetensors"
+
+
+def save_decoders(scene: SceneGaussianDecoder, human: HumanGaussianDecoder,
+                  path: str | os.PathLike, *, half: bool = True,
+                  reconstructor: dict | None = None, info: dict | None = None) -> Path:
+    """Write both decoders to ``path`` (atomically; float16 with ``half``)."""
+    dt = torch.float16 if half else torch.float32
+    tensors = {}
+    for prefix, m in (("scene.", scene), ("human.", human)):
+        for k, v in m.state_dict().items():
+            v = v.detach().cpu()
+            tensors[prefix + k] = (v.to(dt) if v.is_floating_point() else v).contiguous()
+    meta = {"format": DECODERS_FORMAT, "version": str(DECODERS_VERSION),
+            "scene_config": json.dumps(config_to_dict(scene.cfg)),
+            "human_config": json.dumps(config_to_dict(human.cfg)),
+            "reconstructor": json.dumps(reconstructor or {}),
+            "info": json.dumps(info or {})}
+    out = Path(path)
+    atomic_write_bytes(out, [save(tensors, metadata=meta)])
+    return out
+
+
+def load_decoders(path: str | os.PathLike, device: str | torch.device = "cpu"
+                  ) -> tuple[SceneGaussianDecoder, HumanGaussianDecoder, dict]:
+    """Both decoders of a file written by :func:`save_decoders` (float32, eval mode), and
+    its metadata ``{"reconstructor": dict, "info": dict}``; errors name the file."""
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"{p}: no such decoder weights file")
+    try:
+        with safe_open(str(p), framework="pt") as f:
+            meta = f.metadata() or {}
+            tensors = {k: f.get_tensor(k) for k in f.keys()}
+    except (SafetensorError, OSError) as exc:
+        raise ValueError(f"{p}: not a readable safetensors file ({exc})") from None
+    if meta.get("format") != DECODERS_FORMAT:
+        raise ValueError(f"{p}: not a gush3r decoders file (format {meta.get('format')!r})")
+    if int(meta.get("version", 0)) > DECODERS_VERSION:
+        raise ValueError(f"{p}: version {meta.get('version')}, written by a newer gush3r")
+    try:
+        scfg = config_from_dict(SceneDecoderConfig, json.loads(meta["scene_config"]))
+        hcfg = config_from_dict(HumanDecoderConfig, json.loads(meta["human_config"]))
+    except (KeyError, json.JSONDecodeError, TypeError) as exc:
+        raise ValueError(f"{p}: unreadable decoder settings ({exc})") from None
+    scene, human = SceneGaussianDecoder(scfg), HumanGaussianDecoder(hcfg)
+    for prefix, m in (("scene.", scene), ("human.", human)):
+        sd = {k[len(prefix):]: v.float() if v.is_floating_point() else v
+              for k, v in tensors.items() if k.startswith(prefix)}
+        try:
+            m.load_state_dict(sd)
+        except RuntimeError as exc:
+            raise ValueError(f"{p}: the {prefix[:-1]} decoder's weights do not fit its "
+                             f"settings ({str(exc).splitlines()[0]})") from None
+    info = {"reconstructor": json.loads(meta.get("reconstructor") or "{}"),
+            "info": json.loads(meta.get("info") or "{}")}
+    return scene.to(device).eval(), human.to(device).eval(), info
