@@ -1,8 +1,10 @@
 """Speed and memory of the streaming reconstructor, stage by stage, with a baseline.
 
 Builds a synthetic sequence (``gush3r.data.synth``, Anny people in a room), then streams it
-through :class:`~gush3r.stream.StreamingReconstructor` with the ``tiny`` foundation preset and
-freshly initialised decoders (random weights: the times, counts and memory are what matter):
+through :class:`~gush3r.stream.StreamingReconstructor` with the ``tiny`` models: by default
+the shipped trained prior and decoders (``--weights trained``, what
+``StreamingReconstructor.from_pretrained("tiny")`` builds, with its confidence threshold), or
+freshly initialised ones (``--weights random``):
 
 - ``--prior oracle`` (default): :class:`~gush3r.stream.OraclePrior`, ground-truth geometry and
   people, tokens from the foundation model (its step is part of the ``prior`` stage);
@@ -14,11 +16,14 @@ freshly initialised decoders (random weights: the times, counts and memory are w
   dict of voxels (what a straightforward implementation of eq. 5 does), against our vectorised
   :meth:`SceneMap.merge`;
 - scene Gaussian count, the voxel map's bytes and the process's resident memory at a few frame
-  indices.
+  indices;
+- the Human Gaussian Decoder's time for 2 people against the number of vertex queries (the
+  first V vertices of the canonical body), with the LBS of those Gaussians.
 
 Run from the repository root::
 
     python benchmarks/stream.py --threads 2                  # 40 frames at 128x96, 2 people
+    python benchmarks/stream.py --threads 2 --size 256x192 --prior model   # docs/performance.md
     python benchmarks/stream.py --frames 200 --size 256x192
 """
 
@@ -89,12 +94,45 @@ def plot_memory(memory: list[tuple[int, float, float]], path: Path) -> None:
     img.save(path)
 
 
+def human_sweep(hd, body, token_dim: int, people: int = 2, repeats: int = 5) -> None:
+    """The Human Gaussian Decoder (and LBS of its Gaussians) for ``people`` people against the
+    number of vertex queries V (the first V canonical vertices; the full body is the last)."""
+    from gush3r.body.skinning import skin_gaussians
+
+    canon = body.canonical(body.rest_params(1).shape).vertices[0]
+    n_all = canon.shape[0]
+    rest = body(body.rest_params(1)).vertex_transforms[0]
+    img = torch.randn(1, 192, token_dim)
+    tok = torch.randn(people, token_dim)
+    print(f"\nHuman Gaussian Decoder, {people} people, against the vertex count (median of "
+          f"{repeats}):")
+    print("| vertices | decoder (s) | LBS (s) | per 1k vertices (ms) |")
+    print("|---|---|---|---|")
+    for v in sorted({1000, 2500, 5000, n_all // 2, n_all}):
+        verts = canon[:v].expand(people, -1, -1).contiguous()
+        mem = hd.initial_memory(people)
+        dec, lbs = [], []
+        for _ in range(repeats):
+            with torch.no_grad():
+                t = time.perf_counter()
+                out = hd(img, tok, verts, mem)
+                dec.append(time.perf_counter() - t)
+                t = time.perf_counter()
+                for g in out.gaussians:
+                    skin_gaussians(g, rest[:v])
+                lbs.append(time.perf_counter() - t)
+        d, s = statistics.median(dec), statistics.median(lbs)
+        print(f"| {v} | {d:.4f} | {s:.4f} | {1000 * (d + s) / v:.3f} |")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--frames", type=int, default=40)
     ap.add_argument("--size", default="128x96")
     ap.add_argument("--people", type=int, default=2)
     ap.add_argument("--prior", choices=("oracle", "model"), default="oracle")
+    ap.add_argument("--weights", choices=("trained", "random"), default="trained",
+                    help="the shipped tiny prior and decoders, or random ones")
     ap.add_argument("--voxel", type=float, default=0.02)
     ap.add_argument("--baseline-frames", type=int, default=5)
     ap.add_argument("--threads", type=int, default=None)
@@ -129,12 +167,26 @@ def main(argv=None) -> int:
     print(f"sequence: {args.frames} frames {W}x{H}, {args.people} people "
           f"({time.perf_counter() - t0:.1f} s to generate); {torch.get_num_threads()} threads")
     torch.manual_seed(0)
-    model = Human3R.from_preset("tiny", StreamConfig(image_size=max(W, H)), body_model=body)
+    stream = StreamConfig(image_size=max(W, H))
+    from gush3r.decoders.weights import load_decoders, shipped_decoders_path
+
+    trained = args.weights == "trained" and shipped_decoders_path("tiny").is_file()
+    if args.weights == "trained" and not trained:
+        print("no shipped decoders in this checkout: random weights")
+    conf = 1.5
+    if trained:
+        model = Human3R.from_pretrained("tiny", stream, body_model=body)
+        sd, hd, meta = load_decoders(shipped_decoders_path("tiny"))
+        conf = meta["reconstructor"].get("conf_threshold", conf)
+    else:
+        model = Human3R.from_preset("tiny", stream, body_model=body)
+        sd = SceneGaussianDecoder(SceneDecoderConfig.for_foundation(model.cfg))
+        hd = HumanGaussianDecoder(HumanDecoderConfig.for_foundation(model.cfg))
+    print(f"weights: {'trained (shipped)' if trained else 'random'}; prior: {args.prior}")
     prior = OraclePrior(seq, model, body) if args.prior == "oracle" else model
-    sd = SceneGaussianDecoder(SceneDecoderConfig.for_foundation(model.cfg))
-    hd = HumanGaussianDecoder(HumanDecoderConfig.for_foundation(model.cfg))
     out_dir = Path(tmp.name) / "result" if args.save_every else None
-    rec = StreamingReconstructor(prior, sd, hd, ReconstructorConfig(voxel_size=args.voxel),
+    rec = StreamingReconstructor(prior, sd, hd,
+                                 ReconstructorConfig(voxel_size=args.voxel, conf_threshold=conf),
                                  out=out_dir, save_every=args.save_every,
                                  body_model=body)
     st = StageTimer()
@@ -188,6 +240,7 @@ def main(argv=None) -> int:
     print("|---|---|---|---|---|---|")
     for f, n, mb, rb, rss, k in rows:
         print(f"| {f} | {n} | {mb:.2f} | {rb:.2f} | {rss:.0f} | {k} |")
+    human_sweep(hd, body, model.cfg.dec_dim)
     plot = Path(__file__).resolve().parent / "results" / "stream_memory.png"
     plot_memory(memory, plot)
     print(f"\nmemory against the frame index: {plot}"

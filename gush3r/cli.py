@@ -20,6 +20,7 @@ files, 130 when interrupted. Usage errors (an unknown option, a malformed value)
 from __future__ import annotations
 
 import functools
+import json
 import sys
 import time
 from enum import Enum
@@ -412,6 +413,9 @@ def evaluate(
              "(--no-render: the prior alone, much faster)")] = True,
     random_weights: Annotated[bool, typer.Option(
         help="use random weights even where a preset ships trained ones")] = False,
+    decoders: Annotated[str | None, typer.Option(
+        help="a decoders .safetensors file (gush3r train export) instead of the shipped "
+             "one")] = None,
     limit: Annotated[int | None, typer.Option(
         min=1, help="evaluate the first N sequences only (a quick run)")] = None,
     out: Annotated[str, typer.Option(
@@ -457,7 +461,8 @@ def evaluate(
     for oracle in oracles:
         m = load_eval_model(model, oracle=oracle, body=BodyModelName(body_model).value,
                             smplx=smplx, device=Device(device).value, seed=seed,
-                            image_size=image_size, pretrained=not random_weights)
+                            image_size=image_size, pretrained=not random_weights,
+                            decoders=decoders)
         bar = tqdm(seqs, desc=f"{proto}: {m.name}", unit="seq")
         if proto == "nvs":
             rows.append(nvs(m, bar, cfg, progress=bar.write))
@@ -551,19 +556,108 @@ def train_prior_cmd(
     return 0
 
 
-@_command("export", help="write a training run's prior weights as safetensors (float16 by "
-                         "default), loadable with Human3R.from_official / --model",
+def _train_decoder_cmd(decoder: str, out: str, data: str | None, prior: str, steps: int,
+                       val: str | None, generate: int, resume: bool, hours: float | None,
+                       stop_at: int | None, set_: list[str] | None, device: str,
+                       progress: bool, init: str | None) -> int:
+    from dataclasses import replace
+
+    from gush3r.train.config import apply_overrides
+    from gush3r.train.decoder_run import default_config, train_decoder
+
+    cfg = default_config(decoder, steps, prior)
+    cfg = apply_overrides(cfg, list(set_ or []))
+    if cfg.task.decoder != decoder:
+        cfg = replace(cfg, task=replace(cfg.task, decoder=decoder))
+    t0 = time.perf_counter()
+    trainer = train_decoder(out, data, cfg, val=val, generate=generate, resume=resume,
+                            device=device, stop_at=stop_at, progress=progress, init=init,
+                            time_limit_s=None if hours is None else hours * 3600.0)
+    if trainer.info.is_main:
+        print(f"gush3r train {decoder}: step {trainer.step} of {cfg.steps} in "
+              f"{time.perf_counter() - t0:.0f} s -> {Path(out) / 'checkpoint.pt'}")
+        if trainer.step < cfg.steps:
+            print("  (stopped early: add --resume to continue)")
+    return 0
+
+
+def _decoder_command(decoder: str, what: str):
+    def cmd(
+        out: Annotated[str, typer.Option(help="the run folder (checkpoint, logs, config)")],
+        data: Annotated[str | None, typer.Option(
+            help="a folder of `gush3r synth` sequences (default: generate them on the fly "
+                 "into OUT/synth)")] = None,
+        prior: Annotated[str, typer.Option(
+            help="the frozen prior: tiny (the shipped model), oracle (ground truth, tiny's "
+                 "tokens) or a Human3R checkpoint file")] = "tiny",
+        steps: Annotated[int, typer.Option(min=1, help="optimiser steps in all")] = 2000,
+        val: Annotated[str | None, typer.Option(
+            help="a folder of validation sequences")] = None,
+        generate: Annotated[int, typer.Option(
+            min=1, help="without --data: sequences to generate on the fly")] = 64,
+        resume: Annotated[bool, typer.Option(help="continue OUT/checkpoint.pt")] = False,
+        hours: Annotated[float | None, typer.Option(
+            min=0.0, help="stop after this many hours at a checkpoint (resume to go on)")] = None,
+        stop_at: Annotated[int | None, typer.Option(
+            min=1, help="stop at this step (resume to go on)")] = None,
+        set_: Annotated[list[str] | None, typer.Option(
+            "--set", help="override a setting: NAME=VALUE (lr=1e-3, batch_size=1, "
+                          "task.w_depth=0, task.memory=false, ...); repeatable")] = None,
+        init: Annotated[str | None, typer.Option(
+            help="start from the decoders of this decoders .safetensors file")] = None,
+        device: Annotated[Device, typer.Option(help="cpu or cuda")] = Device.cpu,
+        progress: Annotated[bool, typer.Option(help="show a progress bar")] = True,
+    ) -> int:
+        return _train_decoder_cmd(decoder, out, data, prior, steps, val, generate, resume,
+                                  hours, stop_at, set_, Device(device).value, progress, init)
+
+    cmd.__doc__ = what
+    return cmd
+
+
+_command("scene", help="train the Scene Gaussian Decoder (eq. 8-9) on synthetic sequences, "
+                       "the prior frozen", parent=train_app, group="train")(
+    _decoder_command("scene", "train the Scene Gaussian Decoder"))
+_command("human", help="train the Human Gaussian Decoder (eq. 10-11) on synthetic sequences, "
+                       "the prior frozen", parent=train_app, group="train")(
+    _decoder_command("human", "train the Human Gaussian Decoder"))
+
+
+@_command("export", help="write trained weights as safetensors (float16 by default): a "
+                         "prior run (RUN OUT), loadable with Human3R.from_official / --model; "
+                         "or decoder runs (SCENE_RUN HUMAN_RUN OUT, either alone with the other "
+                         "decoder from --base), loadable with --decoders / from_pretrained",
           parent=train_app, group="train")
 def train_export_cmd(
-    run: Annotated[str, typer.Argument(help="the run folder (or its checkpoint.pt)")],
-    out: Annotated[str, typer.Argument(help="the .safetensors file to write")],
+    paths: Annotated[list[str], typer.Argument(
+        help="the run folder(s) (or their checkpoint.pt), then the .safetensors file")],
     half: Annotated[bool, typer.Option(help="store float16 weights")] = True,
+    base: Annotated[str | None, typer.Option(
+        help="decoders: the file the untrained decoder comes from (default: the shipped "
+             "tiny decoders)")] = None,
 ) -> int:
-    from gush3r.train.prior_run import export_prior
+    from gush3r.train.checkpoint import load_checkpoint
 
+    if len(paths) < 2:
+        raise ValueError("give the run folder(s) and then the output .safetensors file")
+    *runs, out = paths
     if not out.endswith(".safetensors"):
         raise ValueError(f"{out}: the output must end in .safetensors")
-    path = export_prior(run, out, half=half)
+    kinds = []
+    for r in runs:
+        ck = Path(r) / "checkpoint.pt" if Path(r).is_dir() else Path(r)
+        task = json.loads(load_checkpoint(ck)["config"]).get("task") or {}
+        kinds.append(task.get("decoder", "prior") if isinstance(task, dict) else "prior")
+    if "prior" in kinds:
+        if len(runs) != 1:
+            raise ValueError("a prior run exports alone: gush3r train export RUN OUT")
+        from gush3r.train.prior_run import export_prior
+
+        path = export_prior(runs[0], out, half=half)
+    else:
+        from gush3r.train.decoder_run import export_decoders
+
+        path = export_decoders(runs, out, half=half, base=base)
     print(f"gush3r train export: {path} ({path.stat().st_size / 1e6:.1f} MB)")
     return 0
 

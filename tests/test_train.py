@@ -202,3 +202,25 @@ def test_time_limit_stops_at_a_checkpoint_and_set_step_sees_every_step(tmp_path)
                     progress=False)
     again.fit(stop_at=4)
     assert loss.seen == [0, 1, 2, 3]  # resumed at step 1, told each step before it runs
+
+
+def test_validation_logs_scalars_and_writes_its_images(tmp_path):
+    from gush3r.io.image import load_image
+
+    seen = []
+
+    def val(model, step):
+        seen.append(step)
+        img = torch.linspace(0, 1, 8 * 6 * 3).reshape(8, 6, 3)
+        return {"score": float(step)}, {"val/render_target": img}
+
+    t = Trainer(toy_model(), toy_loss, ToyData(), toy_config(4, 4, val_every=2), tmp_path,
+                val_fn=val, progress=False)
+    t.fit()
+    assert seen == [2, 4]
+    rows = [json.loads(x) for x in (tmp_path / "log.jsonl").read_text().splitlines()]
+    assert [r["score"] for r in rows if r["split"] == "val"] == [2.0, 4.0]
+    png = tmp_path / "images" / "val_render_target" / "step_0000004.png"
+    back = load_image(png)
+    assert back.shape == (8, 6, 3)
+    assert torch.allclose(back, torch.linspace(0, 1, 144).reshape(8, 6, 3), atol=1 / 255)

@@ -124,7 +124,8 @@ class EvalModel:
 
 def load_eval_model(model: str = "tiny", *, oracle: bool = False, body: str = "anny",
                     smplx: str | None = None, device: str = "cpu", seed: int = 0,
-                    image_size: int | None = None, pretrained: bool = True) -> EvalModel:
+                    image_size: int | None = None, pretrained: bool = True,
+                    decoders: str | None = None) -> EvalModel:
     """Build an :class:`EvalModel` from a command-line style description.
 
     Args:
@@ -136,7 +137,10 @@ def load_eval_model(model: str = "tiny", *, oracle: bool = False, body: str = "a
         device: ``"cpu"`` or ``"cuda"``.
         seed: seeds the random initialisation of whatever has no trained weights.
         image_size: the network image's long side (default: the preset's).
-        pretrained: use a preset's shipped weights when there are some (False: random).
+        pretrained: use a preset's shipped weights (prior and decoders) when there are some
+            (False: random).
+        decoders: a decoders file (``gush3r train export``) instead of the shipped one; its
+            reconstructor settings (the confidence threshold) come with it.
     """
     from gush3r.foundation import Human3R, StreamConfig
     from gush3r.foundation.human3r import shipped_pretrained
@@ -168,7 +172,22 @@ def load_eval_model(model: str = "tiny", *, oracle: bool = False, body: str = "a
         foundation = Human3R.from_official(path, stream, body_model=body_model)
         label = path.stem
     foundation = foundation.to(device).eval()
-    sd = SceneGaussianDecoder(SceneDecoderConfig.for_foundation(foundation.cfg)).to(device).eval()
-    hd = HumanGaussianDecoder(HumanDecoderConfig.for_foundation(foundation.cfg)).to(device).eval()
+    from dataclasses import replace
+
+    from gush3r.decoders.weights import load_decoders, shipped_decoders_path
+
+    if decoders is None and pretrained and model in PRESETS and \
+            shipped_decoders_path(model).is_file():
+        decoders = str(shipped_decoders_path(model))
+    config = ReconstructorConfig()
+    if decoders is not None:
+        sd, hd, meta = load_decoders(decoders, device)
+        config = replace(config, **meta["reconstructor"])
+        label += f", decoders {Path(decoders).stem}"
+    else:
+        sd = SceneGaussianDecoder(SceneDecoderConfig.for_foundation(foundation.cfg))
+        hd = HumanGaussianDecoder(HumanDecoderConfig.for_foundation(foundation.cfg))
+        sd, hd = sd.to(device).eval(), hd.to(device).eval()
+        label += ", random decoders"
     name = f"gush3r {label}" + (" + GT prior" if oracle else "")
-    return EvalModel(foundation, sd, hd, body_model, oracle=oracle, name=name)
+    return EvalModel(foundation, sd, hd, body_model, oracle=oracle, config=config, name=name)

@@ -123,7 +123,8 @@ def _people(bodies, person_ids: list[int], body_model, K: Tensor, w2c: Tensor,
         uv_m = (uv + pad) * (R / m)
         cell = torch.div(uv_m, p, rounding_mode="floor").clamp(0, n - 1)
         offset = uv_m / p - cell - 0.5
-        rows.append((float(head[2]), int(cell[1]), int(cell[0]), offset, cam, head))
+        rows.append((float(head[2]), int(cell[1]), int(cell[0]), offset, cam, head,
+                     int(b.person_id)))
     rows.sort(key=lambda r: r[0])
     seen, kept = set(), []
     for r in rows:
@@ -135,7 +136,8 @@ def _people(bodies, person_ids: list[int], body_model, K: Tensor, w2c: Tensor,
     if not kept:
         z = torch.zeros
         return {"cell": z(0, 2, dtype=torch.int64), "offset": z(0, 2), "rotations": z(0, J, 3, 3),
-                "shape": z(0, 6), "translation": z(0, 3), "head": z(0, 3)}
+                "shape": z(0, 6), "translation": z(0, 3), "head": z(0, 3),
+                "person": z(0, dtype=torch.int64)}
     return {
         "cell": torch.tensor([[r[1], r[2]] for r in kept], dtype=torch.int64),
         "offset": torch.stack([r[3] for r in kept]).float(),
@@ -143,6 +145,7 @@ def _people(bodies, person_ids: list[int], body_model, K: Tensor, w2c: Tensor,
         "shape": torch.cat([r[4].shape for r in kept]).float(),
         "translation": torch.cat([r[4].translation for r in kept]).float(),
         "head": torch.stack([r[5] for r in kept]).float(),
+        "person": torch.tensor([r[6] for r in kept], dtype=torch.int64),
     }
 
 
@@ -153,7 +156,8 @@ def clip_targets(seq: Sequence, frames: list[int], spec: ClipSpec, body_model) -
     ``pts_self``, ``pts_world (T, H, W, 3)``; ``valid (T, H, W)`` bool; ``c2w (T, 4, 4)``;
     ``K (T, 3, 3)``; ``mask (T, R, R)``; ``people``: a list of ``T`` dicts with ``cell (k, 2)``
     (row, col), ``offset (k, 2)`` (x, y, in cells), ``rotations (k, J, 3, 3)``,
-    ``shape (k, 6)``, ``translation (k, 3)``, ``head (k, 3)``; ``source`` (path, frames).
+    ``shape (k, 6)``, ``translation (k, 3)``, ``head (k, 3)``, ``person (k,)`` (the sequence's
+    person ids); ``source`` (path, frames).
     """
     out: dict[str, list] = {k: [] for k in ("img", "img_mhmr", "pts_self", "pts_world",
                                             "valid", "c2w", "K", "mask", "people")}

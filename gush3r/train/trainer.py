@@ -96,10 +96,19 @@ class _Log:
                 self.tb.add_scalar(f"{prefix}/{k}", v, step)
 
     def images(self, step: int, images: dict[str, Tensor]) -> None:
-        """``name -> (H, W, 3)`` float images in [0, 1] (renders beside targets)."""
-        if self.enabled and self.tb is not None:
-            for k, img in images.items():
-                self.tb.add_image(k, img.detach().clamp(0, 1).cpu(), step, dataformats="HWC")
+        """``name -> (H, W, 3)`` float images in [0, 1] (renders beside targets): to
+        TensorBoard when installed, and always as ``images/NAME/step_STEP.png``."""
+        if not self.enabled:
+            return
+        from gush3r.io.image import save_image
+
+        for k, img in images.items():
+            img = img.detach().clamp(0, 1).cpu()
+            if self.tb is not None:
+                self.tb.add_image(k, img, step, dataformats="HWC")
+            folder = self.path.parent / "images" / k.replace("/", "_")
+            folder.mkdir(parents=True, exist_ok=True)
+            save_image(folder / f"step_{step:07d}.png", img)
 
     def close(self) -> None:
         if self.tb is not None:

@@ -1,0 +1,352 @@
+"""The decoders' training: the loss terms (against hand computations and gradient checks), the
+clips, the task (the prior frozen, only the chosen decoder trains, the body branch on the
+ground-truth heads), an overfit run on one clip that must pass 30 dB on the input view, the
+decoders file, the ablation switches of the Human Gaussian Decoder, ``gush3r train scene |
+human`` / ``train export`` and the shipped decoders."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+import torch
+
+from gush3r.body import AnnyBody
+from gush3r.decoders import (
+    HumanDecoderConfig,
+    HumanGaussianDecoder,
+    SceneDecoderConfig,
+    SceneGaussianDecoder,
+)
+from gush3r.decoders.weights import load_decoders, save_decoders, shipped_decoders_path
+from gush3r.eval.model import EvalModel
+from gush3r.foundation import Human3R, StreamConfig
+from gush3r.stream import ReconstructorConfig
+from gush3r.train.decoder_data import DecoderClips, DecoderClipSpec
+from gush3r.train.decoder_losses import (
+    composite,
+    depth_l1,
+    masked_lpips_loss,
+    masked_mse,
+    scale_ratio_reg,
+    silhouette_bce,
+)
+from gush3r.train.decoder_task import DecoderTask, DecoderTaskConfig, psnr_of_mse
+
+
+@pytest.fixture(scope="module")
+def body():
+    return AnnyBody()
+
+
+@pytest.fixture(scope="module")
+def seq_dir(tmp_path_factory, body):
+    from gush3r.data.synth import generate_sequence
+
+    root = tmp_path_factory.mktemp("decoder_data")
+    generate_sequence(root / "a", num_frames=8, width=64, height=48, seed=41, people=(1, 1),
+                      body=body, scene_kind="room")
+    generate_sequence(root / "b", num_frames=8, width=96, height=64, seed=43, people=(2, 2),
+                      body=body, scene_kind="room")
+    return root
+
+
+def _model(body, oracle: bool, image_size: int = 64, margin: int = 2, **hcfg) -> EvalModel:
+    torch.manual_seed(0)
+    fm = Human3R.from_pretrained("tiny", StreamConfig(image_size=image_size), body_model=body)
+    fm = fm.float().eval().requires_grad_(False)
+    sd = SceneGaussianDecoder(SceneDecoderConfig.for_foundation(fm.cfg))
+    hd = HumanGaussianDecoder(HumanDecoderConfig.for_foundation(fm.cfg, **hcfg))
+    return EvalModel(fm, sd, hd, body, oracle=oracle,
+                     config=ReconstructorConfig(conf_threshold=1.0, human_vertex_margin=margin))
+
+
+# ----------------------------------------------------------------------------- losses
+
+
+def test_scale_ratio_reg_is_eq_9():
+    g = torch.Generator().manual_seed(1)
+    s = torch.rand(50, 3, generator=g, dtype=torch.float64) * 2 + 0.01
+    tau = 3.0
+    want = sum(max(float(r.max() / r.min()) - tau, 0.0) for r in s) / 50
+    assert abs(float(scale_ratio_reg(s, tau)) - want) < 1e-12
+    assert float(scale_ratio_reg(s[:0], tau)) == 0.0
+    assert torch.autograd.gradcheck(lambda x: scale_ratio_reg(x, tau), (s.clone()
+                                    .requires_grad_(),))
+    with pytest.raises(ValueError, match="scales must be"):
+        scale_ratio_reg(s[:, :2], tau)
+
+
+def test_masked_terms_against_hand_computation():
+    g = torch.Generator().manual_seed(2)
+    pred, target = (torch.rand(6, 5, 3, generator=g, dtype=torch.float64) for _ in range(2))
+    mask = torch.rand(6, 5, generator=g) > 0.4
+    sel = mask.nonzero()
+    want = sum(float(((pred[y, x] - target[y, x]) ** 2).sum()) for y, x in sel) / (3 * len(sel))
+    assert abs(float(masked_mse(pred, target, mask)) - want) < 1e-12
+    alpha = torch.rand(6, 5, generator=g, dtype=torch.float64) * 0.98 + 0.01
+    sil = torch.rand(6, 5, generator=g) > 0.5
+    want = -sum(math.log(alpha[y, x]) if sil[y, x] else math.log(1 - alpha[y, x])
+                for y, x in sel) / len(sel)
+    assert abs(float(silhouette_bce(alpha, sil, mask)) - want) < 1e-10
+    assert torch.autograd.gradcheck(lambda a: silhouette_bce(a, sil, mask),
+                                    (alpha.clone().requires_grad_(),))
+    depth = torch.rand(6, 5, generator=g, dtype=torch.float64) * 4
+    gt = torch.rand(6, 5, generator=g, dtype=torch.float64) * 4
+    want = sum(abs(2.0 * depth[y, x] - gt[y, x]) for y, x in sel) / len(sel)
+    assert abs(float(depth_l1(depth, gt, mask, 2.0)) - float(want)) < 1e-12
+    assert float(depth_l1(depth, gt, torch.zeros_like(mask))) == 0.0
+    assert psnr_of_mse(0.01) == pytest.approx(20.0)
+
+
+def test_masked_lpips_sees_only_the_mask():
+    from gush3r.eval.lpips import LPIPS
+
+    lp = LPIPS("alex")
+    g = torch.Generator().manual_seed(3)
+    pred = torch.rand(40, 48, 3, generator=g).requires_grad_()
+    target = torch.rand(40, 48, 3, generator=g)
+    mask = torch.zeros(40, 48, dtype=torch.bool)
+    mask[10:30, 5:20] = True
+    masked_lpips_loss(lp, pred, target, mask).backward()
+    assert pred.grad[~mask].abs().max() == 0 and pred.grad[mask].abs().max() > 0
+    assert torch.equal(composite(pred, target, mask)[~mask], target[~mask])
+    # identical inside the mask: no distance whatever lies outside
+    same = torch.where(mask[..., None], target, torch.rand(40, 48, 3, generator=g))
+    assert float(masked_lpips_loss(lp, same, target, mask)) < 1e-7
+
+
+# ------------------------------------------------------------------------------ clips
+
+
+def test_clips_are_deterministic_and_well_placed(seq_dir):
+    spec = DecoderClipSpec(inputs=3, heldout=2, min_gap=2, max_gap=3)
+    a, b = DecoderClips(seq_dir, spec, seed=5), DecoderClips(seq_dir, spec, seed=5)
+    assert len(a) == len(b) > 0
+    for i in range(len(a)):
+        s = a[i]
+        assert s == b[i]
+        ins, held = s["inputs"], s["heldout"]
+        gaps = {y - x for x, y in zip(ins, ins[1:], strict=False)}
+        assert len(gaps) == 1 and 2 <= gaps.pop() <= 3 and ins[-1] < 8
+        assert len(held) == 2 and not set(held) & set(ins)
+        assert all(ins[0] < h < ins[-1] for h in held)
+        assert s["frames"] == sorted(ins + held)
+    with pytest.raises(ValueError, match="do not fit"):
+        DecoderClipSpec(inputs=2, heldout=3, min_gap=2)
+    with pytest.raises(ValueError, match="min_gap"):
+        DecoderClipSpec(min_gap=5, max_gap=4)
+
+
+def test_task_config_names_the_bad_field():
+    with pytest.raises(ValueError, match="w_depth"):
+        DecoderTaskConfig(w_depth=-1)
+    with pytest.raises(ValueError, match="decoder"):
+        DecoderTaskConfig(decoder="both")
+
+
+# ------------------------------------------------------------------------------- task
+
+
+def _sample(seq_dir, name, inputs, heldout=()):
+    return {"path": str(seq_dir / name), "inputs": list(inputs), "heldout": list(heldout),
+            "frames": sorted(list(inputs) + list(heldout))}
+
+
+def test_scene_task_trains_the_scene_decoder_only(seq_dir, body):
+    em = _model(body, oracle=False, image_size=96)
+    task = DecoderTask(em, DecoderTaskConfig(decoder="scene"))
+    loss, logs = task([_sample(seq_dir, "b", [0, 4], [2])])
+    assert torch.isfinite(loss) and logs["gaussians"] > 0
+    assert set(logs) >= {"mse", "lpips", "depth", "reg", "psnr_input", "psnr_heldout"}
+    loss.backward()
+    assert all(p.grad is None for p in task.human_decoder.parameters())
+    assert all(p.grad is None for p in em.foundation.parameters())
+    grads = [p.grad for p in task.scene_decoder.parameters()]
+    assert all(g is not None for g in grads) and sum(float(g.abs().sum()) for g in grads) > 0
+    assert "foundation" not in "".join(task.state_dict())  # checkpoints hold decoders only
+
+
+def test_the_prior_runs_the_body_branch_on_the_ground_truth_heads(seq_dir, body):
+    em = _model(body, oracle=False, image_size=96)
+    task = DecoderTask(em, DecoderTaskConfig(decoder="human"))
+    frames = task.stream_clip(_sample(seq_dir, "b", [0, 3], [1]))
+    for f in frames.values():
+        assert len(f.prior.humans) == len(f.slots)
+        for s in f.slots:  # each detection is a person who is in the frame
+            assert int((f.instance == s).sum()) >= 40
+    assert all(sorted(f.slots) == [1, 2] for f in frames.values())
+
+
+def test_human_task_trains_the_human_decoder_with_its_memory(seq_dir, body):
+    em = _model(body, oracle=True)
+    task = DecoderTask(em, DecoderTaskConfig(decoder="human"))
+    sample = _sample(seq_dir, "a", [0, 4], [2])
+    frames = task.stream_clip(sample)
+    assert all(f.slots == [1] for f in frames.values())
+    loss, logs, renders = task.human_clip(sample, frames)
+    # one person: own view and the held-out view, for both inputs
+    assert logs["renders"] == 4 and len(renders) == 4
+    loss.backward()
+    hd = task.human_decoder
+    assert hd.memory_init.grad is not None and hd.memory_init.grad.abs().sum() > 0
+    assert all(p.grad is None for p in task.scene_decoder.parameters())
+
+
+def test_overfitting_one_clip_passes_30_db_on_the_input_view(seq_dir, body):
+    """The scene loss and its gradients through decode_frame and the rasterizer: one clip's
+    input view, from 21 dB (the colour residual) past 30 dB in a few hundred steps (about 580
+    on the machine this was written on; the per-pixel Gaussians overlap, so the decoder has to
+    learn to sharpen)."""
+    # the oracle's mask is exact: no margin of dropped pixels around the person (a ring of
+    # holes that no decoder can fill caps the background's PSNR)
+    em = _model(body, oracle=True, margin=0)
+    task = DecoderTask(em, DecoderTaskConfig(decoder="scene", w_lpips=0.0))
+    sample = _sample(seq_dir, "a", [3])
+    frames = task.stream_clip(sample)
+    params = [p for p in task.parameters() if p.requires_grad]
+    opt = torch.optim.Adam(params, lr=2e-3)
+    hist = []
+    for _ in range(900):
+        loss, logs, _ = task.scene_clip(sample, frames)
+        hist.append(logs["psnr_input"])
+        if logs["psnr_input"] > 30:
+            break
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, 1.0)
+        opt.step()
+    assert hist[-1] > 30, hist[::50]
+
+
+def test_overfitting_one_person_lowers_their_loss(seq_dir, body):
+    em = _model(body, oracle=True)
+    task = DecoderTask(em, DecoderTaskConfig(decoder="human", w_part=0.0))
+    sample = _sample(seq_dir, "a", [3])
+    frames = task.stream_clip(sample)
+    opt = torch.optim.Adam([p for p in task.parameters() if p.requires_grad], lr=3e-3)
+    hist = []
+    for _ in range(40):
+        loss, logs, _ = task.human_clip(sample, frames)
+        hist.append(logs)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert hist[-1]["psnr_input"] > hist[0]["psnr_input"] + 3, (hist[0], hist[-1])
+    assert hist[-1]["sil"] < hist[0]["sil"]
+
+
+# --------------------------------------------------------------------- the decoders
+
+
+def test_human_decoder_ablation_switches():
+    torch.manual_seed(4)
+    K, V, P, C = 2, 30, 12, 32
+    img, hum = torch.randn(1, P, C), torch.randn(K, C)
+    verts, mem = torch.randn(K, V, 3) * 0.5, torch.randn(K, 64)
+    full = HumanGaussianDecoder(HumanDecoderConfig(token_dim=C, human_dim=C))
+    out = full(img, hum, verts, mem)
+    assert not torch.equal(out.memory, mem)
+    no_mem = HumanGaussianDecoder(HumanDecoderConfig(token_dim=C, human_dim=C, memory=False))
+    a = no_mem(img, hum, verts, mem)
+    b = no_mem(img, hum, verts, torch.randn(K, 64))
+    assert torch.equal(a.memory, mem)
+    assert torch.equal(a.gaussians[0].sh, b.gaussians[0].sh)  # the memory is not read
+    no_x = HumanGaussianDecoder(HumanDecoderConfig(token_dim=C, human_dim=C,
+                                                   cross_attention=False))
+    a = no_x(img, hum, verts, mem)
+    b = no_x(torch.randn(1, P, C), hum, verts, mem)
+    assert torch.equal(a.gaussians[1].opacities, b.gaussians[1].opacities)
+    c = full(torch.randn(1, P, C), hum, verts, mem)
+    assert not torch.equal(out.gaussians[1].opacities, c.gaussians[1].opacities)
+
+
+def test_decoders_file_round_trip(tmp_path):
+    torch.manual_seed(5)
+    sd = SceneGaussianDecoder(SceneDecoderConfig(token_dims=(32, 48, 48, 48), sh_degree=1))
+    hd = HumanGaussianDecoder(HumanDecoderConfig(token_dim=48, human_dim=48, memory=False))
+    path = save_decoders(sd, hd, tmp_path / "d.safetensors", half=False,
+                         reconstructor={"conf_threshold": 1.0}, info={"steps": 3})
+    sd2, hd2, meta = load_decoders(path)
+    assert sd2.cfg == sd.cfg and hd2.cfg == hd.cfg and not hd2.cfg.memory
+    for a, b in ((sd, sd2), (hd, hd2)):
+        for (k, v), (k2, v2) in zip(a.state_dict().items(), b.state_dict().items(), strict=True):
+            assert k == k2 and torch.equal(v, v2)
+    assert meta == {"reconstructor": {"conf_threshold": 1.0}, "info": {"steps": 3}}
+    half = save_decoders(sd, hd, tmp_path / "h.safetensors")
+    sd3, _, _ = load_decoders(half)
+    w, w3 = sd.head[0].weight, sd3.head[0].weight
+    assert w3.dtype == torch.float32 and torch.allclose(w, w3, atol=1e-3, rtol=1e-3)
+    assert half.stat().st_size < path.stat().st_size
+    (tmp_path / "bad.safetensors").write_bytes(b"nope")
+    with pytest.raises(ValueError, match="bad.safetensors"):
+        load_decoders(tmp_path / "bad.safetensors")
+    with pytest.raises(FileNotFoundError, match="missing.safetensors"):
+        load_decoders(tmp_path / "missing.safetensors")
+
+
+# ------------------------------------------------------------------------ command line
+
+
+def test_train_scene_and_human_then_export(tmp_path, seq_dir):
+    from gush3r.cli import main
+    from gush3r.train.checkpoint import load_checkpoint
+
+    common = ["--data", str(seq_dir), "--steps", "2", "--no-progress", "--prior", "oracle",
+              "--set", "log_every=1", "--set", "task.max_gap=2"]
+    assert main(["train", "scene", "--out", str(tmp_path / "s"), *common,
+                 "--set", "batch_size=1"]) == 0
+    assert main(["train", "human", "--out", str(tmp_path / "h"), *common]) == 0
+    cfg = json.loads((tmp_path / "h" / "config.json").read_text())
+    assert cfg["batch_size"] == 1 and cfg["lr"] == 1e-4 and cfg["weight_decay"] == 1e-4
+    assert cfg["task"]["prior"] == "oracle" and cfg["task"]["decoder"] == "human"
+    rows = [json.loads(x) for x in (tmp_path / "s" / "log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows if r["split"] == "train"] == [1, 2]
+    out = tmp_path / "gush3r.safetensors"
+    assert main(["train", "export", str(tmp_path / "s"), str(tmp_path / "h"), str(out),
+                 "--no-half"]) == 0
+    sd, hd, meta = load_decoders(out)
+    ck = load_checkpoint(tmp_path / "h" / "checkpoint.pt")["model"]
+    assert torch.equal(hd.head[0].weight, ck["human_decoder.head.0.weight"])
+    assert meta["info"]["human"]["prior"] == "oracle"
+    assert main(["train", "export", str(tmp_path / "s"), str(tmp_path / "s"),
+                 str(tmp_path / "x.safetensors")]) == 2  # two scene runs: refused
+
+
+def test_train_human_under_torchrun_two_processes(tmp_path, seq_dir):
+    """Two gloo processes, one clip each, the frozen scene decoder and the prior outside DDP:
+    the run completes and both processes' values are averaged into one log row a step."""
+    import os
+    import socket
+    import subprocess
+    import sys
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    out = tmp_path / "ddp"
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MASTER_ADDR": "127.0.0.1"}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
+           "--master_port", str(port), "-m", "gush3r.cli", "--threads", "1", "train", "human",
+           "--out", str(out), "--data", str(seq_dir), "--prior", "oracle", "--steps", "2",
+           "--set", "log_every=1", "--set", "task.max_gap=2", "--no-progress"]
+    r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    rows = [json.loads(x) for x in (out / "log.jsonl").read_text().splitlines()]
+    assert [x["step"] for x in rows] == [1, 2] and rows[0]["renders"] > 0
+
+
+@pytest.mark.skipif(not shipped_decoders_path("tiny").is_file(),
+                    reason="no shipped gush3r-tiny decoders in this checkout")
+def test_shipped_model_builds_from_the_package_and_streams(seq_dir):
+    from gush3r.data.sequence import Sequence
+    from gush3r.stream import StreamingReconstructor
+
+    rec = StreamingReconstructor.from_pretrained("tiny")
+    assert rec.config.conf_threshold <= 1.0
+    seq = Sequence(seq_dir / "a")
+    for i in range(2):
+        r = rec.step(seq.frame(i).rgb)
+    assert r.new_scene_gaussians > 0 and len(rec.scene_gaussians()) > 0
+    assert shipped_decoders_path("tiny").stat().st_size < 8e6
