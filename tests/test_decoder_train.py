@@ -202,7 +202,7 @@ def test_overfitting_one_clip_passes_30_db_on_the_input_view(seq_dir, body):
     # the oracle's mask is exact: no margin of dropped pixels around the person (a ring of
     # holes that no decoder can fill caps the background's PSNR)
     em = _model(body, oracle=True, margin=0)
-    task = DecoderTask(em, DecoderTaskConfig(decoder="scene", w_lpips=0.0))
+    task = DecoderTask(em, DecoderTaskConfig(decoder="scene", w_lpips=0.0, w_depth=0.0))
     sample = _sample(seq_dir, "a", [3])
     frames = task.stream_clip(sample)
     params = [p for p in task.parameters() if p.requires_grad]
