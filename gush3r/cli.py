@@ -512,6 +512,18 @@ train_app = typer.Typer(help="train gush3r's models (resumable; data-parallel un
 app.add_typer(train_app, name="train")
 
 
+#: options every `gush3r train` command takes
+_TrainVal = Annotated[str | None, typer.Option(help="a folder of validation sequences")]
+_TrainGenerate = Annotated[int, typer.Option(
+    min=1, help="without --data: sequences to generate on the fly")]
+_TrainResume = Annotated[bool, typer.Option(help="continue OUT/checkpoint.pt")]
+_TrainHours = Annotated[float | None, typer.Option(
+    min=0.0, help="stop after this many hours at a checkpoint (resume to go on)")]
+_TrainStopAt = Annotated[int | None, typer.Option(
+    min=1, help="stop at this step (resume to go on)")]
+_TrainProgress = Annotated[bool, typer.Option(help="show a progress bar")]
+
+
 @_command("prior", help="train the foundation prior (tiny) on synthetic sequences",
           parent=train_app, group="train")
 def train_prior_cmd(
@@ -521,19 +533,16 @@ def train_prior_cmd(
              "OUT/synth)")] = None,
     preset: Annotated[str, typer.Option(help="the layout to train")] = "tiny",
     steps: Annotated[int, typer.Option(min=1, help="optimiser steps in all")] = 1800,
-    val: Annotated[str | None, typer.Option(help="a folder of validation sequences")] = None,
-    generate: Annotated[int, typer.Option(
-        min=1, help="without --data: sequences to generate on the fly")] = 64,
-    resume: Annotated[bool, typer.Option(help="continue OUT/checkpoint.pt")] = False,
-    hours: Annotated[float | None, typer.Option(
-        min=0.0, help="stop after this many hours at a checkpoint (resume to go on)")] = None,
-    stop_at: Annotated[int | None, typer.Option(
-        min=1, help="stop at this step (resume to go on)")] = None,
+    val: _TrainVal = None,
+    generate: _TrainGenerate = 64,
+    resume: _TrainResume = False,
+    hours: _TrainHours = None,
+    stop_at: _TrainStopAt = None,
     set_: Annotated[list[str] | None, typer.Option(
         "--set", help="override a setting: NAME=VALUE (lr=3e-4, batch_size=4, "
                       "task.clip_max=8, ...); repeatable")] = None,
     device: Annotated[Device, typer.Option(help="cpu or cuda")] = Device.cpu,
-    progress: Annotated[bool, typer.Option(help="show a progress bar")] = True,
+    progress: _TrainProgress = True,
 ) -> int:
     from dataclasses import replace
 
@@ -591,22 +600,18 @@ def _decoder_command(decoder: str, what: str):
             help="the frozen prior: tiny (the shipped model), oracle (ground truth, tiny's "
                  "tokens) or a Human3R checkpoint file")] = "tiny",
         steps: Annotated[int, typer.Option(min=1, help="optimiser steps in all")] = 2000,
-        val: Annotated[str | None, typer.Option(
-            help="a folder of validation sequences")] = None,
-        generate: Annotated[int, typer.Option(
-            min=1, help="without --data: sequences to generate on the fly")] = 64,
-        resume: Annotated[bool, typer.Option(help="continue OUT/checkpoint.pt")] = False,
-        hours: Annotated[float | None, typer.Option(
-            min=0.0, help="stop after this many hours at a checkpoint (resume to go on)")] = None,
-        stop_at: Annotated[int | None, typer.Option(
-            min=1, help="stop at this step (resume to go on)")] = None,
+        val: _TrainVal = None,
+        generate: _TrainGenerate = 64,
+        resume: _TrainResume = False,
+        hours: _TrainHours = None,
+        stop_at: _TrainStopAt = None,
         set_: Annotated[list[str] | None, typer.Option(
             "--set", help="override a setting: NAME=VALUE (lr=1e-3, batch_size=1, "
                           "task.w_depth=0, task.memory=false, ...); repeatable")] = None,
         init: Annotated[str | None, typer.Option(
             help="start from the decoders of this decoders .safetensors file")] = None,
         device: Annotated[Device, typer.Option(help="cpu or cuda")] = Device.cpu,
-        progress: Annotated[bool, typer.Option(help="show a progress bar")] = True,
+        progress: _TrainProgress = True,
     ) -> int:
         return _train_decoder_cmd(decoder, out, data, prior, steps, val, generate, resume,
                                   hours, stop_at, set_, Device(device).value, progress, init)

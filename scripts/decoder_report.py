@@ -42,6 +42,9 @@ def curves(runs: list[Path], every: int, out: Path) -> str:
     text = []
     for ax, run in zip(axes[0], runs, strict=True):
         rows = [json.loads(x) for x in (run / "log.jsonl").read_text().splitlines()]
+        # a run stopped between checkpoints logs its last steps twice: keep the later ones
+        rows = list({(r["split"], r["step"]): r for r in rows}.values())
+        rows.sort(key=lambda r: r["step"])
         train = [r for r in rows if r["split"] == "train" and r.get("psnr_input", 0) > 0]
         val = [r for r in rows if r["split"] == "val"]
         terms = [k for k in ("loss", "mse", "lpips", "depth", "part", "sil", "reg",

@@ -151,7 +151,8 @@ def export_decoders(runs: list[str | Path], dst: str | Path, *, half: bool = Tru
                                    if k != "__class__"})
         em = task_model(cfg)
         scene, human, meta = em.scene_decoder, em.human_decoder, {"info": {}}
-    info = dict(meta.get("info", {}))
+    # the base's record of the decoder taken from it (and nothing else of its info)
+    info = {k: v for k, v in meta.get("info", {}).items() if k in ("scene", "human")}
     for which, (task, sd) in trained.items():
         from gush3r.decoders import HumanGaussianDecoder
 
