@@ -85,7 +85,7 @@ class DecoderClips(PriorClips):
         mask pixels): what the human decoder learns from (the sequences are read now)."""
         seen: dict[tuple[int, int], bool] = {}
         kept = []
-        for i, (k, start) in enumerate(self.index):
+        for i, (k, _) in enumerate(self.index):
             seq = self._sequence(k)
             f = self.clip_of(i, len(seq))["inputs"][0]
             if (k, f) not in seen:

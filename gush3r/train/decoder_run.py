@@ -53,8 +53,9 @@ def validation_fn(task: DecoderTask, samples: list[dict]):
                 sums[k] = sums.get(k, 0.0) + v / len(samples)
             if j == 0:
                 for key, out in renders.items():
-                    v = key if isinstance(key, int) else key[0]
-                    name = f"val/{task.cfg.decoder}_{'_'.join(map(str, key if isinstance(key, tuple) else (key,)))}"
+                    parts = key if isinstance(key, tuple) else (key,)
+                    v = parts[0]
+                    name = f"val/{task.cfg.decoder}_{'_'.join(map(str, parts))}"
                     images[name] = torch.cat([out.rgb.detach().clamp(0, 1),
                                               frames[v].image], 1)
         return sums, images
@@ -158,7 +159,7 @@ def export_decoders(runs: list[str | Path], dst: str | Path, *, half: bool = Tru
 
         mod = scene if which == "scene" else human
         own = {k.split(".", 1)[1]: v for k, v in sd.items()
-               if k.startswith(("scene_decoder." if which == "scene" else "human_decoder."))}
+               if k.startswith("scene_decoder." if which == "scene" else "human_decoder.")}
         if which == "human":
             hc = replace(human.cfg, memory=bool(task.get("memory", True)),
                          cross_attention=bool(task.get("cross_attention", True)))
