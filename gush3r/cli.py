@@ -512,6 +512,16 @@ train_app = typer.Typer(help="train gush3r's models (resumable; data-parallel un
 app.add_typer(train_app, name="train")
 
 
+def _report_run(name: str, trainer, out: str, t0: float) -> None:
+    """What ``gush3r train NAME`` prints when it ends (on the main process)."""
+    if trainer.info.is_main:
+        steps = trainer.cfg.steps
+        print(f"gush3r train {name}: step {trainer.step} of {steps} in "
+              f"{time.perf_counter() - t0:.0f} s -> {Path(out) / 'checkpoint.pt'}")
+        if trainer.step < steps:
+            print("  (stopped early: add --resume to continue)")
+
+
 #: options every `gush3r train` command takes
 _TrainVal = Annotated[str | None, typer.Option(help="a folder of validation sequences")]
 _TrainGenerate = Annotated[int, typer.Option(
@@ -557,11 +567,7 @@ def train_prior_cmd(
                           device=Device(device).value,
                           time_limit_s=None if hours is None else hours * 3600.0,
                           stop_at=stop_at, progress=progress)
-    if trainer.info.is_main:
-        print(f"gush3r train prior: step {trainer.step} of {cfg.steps} in "
-              f"{time.perf_counter() - t0:.0f} s -> {Path(out) / 'checkpoint.pt'}")
-        if trainer.step < cfg.steps:
-            print("  (stopped early: add --resume to continue)")
+    _report_run("prior", trainer, out, t0)
     return 0
 
 
@@ -582,11 +588,7 @@ def _train_decoder_cmd(decoder: str, out: str, data: str | None, prior: str, ste
     trainer = train_decoder(out, data, cfg, val=val, generate=generate, resume=resume,
                             device=device, stop_at=stop_at, progress=progress, init=init,
                             time_limit_s=None if hours is None else hours * 3600.0)
-    if trainer.info.is_main:
-        print(f"gush3r train {decoder}: step {trainer.step} of {cfg.steps} in "
-              f"{time.perf_counter() - t0:.0f} s -> {Path(out) / 'checkpoint.pt'}")
-        if trainer.step < cfg.steps:
-            print("  (stopped early: add --resume to continue)")
+    _report_run(decoder, trainer, out, t0)
     return 0
 
 

@@ -172,9 +172,8 @@ def load_eval_model(model: str = "tiny", *, oracle: bool = False, body: str = "a
         foundation = Human3R.from_official(path, stream, body_model=body_model)
         label = path.stem
     foundation = foundation.to(device).eval()
-    from dataclasses import replace
-
     from gush3r.decoders.weights import load_decoders, shipped_decoders_path
+    from gush3r.stream.reconstructor import reconstructor_config_from_dict
 
     if decoders is None and pretrained and model in PRESETS and \
             shipped_decoders_path(model).is_file():
@@ -182,7 +181,7 @@ def load_eval_model(model: str = "tiny", *, oracle: bool = False, body: str = "a
     config = ReconstructorConfig()
     if decoders is not None:
         sd, hd, meta = load_decoders(decoders, device)
-        config = replace(config, **meta["reconstructor"])
+        config = reconstructor_config_from_dict(meta["reconstructor"])
         label += f", decoders {Path(decoders).stem}"
     else:
         sd = SceneGaussianDecoder(SceneDecoderConfig.for_foundation(foundation.cfg))

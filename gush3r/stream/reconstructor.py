@@ -24,7 +24,7 @@ import copy
 import functools
 import os
 from collections.abc import Callable, Iterable
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import torch
@@ -45,7 +45,8 @@ from gush3r.stream.reconstruction import (
 )
 from gush3r.stream.tracking import Observation, Tracker, TrackerConfig
 
-__all__ = ["DecodedFrame", "FrameResult", "ReconstructorConfig", "StreamingReconstructor"]
+__all__ = ["DecodedFrame", "FrameResult", "ReconstructorConfig", "StreamingReconstructor",
+           "reconstructor_config_from_dict"]
 
 #: voxel coordinates the keys can address (2^20), less a margin
 MAX_COORD_VOXELS = float(2 ** 20 - 2)
@@ -154,9 +155,10 @@ def _device_of(module) -> torch.device:
     return p.device if p is not None else torch.device("cpu")
 
 
-def _config_from(d: dict) -> ReconstructorConfig:
-    """A :class:`ReconstructorConfig` from its JSON form in a manifest (unknown keys are
-    refused by the dataclass, naming them)."""
+def reconstructor_config_from_dict(d: dict) -> ReconstructorConfig:
+    """A :class:`ReconstructorConfig` from its JSON form (a manifest's, a decoders file's;
+    missing keys take their defaults, unknown keys are refused by the dataclass, naming
+    them)."""
     d = dict(d)
     tracker = TrackerConfig(**d.pop("tracker", {}))
     try:
@@ -239,7 +241,7 @@ class StreamingReconstructor:
         prior = Human3R.from_pretrained(name, body_model=body).to(device)
         scene, human, meta = load_decoders(path, device)
         if config is None:
-            config = replace(ReconstructorConfig(), **meta["reconstructor"])
+            config = reconstructor_config_from_dict(meta["reconstructor"])
         return cls(prior, scene, human, config, body_model=body, **kw)
 
     @property
@@ -462,7 +464,7 @@ class StreamingReconstructor:
         device = _device_of(scene_decoder)
         rec = Reconstruction.load(out, body_model, device=device)
         if config is None:
-            config = _config_from(rec.config)
+            config = reconstructor_config_from_dict(rec.config)
         self = cls(prior, scene_decoder, human_decoder, config, body_model,
                    save_every=save_every, posed_ply=posed_ply)
         self.out = out

@@ -17,7 +17,8 @@ import typing
 from dataclasses import dataclass
 from typing import Any
 
-__all__ = ["TrainConfig", "apply_overrides", "config_from_dict", "config_to_dict"]
+__all__ = ["TrainConfig", "apply_overrides", "check_loss_weights", "config_from_dict",
+           "config_to_dict"]
 
 
 @dataclass(frozen=True)
@@ -78,6 +79,14 @@ class TrainConfig:
             bad("precision", "must be 'fp32' or 'bf16'")
         if self.task is not None and not dataclasses.is_dataclass(self.task):
             bad("task", "must be a dataclass of the task's settings or None")
+
+
+def check_loss_weights(cfg: Any) -> None:
+    """Refuse a task config whose loss weights (its ``w_*`` fields) are not all >= 0, naming
+    the field."""
+    for k, v in vars(cfg).items():
+        if k.startswith("w_") and not v >= 0:
+            raise ValueError(f"{type(cfg).__name__}.{k} = {v}: loss weights must be >= 0")
 
 
 def _parse(text: str, typ: Any, where: str) -> Any:

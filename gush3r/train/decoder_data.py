@@ -23,7 +23,7 @@ import numpy as np
 
 from gush3r.train.prior_data import ClipSpec, PriorClips
 
-__all__ = ["DecoderClipSpec", "DecoderClips", "collate_samples"]
+__all__ = ["DecoderClipSpec", "DecoderClips"]
 
 
 @dataclass(frozen=True)
@@ -59,11 +59,6 @@ class DecoderClipSpec:
         return (self.inputs - 1) * self.max_gap + 1 + (self.heldout if self.inputs == 1 else 0)
 
 
-def collate_samples(samples: list[dict]) -> list[dict]:
-    """A batch is the list of its clips."""
-    return list(samples)
-
-
 class DecoderClips(PriorClips):
     """The clips of a folder of ``gush3r synth`` sequences (or of sequences generated on the
     fly into ``cache``; the arguments are :class:`~gush3r.train.prior_data.PriorClips`')."""
@@ -77,12 +72,13 @@ class DecoderClips(PriorClips):
                         start_every=self.clip_spec.start_every)
         super().__init__(root, base, generate=generate, cache=cache, frames=frames, size=size,
                          people=people, seed=seed, body_model=body_model)
-        if need_people:
-            self._keep_clips_with_people(need_people)
+        #: the kept entries of ``index`` (all, or those showing somebody)
+        self.clips = (self._clips_with_people(need_people) if need_people
+                      else list(range(len(self.index))))
 
-    def _keep_clips_with_people(self, min_pixels: int) -> None:
-        """Keep the clips whose first input frame shows somebody (at least ``min_pixels``
-        mask pixels): what the human decoder learns from (the sequences are read now)."""
+    def _clips_with_people(self, min_pixels: int) -> list[int]:
+        """The clips whose first input frame shows somebody (at least ``min_pixels`` mask
+        pixels): what the human decoder learns from (the sequences are read now)."""
         seen: dict[tuple[int, int], bool] = {}
         kept = []
         for i, (k, _) in enumerate(self.index):
@@ -96,13 +92,10 @@ class DecoderClips(PriorClips):
                 kept.append(i)
         if not kept:
             raise ValueError("no clip shows a person: the human decoder has nothing to learn")
-        self._clips = kept
+        return kept
 
     def __len__(self) -> int:
-        return len(self._clips) if hasattr(self, "_clips") else len(self.index)
-
-    def _clip_index(self, i: int) -> int:
-        return self._clips[i] if hasattr(self, "_clips") else i
+        return len(self.clips)
 
     def clip_of(self, i: int, num_frames: int) -> dict:
         """Clip ``i``'s frames: ``inputs``, ``heldout`` and all of them in time order."""
@@ -126,7 +119,7 @@ class DecoderClips(PriorClips):
     def __getitem__(self, i: int) -> dict:
         if not 0 <= i < len(self):
             raise IndexError(f"clip {i} of {len(self)}")
-        j = self._clip_index(i)
+        j = self.clips[i]
         k, _ = self.index[j]
         seq = self._sequence(k)
         return {"path": str(seq.path), **self.clip_of(j, len(seq))}

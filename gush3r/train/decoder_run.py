@@ -17,8 +17,9 @@ from pathlib import Path
 import torch
 
 from gush3r.train.config import TrainConfig
-from gush3r.train.decoder_data import DecoderClips, DecoderClipSpec, collate_samples
+from gush3r.train.decoder_data import DecoderClips, DecoderClipSpec
 from gush3r.train.decoder_task import DecoderTask, DecoderTaskConfig, task_model
+from gush3r.train.prior_data import collate_clips
 from gush3r.train.trainer import Trainer
 
 __all__ = ["default_config", "export_decoders", "train_decoder", "validation_fn"]
@@ -34,6 +35,7 @@ def default_config(decoder: str, steps: int = 2000, prior: str = "tiny") -> Trai
 
 
 def clip_spec(task: DecoderTaskConfig) -> DecoderClipSpec:
+    """The clips a task's settings ask for."""
     return DecoderClipSpec(inputs=task.inputs, heldout=task.heldout, min_gap=task.min_gap,
                            max_gap=task.max_gap)
 
@@ -101,10 +103,10 @@ def train_decoder(out: str | Path, data: str | Path | None, cfg: TrainConfig, *,
         vclips = DecoderClips(val, spec, seed=cfg.seed + 1, body_model=em.body_model,
                               need_people=need)
         firsts: dict[int, int] = {}
-        for i in range(len(vclips)):
-            firsts.setdefault(vclips.index[vclips._clip_index(i)][0], i)
+        for i, j in enumerate(vclips.clips):
+            firsts.setdefault(vclips.index[j][0], i)
         val_fn = validation_fn(task, [vclips[i] for i in list(firsts.values())[:4]])
-    trainer = Trainer(task, _loss, clips, cfg, out, device=device, collate=collate_samples,
+    trainer = Trainer(task, _loss, clips, cfg, out, device=device, collate=collate_clips,
                       val_fn=val_fn, resume=resume, progress=progress,
                       find_unused_parameters=True)
     trainer.fit(stop_at=stop_at, time_limit_s=time_limit_s)
@@ -133,6 +135,7 @@ def export_decoders(runs: list[str | Path], dst: str | Path, *, half: bool = Tru
     """Write the decoders trained by ``runs`` (a scene run, a human run, or both) to ``dst``;
     a decoder no run trained comes from ``base`` (a decoders file; default the shipped
     ``tiny`` file). Each run's task settings (prior, losses) go into the file's ``info``."""
+    from gush3r.decoders import HumanGaussianDecoder
     from gush3r.decoders.weights import load_decoders, save_decoders, shipped_decoders_path
 
     trained: dict[str, tuple[dict, dict]] = {}
@@ -155,8 +158,6 @@ def export_decoders(runs: list[str | Path], dst: str | Path, *, half: bool = Tru
     # the base's record of the decoder taken from it (and nothing else of its info)
     info = {k: v for k, v in meta.get("info", {}).items() if k in ("scene", "human")}
     for which, (task, sd) in trained.items():
-        from gush3r.decoders import HumanGaussianDecoder
-
         mod = scene if which == "scene" else human
         own = {k.split(".", 1)[1]: v for k, v in sd.items()
                if k.startswith("scene_decoder." if which == "scene" else "human_decoder.")}

@@ -46,6 +46,7 @@ from gush3r.gaussians import Gaussians
 from gush3r.render import rasterize
 from gush3r.stream import ReconstructorConfig
 from gush3r.stream.reconstruction import pose_track
+from gush3r.train.config import check_loss_weights
 from gush3r.train.decoder_losses import (
     depth_l1,
     masked_lpips_loss,
@@ -112,9 +113,7 @@ class DecoderTaskConfig:
         if self.decoder not in ("scene", "human"):
             raise ValueError(f"DecoderTaskConfig.decoder must be 'scene' or 'human', got "
                              f"{self.decoder!r}")
-        for k, v in self.__dict__.items():
-            if k.startswith("w_") and not v >= 0:
-                raise ValueError(f"DecoderTaskConfig.{k} = {v}: loss weights must be >= 0")
+        check_loss_weights(self)
         if not (self.tau >= 1 and self.human_tau >= 1):
             raise ValueError("DecoderTaskConfig: tau and human_tau are scale ratios, >= 1")
 
@@ -191,6 +190,8 @@ class DecoderTask(nn.Module):
         fc = model.foundation.cfg
         self._spec = ClipSpec(mhmr_res=fc.mhmr_img_res, dino_patch=fc.dino_patch,
                               min_person_pixels=40)
+        # decode_frame is pure: one reconstructor over the task's decoders serves every clip
+        self._rec = model.reconstructor(None)
 
     def _apply(self, fn, *args, **kw):  # .to(device) moves the prior and LPIPS too
         out = super()._apply(fn, *args, **kw)
@@ -211,11 +212,12 @@ class DecoderTask(nn.Module):
         return seq
 
     # -- the prior over a clip --------------------------------------------------------------------
-    def _gt_detections(self, seq: Sequence, fr, prep, crop) -> tuple[Detections, list[int]]:
-        """The ground-truth people's head cells in the human branch's grid, and their ids."""
+    def _gt_detections(self, seq: Sequence, fr, prep, instance: Tensor
+                       ) -> tuple[Detections, list[int]]:
+        """The ground-truth people's head cells in the human branch's grid, and their ids
+        (``instance``: the frame's instance mask in the network's pixels)."""
         (H0, W0), (Hr, Wr), (x0, y0) = prep.source_size, prep.resized_size, prep.crop_box
         K = crop_intrinsics(scale_intrinsics(fr.K.double(), Wr / W0, Hr / H0), x0, y0)
-        instance = crop.apply(fr.instance_mask)
         ppl = _people(fr.bodies, seq.meta.person_ids, self.em.body_model, K,
                       torch.linalg.inv(fr.c2w.double()), instance, prep.size, self._spec)
         k = ppl["cell"].shape[0]
@@ -238,17 +240,18 @@ class DecoderTask(nn.Module):
         for f in sample["frames"]:
             fr = seq.frame(f)
             inp, crop = em.prior_input(prior, seq, f, fr.rgb)
+            instance = crop.apply(fr.instance_mask)
             if em.oracle:
                 pf, state = prior.step(inp, state)
                 pids = pf.humans.track_ids.tolist()
             else:
-                dets, pids = self._gt_detections(seq, fr, inp, crop)
+                dets, pids = self._gt_detections(seq, fr, inp, instance)
                 pf, state = prior.step(inp, state, detections=dets)
             H, W = pf.size
             cam = Camera(pf.K[0].float(), pf.c2w[0].float(), W, H)
             depth = crop.apply(torch.where(fr.depth_valid, fr.depth, torch.zeros_like(fr.depth)))
             out[f] = ClipFrame(prior=pf, camera=cam, image=pf.image[0].permute(1, 2, 0).float(),
-                               instance=crop.apply(fr.instance_mask).to(dev),
+                               instance=instance.to(dev),
                                depth=depth.float().to(dev), valid=(depth > 0).to(dev),
                                slots=[ids.index(p) + 1 for p in pids])
         return out
@@ -264,10 +267,6 @@ class DecoderTask(nn.Module):
             for k, v in lg.items():
                 logs[k] = logs.get(k, 0.0) + v / len(batch)
         return loss / len(batch), logs
-
-    def _reconstructor(self, prior):
-        em = self.em
-        return em.reconstructor(prior)
 
     def _depth_scale(self, frames: dict[int, ClipFrame], inputs: list[int]) -> float:
         if not self.cfg.depth_align or self.em.oracle:
@@ -285,7 +284,7 @@ class DecoderTask(nn.Module):
                    ) -> tuple[Tensor, dict[str, float], dict]:
         """The scene loss of one clip, its logged terms, and the renders (for images)."""
         c = self.cfg
-        rec = self._reconstructor(None)
+        rec = self._rec
         decoded = [rec.decode_frame(frames[i].prior, humans=False) for i in sample["inputs"]]
         scene = Gaussians.cat([d.scene() for d in decoded])
         s = self._depth_scale(frames, sample["inputs"])
@@ -325,9 +324,9 @@ class DecoderTask(nn.Module):
     def human_clip(self, sample: dict, frames: dict[int, ClipFrame]
                    ) -> tuple[Tensor, dict[str, float], dict]:
         """The human loss of one clip (summed over people and views, then averaged), its
-        logged terms, and the renders ``{(frame, slot): output}``."""
+        logged terms, and the renders ``{(view frame, slot, input frame): output}``."""
         c = self.cfg
-        rec = self._reconstructor(None)
+        rec = self._rec
         hd = self.human_decoder
         bm = self.em.body_model
         memory: dict[int, Tensor] = {}

@@ -29,6 +29,7 @@ from gush3r.body.base import BodyParams
 from gush3r.foundation.detection import Detections
 from gush3r.foundation.heads.activations import pose_to_c2w
 from gush3r.foundation.human3r import anny_params_from_head
+from gush3r.train.config import check_loss_weights
 from gush3r.train.prior_data import clip_length_at
 from gush3r.train.prior_losses import (
     body_losses,
@@ -85,9 +86,7 @@ class PriorTaskConfig:
         if self.max_stride < 1 or self.curriculum_steps < 0:
             raise ValueError("PriorTaskConfig: max_stride must be >= 1 and curriculum_steps "
                              ">= 0")
-        for k, v in self.__dict__.items():
-            if k.startswith("w_") and not v >= 0:
-                raise ValueError(f"PriorTaskConfig.{k} = {v}: loss weights must be >= 0")
+        check_loss_weights(self)
 
 
 _BODY_TERMS = ("rotation", "shape", "translation", "head", "joints", "vertices", "joints_cam",
