@@ -68,8 +68,11 @@ def _natural_key(name: str) -> tuple:
 
 
 def _to_frame_tensor(arr: np.ndarray, size: tuple[int, int]) -> Tensor:
-    """uint8 (H, W, 3) -> float32 (h, w, 3) in [0, 1], resized to ``size = (w, h)``."""
-    rgb = torch.from_numpy(np.require(arr, requirements=["C", "W"])).float().div_(255.0)
+    """uint8 (H, W, 3), or float32 in [0, 1] -> float32 (h, w, 3) in [0, 1], resized to
+    ``size = (w, h)``."""
+    rgb = torch.from_numpy(np.require(arr, requirements=["C", "W"])).float()
+    if arr.dtype == np.uint8:
+        rgb.div_(255.0)
     if (rgb.shape[1], rgb.shape[0]) != size:
         rgb = resize_image(rgb.permute(2, 0, 1), *size).clamp_(0.0, 1.0).permute(1, 2, 0)
         rgb = rgb.contiguous()
@@ -103,6 +106,8 @@ class FrameSource:
         self._files = files
         self._rotation = rotation
         self._pass: Iterator[VideoFrame] | None = None
+        #: why the file looks truncated (a video whose index or data is cut short), or None
+        self.truncated: str | None = None
 
     @property
     def num_frames(self) -> int | None:
@@ -141,13 +146,17 @@ class FrameSource:
             files = files[:self.max_frames]
         size = (self.width, self.height)
         for n, path in enumerate(files):
-            arr = _read_image(path)
+            index = n * self.stride
+            try:
+                arr = _read_image(path)
+            except ValueError as exc:
+                raise ValueError(f"frame {index}: {exc}") from None
             if (arr.shape[1], arr.shape[0]) != (self.source_width, self.source_height):
                 raise ValueError(
-                    f"{path}: image is {arr.shape[1]}x{arr.shape[0]}, the folder's first image "
-                    f"is {self.source_width}x{self.source_height}"
+                    f"frame {index}: {path}: image is {arr.shape[1]}x{arr.shape[0]}, the first "
+                    f"image is {self.source_width}x{self.source_height} (frames of mixed sizes: "
+                    "resize them to one size first)"
                 )
-            index = n * self.stride
             yield VideoFrame(index, index / self.fps, _to_frame_tensor(arr, size))
 
     # ------------------------------------------------------------------ video
@@ -195,8 +204,33 @@ class FrameSource:
                     f"{decoded} (last good frame {decoded - 1}); the file may be truncated",
                     TruncatedVideoWarning, stacklevel=2,
                 )
+            elif self.truncated is not None:
+                warnings.warn(
+                    f"{self.path}: the video is truncated ({self.truncated}); {decoded} frames "
+                    f"could be read (last good frame {decoded - 1})",
+                    TruncatedVideoWarning, stacklevel=2,
+                )
         finally:
             container.close()
+
+
+#: PIL modes of one channel with more than 8 bits, and the value of white in each
+_DEEP_GREY = {"I;16": 65535.0, "I;16B": 65535.0, "I;16L": 65535.0, "I;16N": 65535.0,
+              "I": 65535.0, "F": 1.0}
+
+
+def _image_array(im) -> np.ndarray:
+    """A PIL image -> ``(H, W, 3)``: uint8 for 8-bit images (grey, palette, RGB; RGBA and LA
+    drop their alpha), float32 in [0, 1] for 16-bit and float grey (PIL's ``convert("RGB")``
+    would clip those to 255: a 16-bit PNG would read almost white)."""
+    if im.mode in _DEEP_GREY:
+        a = np.asarray(im, dtype=np.float32)
+        white = _DEEP_GREY[im.mode]
+        if im.mode == "I" and a.size and a.max() <= 255.0 and im.format != "PNG":
+            white = 255.0
+        grey = np.clip(a / white, 0.0, 1.0)
+        return np.repeat(grey[..., None], 3, axis=2)
+    return np.asarray(im.convert("RGB"))
 
 
 def _read_image(path: Path) -> np.ndarray:
@@ -204,7 +238,7 @@ def _read_image(path: Path) -> np.ndarray:
 
     try:
         with Image.open(path) as im:
-            return np.asarray(im.convert("RGB"))
+            return _image_array(im)
     except FileNotFoundError:
         raise FileNotFoundError(f"{path} does not exist") from None
     except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as exc:
@@ -221,6 +255,39 @@ def _image_size(path: Path) -> tuple[int, int]:
         raise ValueError(f"{path}: cannot read the image ({exc})") from None
 
 
+def mp4_truncation(path: Path) -> str | None:
+    """Why an MP4/MOV file (ISO boxes) looks truncated, or None: a top-level box that runs
+    past the end of the file, or media data without the ``moov`` index that is written last
+    (an unfinished download or recording)."""
+    try:
+        size = path.stat().st_size
+        with open(path, "rb") as f:
+            head = f.read(12)
+            if len(head) < 8 or head[4:8] != b"ftyp":
+                return None
+            pos, names = 0, []
+            while pos + 8 <= size:
+                f.seek(pos)
+                box = f.read(16)
+                n, name = int.from_bytes(box[:4], "big"), box[4:8]
+                if n == 1 and len(box) >= 16:
+                    n = int.from_bytes(box[8:16], "big")
+                elif n == 0:
+                    n = size - pos
+                if n < 8:
+                    return f"a damaged box at byte {pos}"
+                names.append(name)
+                if pos + n > size:
+                    return (f"its {name.decode('latin-1')!r} box needs {pos + n} bytes and the "
+                            f"file has {size}")
+                pos += n
+    except OSError:
+        return None
+    if b"mdat" in names and b"moov" not in names:
+        return "it has media data but no 'moov' index (written last)"
+    return None
+
+
 def _open_container(path: Path):
     import av
 
@@ -229,14 +296,20 @@ def _open_container(path: Path):
     except FileNotFoundError:
         raise FileNotFoundError(f"{path} does not exist") from None
     except (av.FFmpegError, UnicodeDecodeError, EOFError) as exc:
+        why = mp4_truncation(path)
+        if why is not None:
+            raise ValueError(f"{path}: the video is truncated ({why}): an unfinished download "
+                             "or recording? Nothing can be read from it") from None
         raise ValueError(
             f"{path}: cannot open as a video ({exc}); supported: "
             f"{', '.join(VIDEO_EXTENSIONS)} via FFmpeg, or a folder of images"
         ) from None
 
 
-def _probe_video(path: Path) -> tuple[tuple[int, int], float | None, int | None, float]:
-    """Open the video, decode its first frame: ``(display size, fps, frames, rotation)``."""
+def _probe_video(path: Path
+                 ) -> tuple[tuple[int, int], float | None, int | None, float, str | None]:
+    """Open the video, decode its first frame: ``(display size, fps, frames, rotation, why it
+    looks truncated or None)``."""
     import av
 
     if path.stat().st_size == 0:
@@ -249,28 +322,36 @@ def _probe_video(path: Path) -> tuple[tuple[int, int], float | None, int | None,
         rate = stream.average_rate or stream.guessed_rate
         fps = float(rate) if rate else None
         declared = int(stream.frames) if stream.frames and stream.frames > 0 else None
+        why = mp4_truncation(path)
         try:
             first = next(iter(container.decode(stream)), None)
         except (av.FFmpegError, EOFError) as exc:
+            if why is not None:
+                raise ValueError(f"{path}: the video is truncated ({why}) and no frame can be "
+                                 "decoded") from None
             raise ValueError(f"{path}: cannot decode the video ({exc})") from None
         if first is None:
+            if why is not None:
+                raise ValueError(f"{path}: the video is truncated ({why}) and no frame can be "
+                                 "decoded")
             raise ValueError(f"{path}: the video has no decodable frames")
         rotation = float(getattr(first, "rotation", 0) or 0)
         w, h = first.width, first.height
         if int(round(rotation / 90.0)) % 2:
             w, h = h, w
-        return (w, h), fps, declared, rotation
+        return (w, h), fps, declared, rotation, why
     finally:
         container.close()
 
 
-def open_frames(source: str | os.PathLike[str], *, stride: int = 1,
+def open_frames(source: str | os.PathLike[str] | list, *, stride: int = 1,
                 max_frames: int | None = None, size: SizeSpec = None,
                 fps: float | None = None) -> FrameSource:
     """The frames of a video file or a folder of images, decoded lazily.
 
     Args:
-        source: a video file, a folder of images, or one image.
+        source: a video file, a folder of images, one image, or a list of image files
+            (what a glob matched; sorted naturally by name here).
         stride: deliver every ``stride``-th frame (indices 0, stride, 2 stride, ...).
         max_frames: stop after delivering this many frames.
         size: ``None`` (keep), the long side (aspect kept) or ``(width, height)``; colour is
@@ -293,8 +374,20 @@ def open_frames(source: str | os.PathLike[str], *, stride: int = 1,
         raise ValueError(f"open_frames: max_frames must be None or an int >= 1, got {max_frames!r}")
     if fps is not None and not (math.isfinite(float(fps)) and float(fps) > 0):
         raise ValueError(f"open_frames: fps must be positive, got {fps!r}")
-    path = Path(source)
     common = {"stride": stride, "max_frames": max_frames, "size": size}
+    if isinstance(source, (list, tuple)):
+        files = sorted((Path(p) for p in source), key=lambda p: _natural_key(str(p)))
+        missing = [p for p in files if not p.is_file()]
+        if missing:
+            raise FileNotFoundError(f"{missing[0]} does not exist or is not a file")
+        others = [p for p in files if p.suffix.lower() not in IMAGE_EXTENSIONS]
+        if not files or others:
+            raise ValueError(f"{others[0] if others else 'the list'}: give image files "
+                             f"({', '.join(IMAGE_EXTENSIONS)}); a video is read on its own")
+        return FrameSource(files[0].parent, "images", fps=float(fps or DEFAULT_FPS),
+                           source_size=_image_size(files[0]), source_num_frames=len(files),
+                           files=files, **common)
+    path = Path(source)
     if not path.exists():
         raise FileNotFoundError(f"{path} does not exist")
     if path.is_dir():
@@ -313,7 +406,9 @@ def open_frames(source: str | os.PathLike[str], *, stride: int = 1,
         return FrameSource(path, "images", fps=float(fps or DEFAULT_FPS),
                            source_size=_image_size(path), source_num_frames=1, files=[path],
                            **common)
-    size_wh, video_fps, declared, rotation = _probe_video(path)
-    return FrameSource(path, "video", fps=video_fps or float(fps or DEFAULT_FPS),
-                       source_size=size_wh, source_num_frames=declared, rotation=rotation,
-                       **common)
+    size_wh, video_fps, declared, rotation, why = _probe_video(path)
+    source = FrameSource(path, "video", fps=video_fps or float(fps or DEFAULT_FPS),
+                         source_size=size_wh, source_num_frames=declared, rotation=rotation,
+                         **common)
+    source.truncated = why
+    return source
