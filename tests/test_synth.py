@@ -222,9 +222,13 @@ def test_generate_sequences_resumes(tmp_path, body, monkeypatch):
     assert generate_sequences(tmp_path, 1, seed=1_000_003, **kw) == paths
     with pytest.raises(ValueError):
         generate_sequences(tmp_path, 2, seed=1_099_999, **kw)
-    # other settings (here the people range) make the finished sequence stale: regenerated
-    with pytest.raises(AssertionError, match="generated again"):
+    # other settings (here the people range) over a finished sequence: refused, naming them,
+    # unless overwrite=True
+    with pytest.raises(FileExistsError, match=r"other settings: people \[1, 1\] \(asked "
+                                              r"\[1, 2\]\).*--overwrite"):
         generate_sequences(tmp_path, 1, seed=3, **{**kw, "people": (1, 2)})
+    with pytest.raises(AssertionError, match="generated again"):
+        generate_sequences(tmp_path, 1, seed=3, overwrite=True, **{**kw, "people": (1, 2)})
 
 
 # ---------------------------------------------------------------------------------- parts

@@ -249,6 +249,25 @@ def _logit(a: np.ndarray) -> np.ndarray:
     return np.log(a) - np.log1p(-a)
 
 
+def _check_finite(path: Path, props: dict[str, np.ndarray], n: int) -> None:
+    """A clear error when Gaussian properties hold NaN or inf: which, how many, where."""
+    bad_rows = np.zeros(n, dtype=bool)
+    fields = []
+    for name, values in props.items():
+        if name in _REQUIRED or _F_REST_RE.fullmatch(name):
+            v = np.asarray(values)
+            if v.dtype.kind == "f":
+                bad = ~np.isfinite(v)
+                if bad.any():
+                    fields.append(name)
+                    bad_rows |= bad
+    if fields:
+        shown = ", ".join(fields[:6]) + (", ..." if len(fields) > 6 else "")
+        raise ValueError(f"{path}: {int(bad_rows.sum())} of {n} Gaussians have NaN or inf "
+                         f"values (in {shown}; first at vertex {int(np.argmax(bad_rows))}); "
+                         "the file is damaged")
+
+
 def load_ply(
     path: str | os.PathLike[str],
     *,
@@ -297,6 +316,7 @@ def load_ply(
         )
     n = next(iter(props.values())).shape[0]
     k = (_F_REST_COUNTS[len(rest_idx)] + 1) ** 2
+    _check_finite(path, props, n)
 
     def col(name: str) -> np.ndarray:
         return np.asarray(props[name], dtype=np.float64)
@@ -308,7 +328,13 @@ def load_ply(
         rest = np.stack([col(f"f_rest_{i}") for i in range(3 * (k - 1))], axis=1)
         sh[:, 1:, :] = rest.reshape(n, 3, k - 1).transpose(0, 2, 1)
     opacities = np.clip(_sigmoid(col("opacity")), OPACITY_MIN, OPACITY_MAX)
-    scales = np.exp(np.stack([col(f"scale_{i}") for i in range(3)], axis=1))
+    with np.errstate(over="ignore"):
+        scales = np.exp(np.stack([col(f"scale_{i}") for i in range(3)], axis=1))
+    big = ~np.isfinite(scales).all(axis=1)
+    if big.any():
+        raise ValueError(f"{path}: {int(big.sum())} of {n} Gaussians have a log-scale too "
+                         f"large to represent (scale_0..2, first at vertex "
+                         f"{int(np.argmax(big))}); the file is damaged")
     quats = np.stack([col(f"rot_{i}") for i in range(4)], axis=1)
     norm = np.linalg.norm(quats, axis=1)
     zero = ~(norm > 0)

@@ -116,8 +116,8 @@ class SequencePlan:
 def _check_people(people: tuple[int, int]) -> tuple[int, int]:
     lo, hi = (int(x) for x in people)
     if not 0 <= lo <= hi <= MAX_PEOPLE:
-        raise ValueError(f"people must be (min, max) with 0 <= min <= max <= {MAX_PEOPLE}, "
-                         f"got {people}")
+        raise ValueError(f"--people: between 0 and {MAX_PEOPLE} people per sequence (a count "
+                         f"like 2 or a range like 1-4), got {lo}-{hi}")
     return lo, hi
 
 
@@ -201,13 +201,32 @@ def _settings(people: tuple[int, int], supersample: int, fps: float, scene_kind:
 
 def _is_complete(path: Path, num_frames: int, width: int, height: int, seed: int,
                  settings: dict) -> bool:
+    """Whether ``path`` holds the finished sequence these arguments make (resuming skips it).
+
+    Raises:
+        FileExistsError: ``path`` holds a finished sequence made with other settings (a
+            rerun never replaces finished data silently: pass ``overwrite=True``).
+    """
     try:
         meta = Sequence(path).meta
     except (OSError, ValueError):
         return False
-    return (meta.num_frames == num_frames and meta.width == width and meta.height == height
-            and meta.seed == seed and meta.source.startswith(GENERATOR)
-            and meta.extra.get("settings") == settings)
+    wanted = {"frames": num_frames, "size": f"{width}x{height}", "seed": seed,
+              "settings": settings}
+    have = {"frames": meta.num_frames, "size": f"{meta.width}x{meta.height}",
+            "seed": meta.seed, "settings": meta.extra.get("settings")}
+    if meta.source.startswith(GENERATOR) and have == wanted:
+        return True
+    diff = [f"{k} {have[k]} (asked {wanted[k]})" for k in ("frames", "size", "seed")
+            if have[k] != wanted[k]]
+    if have["settings"] != wanted["settings"]:
+        old, new = have["settings"] or {}, wanted["settings"]
+        diff += [f"{k} {old.get(k)} (asked {new[k]})" for k in new if old.get(k) != new[k]]
+    if not meta.source.startswith(GENERATOR):
+        diff = [f"it comes from {meta.source or 'elsewhere'}, not the generator"]
+    raise FileExistsError(f"{path} holds a finished sequence made with other settings: "
+                          f"{'; '.join(diff)}; pass overwrite=True (--overwrite) to replace "
+                          "it, or choose another folder")
 
 
 def generate_sequence(path: str | Path, num_frames: int, width: int, height: int, seed: int,
@@ -341,6 +360,8 @@ def generate_sequences(out_dir: str | Path, num_sequences: int, num_frames: int,
         raise ValueError(f"num_sequences must be >= 0, got {num_sequences}")
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
     _check_people(people)
     out_dir = Path(out_dir)
     seeds = _seeds(seed, num_sequences, split)
