@@ -120,17 +120,54 @@ def _build_lock(folder: Path):
             fcntl.flock(fh, fcntl.LOCK_UN)
 
 
+#: what anny's cache keeps after a build that our configuration reads again; the other files
+#: (``build_model_data_*``, ``load_data_*``: about 0.78 GB) are intermediates of that build
+_COMPACT = "build_compact_model_data_*.safetensors"
+_INTERMEDIATE = ("build_model_data_*.safetensors", "load_data_*.safetensors")
+
+
+def _drop_intermediates(cache_dir: Path) -> int:
+    """Remove the build's intermediate files (once the compact model data they make is there;
+    ``$GUSH3R_ANNY_KEEP_BUILD=1`` keeps them); returns the bytes freed."""
+    if os.environ.get("GUSH3R_ANNY_KEEP_BUILD") == "1":
+        return 0
+    freed = 0
+    for folder in (p for p in cache_dir.iterdir() if p.is_dir()):
+        if not any(folder.glob(_COMPACT)):
+            continue
+        for pattern in _INTERMEDIATE:
+            for f in folder.glob(pattern):
+                freed += f.stat().st_size
+                f.unlink()
+    return freed
+
+
 def _load_anny_model(cache_dir: Path):
     """``anny.Anny`` with our configuration (float64, CPU), built or loaded from ``cache_dir``.
-    ``anny``'s cache path is a process-wide setting: it is set for the build and restored."""
+    ``anny``'s cache path is a process-wide setting: it is set for the build and restored.
+    The first build says so, and leaves only the 51 MB of model data that later loads read."""
+    import sys
+    import time
+
     anny = _import_anny()
     previous = anny.paths.get_anny_cache_path()
     with _build_lock(cache_dir):
+        fresh = not any(cache_dir.glob(f"*/{_COMPACT}"))
+        if fresh:
+            print(f"gush3r: building the Anny body model's data into {cache_dir} (first use, "
+                  "about a minute; once)", file=sys.stderr, flush=True)
+        t0 = time.perf_counter()
         anny.paths.set_anny_cache_path(cache_dir)
         try:
-            return anny.Anny(**_ANNY_CONFIG)
+            model = anny.Anny(**_ANNY_CONFIG)
         finally:
             anny.paths.set_anny_cache_path(previous)
+        if fresh:
+            freed = _drop_intermediates(cache_dir)
+            print(f"gush3r: Anny's data built in {time.perf_counter() - t0:.0f} s "
+                  f"({freed / 1e6:.0f} MB of intermediate files removed)", file=sys.stderr,
+                  flush=True)
+        return model
 
 
 def _rotation_between(a: Tensor, b: Tensor) -> Tensor:
@@ -150,9 +187,9 @@ class AnnyBody(torch.nn.Module):
 
     Args:
         cache_dir: folder of ``anny``'s built model data (:func:`anny_cache_dir`). The first
-            construction builds it (about 70 s and 0.8 GB, of which only the 51 MB
-            ``v14/build_compact_model_data_*.safetensors`` is read afterwards); later ones load
-            it in well under a second.
+            construction builds it (about 70 s, saying so on stderr; 0.8 GB are written, and
+            all but the 51 MB ``v14/build_compact_model_data_*.safetensors`` that later loads
+            read are removed after the build); later ones load it in well under a second.
         dtype: floating type of the buffers and outputs (the data is extracted in float64).
         device: device of the buffers.
 

@@ -86,7 +86,7 @@ def _build_name(flags: list[str]) -> str:
 
 
 def load_extension(verbose: bool = False) -> ModuleType:
-    """Returns the compiled extension, compiling it on first use (about a minute)."""
+    """Returns the compiled extension, compiling it on first use (about 30 s on 2 cores)."""
     global _module
     if _module is not None:
         return _module
@@ -99,7 +99,7 @@ def load_extension(verbose: bool = False) -> ModuleType:
     fresh = not any(build_dir.glob(f"{name}*.so")) and not any(build_dir.glob(f"{name}*.pyd"))
     if fresh:
         print(
-            f"gush3r: compiling the CPU rasterizer into {build_dir} (first use, about a minute)",
+            f"gush3r: compiling the CPU rasterizer into {build_dir} (first use, about 30 s; once)",
             file=sys.stderr,
             flush=True,
         )

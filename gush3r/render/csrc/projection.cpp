@@ -4,7 +4,7 @@
 // Per Gaussian: camera-space mean t = W m + w; covariance Sigma = M M^T with M = R(q) diag(s);
 // camera covariance C = W Sigma W^T; 2D covariance J C J^T + eps2d I with the perspective
 // Jacobian J evaluated at the (frustum-clamped) mean, as gsplat's classic mode does.
-#include <torch/extension.h>
+#include <torch/types.h>  // not torch/extension.h: no pybind11 and Python headers (2.3x faster to compile)
 #include <ATen/Parallel.h>
 
 #include <algorithm>

@@ -8,7 +8,7 @@
 //
 // The pixel loops are written lane-wise over the 256 pixels of a tile so that the compiler
 // vectorises them; each tile is one task and threads take tiles dynamically.
-#include <torch/extension.h>
+#include <torch/types.h>  // not torch/extension.h: no pybind11 and Python headers (2.3x faster to compile)
 #include <ATen/Parallel.h>
 
 #include <algorithm>
