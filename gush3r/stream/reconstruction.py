@@ -218,6 +218,9 @@ class Reconstruction:
         body_model: the body model the people's parameters belong to (needed to pose them).
         device: where the scene map lives.
         config: settings recorded in the manifest (JSON).
+
+    ``meta`` (a JSON dict, empty by default) is kept in the manifest too, for whoever made the
+    result (``gush3r reconstruct`` records its input and settings there, to resume).
     """
 
     def __init__(self, sh_degree: int, voxel_size: float = 0.02, body_model=None, *,
@@ -227,6 +230,7 @@ class Reconstruction:
         self._body_model = body_model
         self.body_model_name: str | None = getattr(body_model, "name", None)
         self.config = dict(config or {})
+        self.meta: dict = {}
         self.folder: Path | None = None       # where saved chunks and retired tracks live
         self.complete = True
         self._frames: list[FrameRecord] = []  # frames [self._first, len(self)) in memory
@@ -454,6 +458,7 @@ class Reconstruction:
                 "canonical_ply_frame": "Y-down: the body model's canonical frame turned 180 "
                                        "degrees about x, (x, y, z) -> (x, -y, -z)",
                 "config": self.config,
+                "meta": self.meta,
             }
             manifest["gush3r"] = __version__
             atomic_write_bytes(tmp / "manifest.json", [json.dumps(manifest, indent=1).encode()])
@@ -541,6 +546,7 @@ class Reconstruction:
                   device=device, config=manifest.get("config"))
         rec.body_model_name = name
         rec.complete = bool(manifest.get("complete", True))
+        rec.meta = dict(manifest.get("meta") or {})
         sd = _load_tensors(out / "scene_map.safetensors")
         rec.scene_map = SceneMap.from_state_dict({k: v.to(device) for k, v in sd.items()})
         rec.folder = out

@@ -189,8 +189,9 @@ class StreamingReconstructor:
         out: folder to save the result into while streaming (see :meth:`run`).
         save_every: frames between saves into ``out`` (0: only when :meth:`save` is called or
             :meth:`run` ends).
-        posed_ply: also write posed people per frame when saving (every save re-poses every
-            frame with the tracks' latest Gaussians: for short clips, or with ``save_every=0``).
+        posed_ply: also write posed people per frame at the complete save (the end of
+            :meth:`run`, or :meth:`save` with ``complete=True``); the periodic saves of a
+            running stream skip them, since each would re-pose every frame so far.
     """
 
     def __init__(self, prior: Prior, scene_decoder: SceneGaussianDecoder,
@@ -444,7 +445,8 @@ class StreamingReconstructor:
         if self._prior_state is not None:
             state["prior"] = self._prior_state
         bind = self.out is not None and target.resolve() == self.out.resolve()
-        path = self.reconstruction.save(target, posed_ply=self.posed_ply, complete=complete,
+        path = self.reconstruction.save(target, posed_ply=self.posed_ply and complete,
+                                        complete=complete,
                                         state=state, bind=bind or self.out is None)
         if self.reconstruction.folder is not None and \
                 self.reconstruction.folder.resolve() == path.resolve():
