@@ -15,31 +15,24 @@ from gush3r.io.ply import load_ply
 DONUT = Path(__file__).resolve().parents[2] / "shared" / "data" / "donut-3dgs" / "fused.ply"
 
 
-def test_demo_writes_views_and_scene(tmp_path, capsys):
-    out = tmp_path / "demo"
-    assert main(["demo", "--out", str(out), "--num", "3000", "--views", "2",
-                 "--size", "64x48"]) == 0
-    for name in ("view_00.png", "view_01.png", "view_00_depth.png", "scene.ply", "scene.splat"):
-        assert (out / name).is_file(), name
-    img = load_image(out / "view_00.png")
-    assert img.shape == (48, 64, 3)
-    assert img.std() > 0.05  # the torus is visible, not a blank background
-    assert load_ply(out / "scene.ply").num == 3000
-    assert "3000 Gaussians" in capsys.readouterr().out
+def _torus_ply(path: Path, num: int = 2000) -> Path:
+    from gush3r.io.ply import save_ply
+    from gush3r.procedural import torus_scene
+
+    return save_ply(path, torus_scene(num, seed=0))
 
 
 def test_render_a_ply_file(tmp_path):
-    ply = tmp_path / "s.ply"
-    assert main(["demo", "--out", str(tmp_path), "--num", "2000", "--views", "1",
-                 "--size", "32x24"]) == 0
-    (tmp_path / "scene.ply").rename(ply)
+    ply = _torus_ply(tmp_path / "s.ply")
     png, depth = tmp_path / "r.png", tmp_path / "d.png"
     assert main(["render", str(ply), "-o", str(png), "--depth", str(depth),
                  "--size", "40x30"]) == 0
     img = load_image(png)
     assert img.shape == (30, 40, 3)
     assert (img < 0.99).any()  # something drawn over the white background
+    assert img.std() > 0.05
     assert depth.is_file()
+    assert load_ply(ply).num == 2000
 
 
 def test_render_the_donut(tmp_path):
@@ -65,14 +58,14 @@ def test_errors_are_reported_not_raised(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "gush3r render: error:" in err and "missing.ply" in err
     with pytest.raises(SystemExit):
-        main(["demo", "--size", "abc"])
+        main(["render", "x.ply", "--size", "abc"])
 
 
 def test_threads_option(tmp_path):
     before = torch.get_num_threads()
+    ply = _torus_ply(tmp_path / "t.ply", 500)
     try:
-        assert main(["--threads", "1", "demo", "--out", str(tmp_path), "--num", "500",
-                     "--views", "1", "--size", "16x16"]) == 0
+        assert main(["--threads", "1", "render", str(ply), "--size", "16x16"]) == 0
         assert torch.get_num_threads() == 1
     finally:
         torch.set_num_threads(before)
@@ -103,10 +96,10 @@ def test_synth_calls_the_generator(tmp_path, monkeypatch, capsys):
     calls = []
 
     def generate_sequences(out_dir, num_sequences, num_frames, width, height, seed, people,
-                           split, progress=True, workers=1):
+                           split, progress=True, workers=1, overwrite=False):
         calls.append(dict(out_dir=out_dir, num_sequences=num_sequences, num_frames=num_frames,
                           width=width, height=height, seed=seed, people=people, split=split,
-                          progress=progress, workers=workers))
+                          progress=progress, workers=workers, overwrite=overwrite))
         return [out_dir / f"seq_{i:04d}" for i in range(num_sequences)]
 
     fake = types.ModuleType("gush3r.data.synth")
@@ -117,7 +110,7 @@ def test_synth_calls_the_generator(tmp_path, monkeypatch, capsys):
                  "--no-progress", "--workers", "3"]) == 0
     assert calls[-1] == dict(out_dir=tmp_path, num_sequences=2, num_frames=5, width=40,
                              height=30, seed=7, people=(1, 3), split="val", progress=False,
-                             workers=3)
+                             workers=3, overwrite=False)
     assert "seq_0001" in capsys.readouterr().out
     assert main(["synth", "--out", str(tmp_path), "--people", "2"]) == 0
     assert calls[-1]["people"] == (2, 2) and calls[-1]["split"] is None
@@ -144,6 +137,31 @@ def test_convert_an_official_checkpoint(tmp_path, capsys):
     back = load_official(dst)
     assert torch.equal(back.pose_token, model.pose_token)
     assert main(["convert", str(tmp_path / "missing.pth")]) == 2
-    assert "no such checkpoint" in capsys.readouterr().err
+    assert "missing.pth does not exist" in capsys.readouterr().err
     assert main(["convert", str(src), "--out", str(tmp_path / "x.bin")]) == 2
     assert "must end in .safetensors" in capsys.readouterr().err
+
+
+COMMANDS = ["demo", "reconstruct", "view", "render", "info", "convert", "synth", "eval",
+            "fetch", "train prior", "train scene", "train human", "train export"]
+
+
+@pytest.mark.parametrize("command", COMMANDS)
+def test_help_reads_well(command, capsys):
+    with pytest.raises(SystemExit) as e:
+        main([*command.split(), "--help"])
+    assert e.value.code == 0
+    text = capsys.readouterr().out
+    assert "Usage: gush3r" in text
+    for typer_type in ("<bool>", "<str>", "<int", "<float", "<list", "<path"):
+        assert typer_type not in text, f"{command} --help shows {typer_type}"
+    options = [line for line in text.splitlines() if line.strip().startswith("-")]
+    assert options, text
+
+
+def test_help_lists_every_accepted_value(capsys):
+    with pytest.raises(SystemExit):
+        main(["reconstruct", "--help"])
+    text = capsys.readouterr().out
+    assert "[anny|smplx]" in text and "[cpu|cuda]" in text
+    assert "--posed-ply / --no-posed-ply" in text

@@ -25,7 +25,7 @@ FLOORS: dict[str, int] = {
     "foundation": 3,
     "decoders": 4,
     "stream": 5,
-    **dict.fromkeys(("train", "eval", "viewer", "cli", "__main__"), 6),
+    **dict.fromkeys(("train", "eval", "app", "viewer", "cli", "__main__"), 6),
 }
 ROOT_FLOOR = 1
 

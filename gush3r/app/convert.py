@@ -1,0 +1,103 @@
+"""Conversions behind ``gush3r convert``: Gaussian files between the INRIA PLY and ``.splat``
+layouts, and a reconstruction's frames to one PLY each (scene and that frame's people), for
+viewers that read single files.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from gush3r.gaussians import Gaussians
+
+__all__ = ["convert_gaussians", "export_frames", "is_pickle_file", "parse_frame_range"]
+
+
+def is_pickle_file(path: str | os.PathLike) -> bool:
+    """Whether ``path`` is read with Python pickle: a PyTorch zip checkpoint or a raw pickle."""
+    with open(path, "rb") as f:
+        head = f.read(4)
+    return head.startswith(b"PK\x03\x04") or (len(head) >= 2 and head[0] == 0x80
+                                              and 2 <= head[1] <= 5)
+
+
+def convert_gaussians(src: str | os.PathLike, dst: str | os.PathLike) -> tuple[Path, int]:
+    """``src`` (``.ply`` or ``.splat``) written as ``dst`` (the other one, or the same kind
+    re-written); returns ``(dst, number of Gaussians)``. ``.splat`` keeps colour at SH
+    degree 0 and 8-bit colour and opacity (its layout), so PLY -> splat -> PLY loses the
+    view-dependent colour."""
+    from gush3r.io.ply import load_ply, load_splat, save_ply, save_splat
+
+    src, dst = Path(src), Path(dst)
+    readers = {".ply": load_ply, ".splat": load_splat}
+    writers = {".ply": save_ply, ".splat": save_splat}
+    if src.suffix.lower() not in readers:
+        raise ValueError(f"{src}: give a .ply or .splat file")
+    if dst.suffix.lower() not in writers:
+        raise ValueError(f"{dst}: the output must end in .ply or .splat")
+    g: Gaussians = readers[src.suffix.lower()](src)
+    return writers[dst.suffix.lower()](dst, g), g.num
+
+
+def parse_frame_range(text: str | None, num_frames: int) -> range:
+    """``"A:B"`` (B excluded), ``"A:B:K"``, ``"A"`` (one frame) or None (all) as a range of
+    frames inside ``[0, num_frames)``; errors say what is wrong."""
+    if text is None or text == "":
+        return range(num_frames)
+    parts = str(text).split(":")
+    try:
+        nums = [int(p) if p else None for p in parts]
+    except ValueError:
+        raise ValueError(f"--frames {text!r}: give A:B, A:B:K or A (frame numbers)") from None
+    if len(nums) == 1:
+        a = nums[0]
+        if a is None or not 0 <= a < num_frames:
+            raise ValueError(f"--frames {text}: frame {a} is outside 0..{num_frames - 1}")
+        return range(a, a + 1)
+    if len(nums) > 3:
+        raise ValueError(f"--frames {text!r}: give A:B, A:B:K or A")
+    a = nums[0] or 0
+    b = num_frames if nums[1] is None else nums[1]
+    k = nums[2] if len(nums) == 3 and nums[2] is not None else 1
+    if k < 1 or not 0 <= a < b <= num_frames:
+        raise ValueError(f"--frames {text}: need 0 <= A < B <= {num_frames} and K >= 1")
+    return range(a, b, k)
+
+
+def export_frames(folder: str | os.PathLike, dst: str | os.PathLike,
+                  frames: range | None = None, *, scene: bool = True,
+                  progress: bool = False) -> list[Path]:
+    """Each frame of the reconstruction in ``folder`` as ``dst/frame_NNNNNN.ply``: the scene
+    (unless ``scene=False``) and the people seen in that frame, posed, in the world frame.
+    ``dst`` must be new or empty (or hold only such files)."""
+    from gush3r.io.ply import save_ply
+    from gush3r.stream import Reconstruction
+
+    rec = Reconstruction.load(folder)
+    frames = range(len(rec)) if frames is None else frames
+    dst = Path(dst)
+    if dst.exists() and not dst.is_dir():
+        raise FileExistsError(f"{dst} is an existing file: give a folder for the frames")
+    if dst.is_dir():
+        foreign = [p.name for p in dst.iterdir() if not (p.name.startswith("frame_")
+                                                        and p.suffix == ".ply")]
+        if foreign:
+            raise FileExistsError(f"{dst} holds other files ({', '.join(sorted(foreign)[:3])}"
+                                  "); give a new or empty folder")
+    dst.mkdir(parents=True, exist_ok=True)
+    base = rec.scene_gaussians() if scene else None
+    it = frames
+    if progress:
+        from tqdm import tqdm
+        it = tqdm(frames, desc="frames", unit="frame")
+    written = []
+    for t in it:
+        people = [g.detach().to(base.device if base is not None else "cpu")
+                  for g in rec.humans_at(t).values()]
+        parts = ([base] if base is not None else []) + people
+        if not parts:
+            g = Gaussians.empty(rec.sh_degree)
+        else:
+            g = Gaussians.cat(parts)
+        written.append(save_ply(dst / f"frame_{t:06d}.ply", g.detach().to("cpu")))
+    return written

@@ -1,0 +1,107 @@
+"""``gush3r demo``: the method end to end on what ships with the package.
+
+A short synthetic sequence with two people walking in a room is generated
+(:mod:`gush3r.data.synth`), reconstructed with the shipped model (:func:`~gush3r.app.
+reconstruct.reconstruct`), and summed up in one picture: the input, the reconstruction from
+the input camera, a novel view and its depth. Everything is written into one folder::
+
+    OUT/input/seq_NNNNNNN/     the generated sequence (rgb/, depth, masks, cameras, bodies)
+    OUT/reconstruction/        what `gush3r reconstruct` writes (scene.ply, videos, ...)
+    OUT/demo.png               input | reconstruction | novel view | depth
+    OUT/demo.json              what was run, and the summary
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from gush3r.app.exports import write_json
+from gush3r.app.reconstruct import ReconstructSettings, reconstruct
+
+__all__ = ["DemoSettings", "run_demo"]
+
+DEMO_FORMAT = "gush3r-demo"
+
+
+@dataclass
+class DemoSettings:
+    """The demo's sequence: ``frames`` frames of ``width x height`` with ``people`` people,
+    from the test split's seed ``seed`` (never trained on)."""
+
+    frames: int = 24
+    width: int = 256
+    height: int = 192
+    people: int = 2
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.frames < 2:
+            raise ValueError(f"--frames must be >= 2, got {self.frames}")
+        if not 1 <= self.people <= 8:
+            raise ValueError(f"--people must be in 1..8, got {self.people}")
+        if self.seed < 0:
+            raise ValueError(f"--seed must be >= 0, got {self.seed}")
+
+
+def _check_demo_folder(out: Path) -> None:
+    if out.exists() and not out.is_dir():
+        raise FileExistsError(f"{out} is an existing file: choose another --out folder")
+    if out.is_dir() and any(out.iterdir()) and not (out / "demo.json").is_file():
+        raise FileExistsError(f"{out} holds files that are not a gush3r demo; nothing was "
+                              "written: choose an empty or new --out folder")
+
+
+def run_demo(out: str | Path = "demo_out", settings: DemoSettings | None = None, *,
+             model: ReconstructSettings | None = None, progress: bool = True,
+             log=print) -> dict:
+    """Generate, reconstruct and picture a sequence (see the module docstring); returns what
+    ``demo.json`` holds (the settings, the timings and the reconstruction's summary)."""
+    from gush3r.app.videos import label_panels, orbit_camera_at, render_frame, scene_depth
+    from gush3r.data.synth import generate_sequences
+    from gush3r.io.image import save_image
+    from gush3r.io.video import VideoWriter  # noqa: F401 - fail early without an encoder
+    from gush3r.stream import Reconstruction
+
+    settings = settings or DemoSettings()
+    out = Path(out)
+    _check_demo_folder(out)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    log(f"gush3r demo: generating a {settings.frames}-frame sequence with "
+        f"{settings.people} people ({settings.width}x{settings.height})")
+    (seq,) = generate_sequences(out / "input", 1, settings.frames, settings.width,
+                                settings.height, seed=settings.seed,
+                                people=(settings.people, settings.people), split="test",
+                                progress=progress, overwrite=True)
+    synth_s = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    rec_dir = out / "reconstruction"
+    summary = reconstruct(seq / "rgb", rec_dir, model or ReconstructSettings(),
+                          progress=progress, log=log)
+    rec_s = time.perf_counter() - t1
+    rec = Reconstruction.load(rec_dir)
+    t = len(rec) // 2
+    from gush3r.data.video import open_frames
+    from gush3r.foundation.preprocess import prepare_frame
+
+    frame = list(open_frames(seq / "rgb", max_frames=t + 1))[t]
+    size = max(rec.camera(t).width, rec.camera(t).height)
+    image = prepare_frame(frame, size).rgb01()[0].permute(1, 2, 0)
+    cam = rec.camera(t)
+    rgb, _ = render_frame(rec, cam, t)
+    novel = orbit_camera_at(cam, 25.0, scene_depth(rec))
+    novel_rgb, novel_depth = render_frame(rec, novel, t)
+    panel = label_panels([image, rgb, novel_rgb, novel_depth],
+                         [f"input, frame {t}", "reconstruction", "novel view", "depth"])
+    picture = save_image(out / "demo.png", panel)
+    result = {"format": DEMO_FORMAT, "settings": settings.__dict__, "sequence": str(seq),
+              "seconds": {"synth": synth_s, "reconstruct": rec_s,
+                          "total": time.perf_counter() - t0},
+              "picture": str(picture), "reconstruction": summary}
+    write_json(out / "demo.json", result)
+    log(f"gush3r demo: done in {result['seconds']['total']:.0f} s (synthetic data "
+        f"{synth_s:.0f} s, reconstruction {rec_s:.0f} s) -> {picture}")
+    log(f"  look at it: gush3r view {rec_dir}")
+    return result

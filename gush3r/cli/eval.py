@@ -1,0 +1,153 @@
+"""`gush3r eval`: the paper's protocols (over `gush3r.eval.protocols`)."""
+
+from __future__ import annotations
+
+import time
+from enum import Enum
+from pathlib import Path
+from typing import Annotated
+
+import torch
+import typer
+
+from gush3r.cli._base import (
+    BodyModelName,
+    Device,
+    cli_command,
+)
+
+
+class Protocol(str, Enum):
+    nvs = "nvs"
+    depth = "depth"
+    speed = "speed"
+
+
+class DataFormat(str, Enum):
+    synth = "synth"
+    neuman = "neuman"
+    emdb = "emdb"
+    bedlam = "bedlam"
+
+
+class PriorRows(str, Enum):
+    model = "model"
+    oracle = "oracle"
+    both = "both"
+
+
+class BodySource(str, Enum):
+    prior = "prior"
+    gt = "gt"
+
+
+class DepthAlign(str, Enum):
+    scale = "scale"
+    median = "median"
+    scale_shift = "scale_shift"
+    metric = "metric"
+
+
+@cli_command("eval", help="evaluate with the paper's protocols (novel views, video depth, speed) "
+                       "and write JSON plus a markdown table")
+def evaluate(
+    protocol: Annotated[Protocol, typer.Argument(help="nvs, depth or speed")],
+    data: Annotated[str, typer.Option(help="a dataset folder (or one sequence)")],
+    fmt: Annotated[DataFormat, typer.Option(
+        "--format", help="layout of --data: synth (gush3r sequences), neuman, emdb, bedlam")]
+        = DataFormat.synth,
+    model: Annotated[str, typer.Option(
+        help="tiny, another preset (random weights), or a Human3R checkpoint (.pth / "
+             ".safetensors)")] = "tiny",
+    prior: Annotated[PriorRows, typer.Option(
+        help="rows: the model's own prior, the oracle (ground truth, the paper's +GT), or "
+             "both")] = PriorRows.both,
+    views: Annotated[int, typer.Option(min=2, help="nvs: input frames per window")] = 4,
+    span: Annotated[int, typer.Option(min=3, help="nvs: frames per window")] = 32,
+    windows: Annotated[int, typer.Option(
+        min=0, help="nvs: windows per sequence (0: all)")] = 1,
+    body: Annotated[BodySource, typer.Option(
+        help="nvs: pose people with the prior's or the ground-truth body parameters")]
+        = BodySource.prior,
+    align: Annotated[DepthAlign, typer.Option(help="depth: per-sequence alignment")]
+        = DepthAlign.scale,
+    max_frames: Annotated[int | None, typer.Option(
+        min=1, help="depth and speed: the first N frames of each sequence")] = None,
+    render: Annotated[bool, typer.Option(
+        help="depth: also reconstruct and score the rendered Gaussians' depth "
+             "(--no-render: the prior alone, much faster)")] = True,
+    random_weights: Annotated[bool, typer.Option(
+        help="use random weights even where a preset ships trained ones")] = False,
+    decoders: Annotated[str | None, typer.Option(
+        help="a decoders .safetensors file (gush3r train export) instead of the shipped "
+             "one")] = None,
+    limit: Annotated[int | None, typer.Option(
+        min=1, help="evaluate the first N sequences only (a quick run)")] = None,
+    out: Annotated[str, typer.Option(
+        help="results JSON (a markdown table is written beside it, .md)")] = "results.json",
+    body_model: Annotated[BodyModelName, typer.Option(
+        help="the model's body model: anny (tiny) or smplx (released Human3R)")]
+        = BodyModelName.anny,
+    smplx: Annotated[str | None, typer.Option(help="SMPLX_NEUTRAL.npz for --body-model smplx")]
+        = None,
+    image_size: Annotated[int | None, typer.Option(
+        min=32, help="network image long side (default: the preset's)")] = None,
+    device: Annotated[Device, typer.Option(help="cpu or cuda")] = Device.cpu,
+    seed: Annotated[int, typer.Option(help="seed of any random initialisation")] = 0,
+) -> int:
+    import json
+
+    from tqdm import tqdm
+
+    from gush3r import __version__
+    from gush3r.data.open import open_dataset
+    from gush3r.eval.model import load_eval_model
+    from gush3r.eval.protocols import NVSConfig, nvs, speed, video_depth
+    from gush3r.eval.report import table
+    from gush3r.io.atomic import atomic_write_bytes
+
+    proto = Protocol(protocol).value
+    out_path = Path(out)
+    if out_path.is_dir():
+        raise ValueError(f"--out {out_path} is a folder; give a .json file name")
+    if not out_path.parent.is_dir():
+        raise FileNotFoundError(f"--out {out_path}: folder {out_path.parent} does not exist")
+    seqs = open_dataset(data, DataFormat(fmt).value)
+    if limit:
+        seqs = seqs[:limit]
+    if not seqs:
+        raise ValueError(f"--data {data}: no {DataFormat(fmt).value} sequences found")
+    which = PriorRows(prior).value
+    oracles = {"model": [False], "oracle": [True], "both": [False, True]}[which]
+    cfg = NVSConfig(views=views, span=span, max_windows=windows or None,
+                    body=BodySource(body).value) if proto == "nvs" else None
+    rows = []
+    t0 = time.perf_counter()
+    for oracle in oracles:
+        m = load_eval_model(model, oracle=oracle, body=BodyModelName(body_model).value,
+                            smplx=smplx, device=Device(device).value, seed=seed,
+                            image_size=image_size, pretrained=not random_weights,
+                            decoders=decoders)
+        bar = tqdm(seqs, desc=f"{proto}: {m.name}", unit="seq")
+        if proto == "nvs":
+            rows.append(nvs(m, bar, cfg, progress=bar.write))
+        elif proto == "depth":
+            rows.append(video_depth(m, bar, align=DepthAlign(align).value,
+                                    max_frames=max_frames, progress=bar.write, render=render))
+        else:
+            rows.append(speed(m, seqs[0], frames=max_frames))
+        bar.close()
+    report = table(proto, rows)
+    result = {"protocol": proto, "data": str(data), "format": DataFormat(fmt).value,
+              "sequences": [str(s.path) for s in seqs], "versions": {
+                  "gush3r": __version__, "torch": torch.__version__},
+              "threads": torch.get_num_threads(), "seconds": time.perf_counter() - t0,
+              "rows": rows}
+    atomic_write_bytes(out_path, [json.dumps(result, indent=1, default=float).encode()])
+    md = atomic_write_bytes(out_path.with_suffix(".md"), [report.encode()])
+    print(report)
+    print(f"gush3r eval: {len(seqs)} sequences, {len(rows)} rows in "
+          f"{result['seconds']:.1f} s -> {out_path}, {md}")
+    return 0
+
+

@@ -1,0 +1,62 @@
+"""`gush3r reconstruct`: a video to Gaussians (over `gush3r.app.reconstruct`)."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+import typer
+
+from gush3r.cli._base import BodyModelName, Device, cli_command
+
+
+@cli_command("reconstruct", help="reconstruct a video (any FFmpeg format), an image folder or "
+                                 "a glob ('frames/*.png') as Gaussians: scene.ply, people, "
+                                 "cameras (OpenCV and nerfstudio), render_input.mp4, "
+                                 "orbit.mp4 and summary.json in --out")
+def reconstruct(
+    source: Annotated[str | None, typer.Argument(
+        metavar="INPUT", help="video file, image folder, image or quoted glob (with --resume: "
+                              "optional)")] = None,
+    out: Annotated[str, typer.Option(
+        help="the result folder: new, empty, or a previous result (replaced)")] = "recon_out",
+    model: Annotated[str, typer.Option(
+        help="tiny (shipped, trained on synthetic data), a preset (672S, 672B, 672L, 896L: "
+             "random weights) or a Human3R checkpoint (.pth / .safetensors)")] = "tiny",
+    decoders: Annotated[str | None, typer.Option(
+        help="a decoders .safetensors file (gush3r train export); default: the shipped "
+             "ones for tiny")] = None,
+    body: Annotated[BodyModelName, typer.Option(
+        help="the body model: anny (tiny's, free) or smplx (the released Human3R's, needs "
+             "--smplx)")] = BodyModelName.anny,
+    smplx: Annotated[str | None, typer.Option(
+        metavar="PATH", help="SMPLX_NEUTRAL.npz for --body smplx")] = None,
+    device: Annotated[Device, typer.Option(help="cpu or cuda")] = Device.cpu,
+    size: Annotated[int, typer.Option(
+        min=32, max=4096, metavar="PX", help="the network image's long side")] = 256,
+    every: Annotated[int, typer.Option(
+        min=1, metavar="K", help="reconstruct every K-th frame")] = 1,
+    max_frames: Annotated[int | None, typer.Option(
+        min=1, metavar="N", help="stop after N reconstructed frames")] = None,
+    posed_ply: Annotated[bool, typer.Option(
+        help="also write every frame's posed people as PLY (humans/posed/)")] = False,
+    images: Annotated[bool, typer.Option(
+        help="save the frames the network saw (images/, for transforms.json)")] = True,
+    videos: Annotated[bool, typer.Option(
+        help="write render_input.mp4 and orbit.mp4")] = True,
+    save_every: Annotated[int, typer.Option(
+        min=1, metavar="N", help="save every N frames (what an interrupted run keeps)")] = 25,
+    resume: Annotated[bool, typer.Option(
+        help="continue the interrupted run in --out from its last saved frame")] = False,
+    progress: Annotated[bool, typer.Option(help="show a progress bar")] = True,
+) -> int:
+    from gush3r.app import ReconstructSettings
+    from gush3r.app import reconstruct as run
+
+    settings = None if resume else ReconstructSettings(
+        model=model, decoders=decoders, body=BodyModelName(body).value, smplx=smplx,
+        device=Device(device).value, size=size, every=every, max_frames=max_frames,
+        posed_ply=posed_ply, save_every=save_every, images=images, videos=videos)
+    if not resume and source is None:
+        raise ValueError("give the INPUT video, image folder or glob")
+    run(source, out, settings, resume=resume, progress=progress)
+    return 0

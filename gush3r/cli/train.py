@@ -1,0 +1,179 @@
+"""`gush3r train prior | scene | human | export` (over `gush3r.train`)."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from gush3r.cli._base import (
+    Device,
+    app,
+    cli_command,
+)
+
+train_app = typer.Typer(help="train gush3r's models (resumable; data-parallel under torchrun)",
+                        no_args_is_help=True)
+app.add_typer(train_app, name="train")
+
+
+def _report_run(name: str, trainer, out: str, t0: float) -> None:
+    """What ``gush3r train NAME`` prints when it ends (on the main process)."""
+    if trainer.info.is_main:
+        steps = trainer.cfg.steps
+        print(f"gush3r train {name}: step {trainer.step} of {steps} in "
+              f"{time.perf_counter() - t0:.0f} s -> {Path(out) / 'checkpoint.pt'}")
+        if trainer.step < steps:
+            print("  (stopped early: add --resume to continue)")
+
+
+#: options every `gush3r train` command takes
+_TrainVal = Annotated[str | None, typer.Option(help="a folder of validation sequences")]
+_TrainGenerate = Annotated[int, typer.Option(
+    min=1, help="without --data: sequences to generate on the fly")]
+_TrainResume = Annotated[bool, typer.Option(help="continue OUT/checkpoint.pt")]
+_TrainHours = Annotated[float | None, typer.Option(
+    min=0.0, help="stop after this many hours at a checkpoint (resume to go on)")]
+_TrainStopAt = Annotated[int | None, typer.Option(
+    min=1, help="stop at this step (resume to go on)")]
+_TrainProgress = Annotated[bool, typer.Option(help="show a progress bar")]
+
+
+@cli_command("prior", help="train the foundation prior (tiny) on synthetic sequences",
+          parent=train_app, group="train")
+def train_prior_cmd(
+    out: Annotated[str, typer.Option(help="the run folder (checkpoint, logs, config)")],
+    data: Annotated[str | None, typer.Option(
+        help="a folder of `gush3r synth` sequences (default: generate them on the fly into "
+             "OUT/synth)")] = None,
+    preset: Annotated[str, typer.Option(help="the layout to train")] = "tiny",
+    steps: Annotated[int, typer.Option(min=1, help="optimiser steps in all")] = 1800,
+    val: _TrainVal = None,
+    generate: _TrainGenerate = 64,
+    resume: _TrainResume = False,
+    hours: _TrainHours = None,
+    stop_at: _TrainStopAt = None,
+    set_: Annotated[list[str] | None, typer.Option(
+        "--set", help="override a setting: NAME=VALUE (lr=3e-4, batch_size=4, "
+                      "task.clip_max=8, ...); repeatable")] = None,
+    device: Annotated[Device, typer.Option(help="cpu or cuda")] = Device.cpu,
+    progress: _TrainProgress = True,
+) -> int:
+    from dataclasses import replace
+
+    from gush3r.train.config import apply_overrides
+    from gush3r.train.prior_run import default_config, train_prior
+
+    cfg = default_config(steps)
+    cfg = replace(cfg, task=replace(cfg.task, preset=preset))
+    cfg = apply_overrides(cfg, list(set_ or []))
+    t0 = time.perf_counter()
+    trainer = train_prior(out, data, cfg, val=val, generate=generate, resume=resume,
+                          device=Device(device).value,
+                          time_limit_s=None if hours is None else hours * 3600.0,
+                          stop_at=stop_at, progress=progress)
+    _report_run("prior", trainer, out, t0)
+    return 0
+
+
+def _train_decoder_cmd(decoder: str, out: str, data: str | None, prior: str, steps: int,
+                       val: str | None, generate: int, resume: bool, hours: float | None,
+                       stop_at: int | None, set_: list[str] | None, device: str,
+                       progress: bool, init: str | None) -> int:
+    from dataclasses import replace
+
+    from gush3r.train.config import apply_overrides
+    from gush3r.train.decoder_run import default_config, train_decoder
+
+    cfg = default_config(decoder, steps, prior)
+    cfg = apply_overrides(cfg, list(set_ or []))
+    if cfg.task.decoder != decoder:
+        cfg = replace(cfg, task=replace(cfg.task, decoder=decoder))
+    t0 = time.perf_counter()
+    trainer = train_decoder(out, data, cfg, val=val, generate=generate, resume=resume,
+                            device=device, stop_at=stop_at, progress=progress, init=init,
+                            time_limit_s=None if hours is None else hours * 3600.0)
+    _report_run(decoder, trainer, out, t0)
+    return 0
+
+
+def _decoder_command(decoder: str, what: str):
+    def cmd(
+        out: Annotated[str, typer.Option(help="the run folder (checkpoint, logs, config)")],
+        data: Annotated[str | None, typer.Option(
+            help="a folder of `gush3r synth` sequences (default: generate them on the fly "
+                 "into OUT/synth)")] = None,
+        prior: Annotated[str, typer.Option(
+            help="the frozen prior: tiny (the shipped model), oracle (ground truth, tiny's "
+                 "tokens) or a Human3R checkpoint file")] = "tiny",
+        steps: Annotated[int, typer.Option(min=1, help="optimiser steps in all")] = 2000,
+        val: _TrainVal = None,
+        generate: _TrainGenerate = 64,
+        resume: _TrainResume = False,
+        hours: _TrainHours = None,
+        stop_at: _TrainStopAt = None,
+        set_: Annotated[list[str] | None, typer.Option(
+            "--set", help="override a setting: NAME=VALUE (lr=1e-3, batch_size=1, "
+                          "task.w_depth=0, task.memory=false, ...); repeatable")] = None,
+        init: Annotated[str | None, typer.Option(
+            help="start from the decoders of this decoders .safetensors file")] = None,
+        device: Annotated[Device, typer.Option(help="cpu or cuda")] = Device.cpu,
+        progress: _TrainProgress = True,
+    ) -> int:
+        return _train_decoder_cmd(decoder, out, data, prior, steps, val, generate, resume,
+                                  hours, stop_at, set_, Device(device).value, progress, init)
+
+    cmd.__doc__ = what
+    return cmd
+
+
+cli_command("scene", help="train the Scene Gaussian Decoder (eq. 8-9) on synthetic sequences, "
+                       "the prior frozen", parent=train_app, group="train")(
+    _decoder_command("scene", "train the Scene Gaussian Decoder"))
+cli_command("human", help="train the Human Gaussian Decoder (eq. 10-11) on synthetic sequences, "
+                       "the prior frozen", parent=train_app, group="train")(
+    _decoder_command("human", "train the Human Gaussian Decoder"))
+
+
+@cli_command("export", help="write trained weights as safetensors (float16 by default): a "
+                         "prior run (RUN OUT), loadable with Human3R.from_official / --model; "
+                         "or decoder runs (SCENE_RUN HUMAN_RUN OUT, either alone with the other "
+                         "decoder from --base), loadable with --decoders / from_pretrained",
+          parent=train_app, group="train")
+def train_export_cmd(
+    paths: Annotated[list[str], typer.Argument(
+        help="the run folder(s) (or their checkpoint.pt), then the .safetensors file")],
+    half: Annotated[bool, typer.Option(help="store float16 weights")] = True,
+    base: Annotated[str | None, typer.Option(
+        help="decoders: the file the untrained decoder comes from (default: the shipped "
+             "tiny decoders)")] = None,
+) -> int:
+    from gush3r.train.checkpoint import load_checkpoint
+
+    if len(paths) < 2:
+        raise ValueError("give the run folder(s) and then the output .safetensors file")
+    *runs, out = paths
+    if not out.endswith(".safetensors"):
+        raise ValueError(f"{out}: the output must end in .safetensors")
+    kinds = []
+    for r in runs:
+        ck = Path(r) / "checkpoint.pt" if Path(r).is_dir() else Path(r)
+        task = json.loads(load_checkpoint(ck)["config"]).get("task") or {}
+        kinds.append(task.get("decoder", "prior") if isinstance(task, dict) else "prior")
+    if "prior" in kinds:
+        if len(runs) != 1:
+            raise ValueError("a prior run exports alone: gush3r train export RUN OUT")
+        from gush3r.train.prior_run import export_prior
+
+        path = export_prior(runs[0], out, half=half)
+    else:
+        from gush3r.train.decoder_run import export_decoders
+
+        path = export_decoders(runs, out, half=half, base=base)
+    print(f"gush3r train export: {path} ({path.stat().st_size / 1e6:.1f} MB)")
+    return 0
+
+

@@ -1,0 +1,23 @@
+"""Shared fixtures: one short run of `gush3r demo` (a generated sequence with two people,
+reconstructed with the shipped model) that the application, viewer and bad-input tests read."""
+
+from __future__ import annotations
+
+import pytest
+
+
+@pytest.fixture(scope="session")
+def demo_dir(tmp_path_factory):
+    """The folder `gush3r demo --frames 6` wrote (input/, reconstruction/, demo.png)."""
+    from gush3r.cli import main
+
+    out = tmp_path_factory.mktemp("demo") / "demo_out"
+    assert main(["demo", "--out", str(out), "--frames", "6", "--no-progress"]) == 0
+    return out
+
+
+@pytest.fixture(scope="session")
+def demo_frames(demo_dir):
+    """The demo sequence's frame folder (six 256x192 PNGs with two people)."""
+    (seq,) = sorted((demo_dir / "input").iterdir())
+    return seq / "rgb"
