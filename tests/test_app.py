@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from videos import write_video
 
 from gush3r.cli import main
 from gush3r.io.video import VideoWriter, count_video_frames
@@ -92,13 +93,10 @@ def test_demo_refuses_a_foreign_folder(tmp_path, capsys):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["mine.txt"]
 
 
-def _video_of(frames: Path, path: Path, every: int = 1) -> Path:
+def _video_of(frames: Path, path: Path) -> Path:
     from gush3r.data.video import open_frames
 
-    with VideoWriter(path, 10.0, quality=12) as video:
-        for f in open_frames(frames, stride=every):
-            video.write(f.rgb)
-    return path
+    return write_video(path, (f.rgb for f in open_frames(frames)))
 
 
 def test_reconstruct_a_video_with_posed_people(demo_frames, tmp_path, capsys):
@@ -239,3 +237,73 @@ def test_info_describes_a_reconstruct_result(demo_dir, capsys):
     out = capsys.readouterr().out
     assert "gush3r reconstruction, 6 frames, complete" in out
     assert "gush3r reconstruct: 6 frames at" in out and "people" in out
+
+
+def test_nerfstudio_cameras_see_what_opencv_cameras_see(demo_dir):
+    """Independently of the conversion formula: a point 2 m in front of an input camera and
+    to its right and below it (OpenCV) is in front (-z), right (+x) and below (-y) in the
+    nerfstudio camera, and K_source maps it to the same place in the source frame."""
+    rec_dir = demo_dir / "reconstruction"
+    cams = _read_json(rec_dir / "cameras.json")
+    tr = _read_json(rec_dir / "transforms.json")
+    crop = cams["network_crop"]
+    assert crop["source_size"] == [256, 192] and crop["resized_size"] == [256, 192]
+    for c, f in zip(cams["frames"], tr["frames"], strict=True):
+        p_cam = np.array([0.3, 0.2, 2.0, 1.0])
+        world = np.array(c["c2w"]) @ p_cam
+        gl = np.linalg.inv(np.array(f["transform_matrix"])) @ world
+        assert gl[2] == pytest.approx(-2.0) and gl[0] > 0 and gl[1] < 0
+        uv = np.array(c["K"]) @ p_cam[:3]
+        uv_src = np.array(c["K_source"]) @ p_cam[:3]
+        x0, y0 = crop["crop_box"]
+        assert uv_src[:2] / uv_src[2] == pytest.approx(uv[:2] / uv[2] + [x0, y0])
+
+
+def test_the_orbit_camera_keeps_looking_at_its_pivot():
+    from gush3r.app.videos import orbit_camera_at
+    from gush3r.camera import Camera
+
+    torch.manual_seed(0)
+    q, _ = torch.linalg.qr(torch.randn(3, 3, dtype=torch.float64))
+    c2w = torch.eye(4, dtype=torch.float64)
+    c2w[:3, :3] = q * torch.sign(torch.det(q))
+    c2w[:3, 3] = torch.randn(3, dtype=torch.float64)
+    cam = Camera(torch.tensor([[100.0, 0, 64], [0, 100.0, 48], [0, 0, 1]],
+                              dtype=torch.float64), c2w, 128, 96)
+    d = 3.0
+    pivot = (c2w @ torch.tensor([0, 0, d, 1.0], dtype=torch.float64))[:3]
+    for angle in (-25.0, 0.0, 10.0, 25.0):
+        new = orbit_camera_at(cam, angle, d, pull_back=0.25)
+        uv, z = new.project(pivot[None])
+        assert torch.allclose(uv[0], torch.tensor([64.0, 48.0], dtype=torch.float64))
+        assert float(z[0]) == pytest.approx(1.25 * d)  # pulled back by a quarter
+        cos = float(new.c2w[:3, 2] @ c2w[:3, 2])
+        assert np.degrees(np.arccos(min(cos, 1.0))) == pytest.approx(abs(angle), abs=1e-6)
+        R = new.c2w[:3, :3]
+        assert torch.allclose(R.T @ R, torch.eye(3, dtype=torch.float64), atol=1e-12)
+
+
+def test_an_interruption_while_writing_outputs_resumes_them(demo_frames, tmp_path,
+                                                            monkeypatch, capsys):
+    import gush3r.app.videos as videos
+
+    out = tmp_path / "rec"
+
+    def broken(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    with monkeypatch.context() as m:
+        m.setattr(videos, "write_orbit_video", broken)
+        assert main(["reconstruct", str(demo_frames), "--out", str(out), "--max-frames", "3",
+                     "--no-progress", "--orbit-frames", "4"]) == 130
+    summary = _read_json(out / "summary.json")
+    assert summary["complete"] is False and "being written" in summary["error"]
+    assert not (out / "orbit.mp4").exists()
+    assert main(["reconstruct", "--resume", "--out", str(out), "--max-frames", "3"]) == 2
+    assert "not --max-frames" in capsys.readouterr().err
+    assert main(["reconstruct", "--resume", "--out", str(out), "--no-progress",
+                 "--orbit-frames", "5"]) == 0
+    assert "writing its outputs" in capsys.readouterr().out
+    assert _read_json(out / "summary.json")["complete"] is True
+    assert count_video_frames(out / "orbit.mp4") == 5
+    assert count_video_frames(out / "render_input.mp4") == 3

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 import torch
 from PIL import Image
+from videos import noise_video
 
 from gush3r.cli import main
-from gush3r.io.video import VideoWriter
 
 FAST = ["--no-videos", "--no-images", "--no-progress"]
 
@@ -37,14 +37,6 @@ def _frames(folder: Path, n: int = 3, size=(64, 48), seed: int = 0) -> Path:
         img = rng.integers(0, 256, (size[1], size[0], 3), dtype=np.uint8)
         Image.fromarray(img).save(folder / f"{i:03d}.png")
     return folder
-
-
-def _video(path: Path, n: int, size=(64, 48)) -> Path:
-    rng = np.random.default_rng(1)
-    with VideoWriter(path, 10.0) as v:
-        for _ in range(n):
-            v.write(rng.random((size[1], size[0], 3)))
-    return path
 
 
 # -- inputs that do not exist or are not frames -----------------------------------------------
@@ -71,7 +63,7 @@ def test_empty_truncated_and_non_video_files(tmp_path, capsys):
     (tmp_path / "text.mp4").write_text("this is not a video\n" * 50)
     code, err = _reconstruct(capsys, tmp_path / "text.mp4", "--out", tmp_path / "o")
     assert code == 2 and "cannot open as a video" in err
-    data = _video(tmp_path / "good.mp4", 8).read_bytes()
+    data = noise_video(tmp_path / "good.mp4", 8).read_bytes()
     (tmp_path / "half.mp4").write_bytes(data[: len(data) // 2])  # no frame can be read
     code, err = _reconstruct(capsys, tmp_path / "half.mp4", "--out", tmp_path / "o")
     assert code == 2 and "half.mp4: the video is truncated" in err
@@ -86,11 +78,11 @@ def test_empty_truncated_and_non_video_files(tmp_path, capsys):
         assert any("truncated" in n for n in notes)
 
 
-def test_a_one_frame_video_and_a_32px_video(tmp_path, capsys):
-    code, out = _reconstruct(capsys, _video(tmp_path / "one.mp4", 1), "--out", tmp_path / "a")
+def test_a_one_frame_video_and_a_32pxnoise_video(tmp_path, capsys):
+    code, out = _reconstruct(capsys, noise_video(tmp_path / "one.mp4", 1), "--out", tmp_path / "a")
     assert code == 0 and "one frame only" in out
     assert json.loads((tmp_path / "a" / "summary.json").read_text())["frames"] == 1
-    code, out = _reconstruct(capsys, _video(tmp_path / "tiny.mp4", 2, (32, 32)), "--out",
+    code, out = _reconstruct(capsys, noise_video(tmp_path / "tiny.mp4", 2, (32, 32)), "--out",
                              tmp_path / "b")
     assert code == 0 and "32x32: upscaled" in out
     notes = json.loads((tmp_path / "b" / "summary.json").read_text())["notes"]
@@ -120,16 +112,14 @@ def test_grey_rgba_16bit_and_palette_images_are_read_right(tmp_path):
     grey8 = rng.integers(0, 256, (12, 16), dtype=np.uint8)
     Image.fromarray(grey8, "L").save(tmp_path / "c_grey.png")
     Image.fromarray(rgb).convert("P").save(tmp_path / "d_palette.png")
-    rgb16 = (rgb.astype(np.uint16) * 257)
-    Image.fromarray(rgb).save(tmp_path / "e_rgb.png")  # 8-bit RGB stands in: PIL writes no
-    frames = [f.rgb for f in open_frames(tmp_path)]      # 16-bit RGB PNGs
+    frames = [f.rgb for f in open_frames(tmp_path)]
     assert torch.allclose(frames[0], torch.from_numpy(grey16 / 65535.0).float()[..., None]
                           .expand(-1, -1, 3), atol=1e-6)  # 16-bit grey: not 98 % white
     assert torch.allclose(frames[1], torch.from_numpy(rgb / 255.0).float(), atol=1e-6)
     assert torch.allclose(frames[2], torch.from_numpy(grey8 / 255.0).float()[..., None]
                           .expand(-1, -1, 3), atol=1e-6)
-    assert frames[3].shape == (12, 16, 3) and 0 <= float(frames[3].min())
-    assert torch.allclose(frames[4], torch.from_numpy(rgb16 / 65535.0).float(), atol=1e-6)
+    palette = np.asarray(Image.open(tmp_path / "d_palette.png").convert("RGB"))
+    assert torch.allclose(frames[3], torch.from_numpy(palette / 255.0).float(), atol=1e-6)
 
 
 def test_frames_of_mixed_sizes_and_a_corrupt_frame_keep_the_frames_before(tmp_path, capsys):
@@ -222,7 +212,13 @@ def test_no_people_and_ten_people(tmp_path, capsys):
     code, out = _reconstruct(capsys, crowd, "--out", tmp_path / "ten")
     assert code == 0
     s = json.loads((tmp_path / "ten" / "summary.json").read_text())
-    assert s["frames"] == 3 and s["people"]["max_per_frame"] <= 10 + 5  # no crash, a count
+    assert s["frames"] == 3
+    # every track the crowd gave has its canonical Gaussians and its body file
+    bodies = sorted((tmp_path / "ten" / "humans").glob("track_*_bodies.npz"))
+    assert len(bodies) == s["people"]["tracks"]
+    assert len(sorted((tmp_path / "ten" / "humans").glob("track_*.ply"))) == len(bodies)
+    seen = sum(len(np.load(b)["frame"]) for b in bodies)
+    assert seen == round(s["people"]["mean_per_frame"] * 3)
 
 
 # -- outputs ----------------------------------------------------------------------------------

@@ -7,8 +7,8 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
-import numpy as np
 import pytest
+from videos import noise_video
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 
@@ -17,29 +17,13 @@ def python_blocks() -> list[str]:
     return re.findall(r"```python\n(.*?)```", README.read_text(encoding="utf-8"), flags=re.S)
 
 
-def _write_video(path: Path, frames: int = 3, size: tuple[int, int] = (96, 64)) -> None:
-    import av
-
-    rng = np.random.default_rng(0)
-    with av.open(str(path), "w") as out:
-        stream = out.add_stream("mpeg4", rate=10)
-        stream.width, stream.height = size
-        stream.pix_fmt = "yuv420p"
-        for _ in range(frames):
-            img = rng.integers(0, 256, (size[1], size[0], 3), dtype=np.uint8)
-            for packet in stream.encode(av.VideoFrame.from_ndarray(img, format="rgb24")):
-                out.mux(packet)
-        for packet in stream.encode():
-            out.mux(packet)
-
-
 @pytest.fixture(scope="module")
 def readme_folder(tmp_path_factory):
     from gush3r.io.ply import save_ply
     from gush3r.procedural import torus_scene
 
     root = tmp_path_factory.mktemp("readme")
-    _write_video(root / "video.mp4")
+    noise_video(root / "video.mp4", 3, (96, 64), seed=0)
     save_ply(root / "scene.ply", torus_scene(2000, seed=0))
     return root
 

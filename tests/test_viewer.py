@@ -38,8 +38,19 @@ def test_the_viewer_poses_people_at_the_chosen_frame(demo_dir):
             assert int(viewer.slider.value) == t
         assert len(viewer.frusta) == 6
         assert viewer.url.startswith("http://127.0.0.1:")
+        viewer.follow.value = True  # no browser connected: following is a no-op, no error
+        viewer.set_time(2)
+        viewer.play.value = True  # the player thread walks the frames ...
+        import time
+
+        end = time.monotonic() + 20
+        while viewer.t == 2 and time.monotonic() < end:
+            time.sleep(0.05)
+        assert viewer.t != 2
     finally:
+        viewer.stop()  # ... and stopping while it plays is clean
         viewer.stop()
+    assert viewer.server is None and not viewer._player.is_alive()
     with pytest.raises(ValueError, match="--port"):
         ViewerSettings(port=70000)
 

@@ -85,19 +85,16 @@ def export_frames(folder: str | os.PathLike, dst: str | os.PathLike,
             raise FileExistsError(f"{dst} holds other files ({', '.join(sorted(foreign)[:3])}"
                                   "); give a new or empty folder")
     dst.mkdir(parents=True, exist_ok=True)
-    base = rec.scene_gaussians() if scene else None
     it = frames
     if progress:
         from tqdm import tqdm
         it = tqdm(frames, desc="frames", unit="frame")
     written = []
     for t in it:
-        people = [g.detach().to(base.device if base is not None else "cpu")
-                  for g in rec.humans_at(t).values()]
-        parts = ([base] if base is not None else []) + people
-        if not parts:
-            g = Gaussians.empty(rec.sh_degree)
+        if scene:
+            g = rec.gaussians_at(t)
         else:
-            g = Gaussians.cat(parts)
+            people = [p.detach().to("cpu") for p in rec.humans_at(t).values()]
+            g = Gaussians.cat(people) if people else Gaussians.empty(rec.sh_degree)
         written.append(save_ply(dst / f"frame_{t:06d}.ply", g.detach().to("cpu")))
     return written

@@ -45,12 +45,19 @@ class DemoSettings:
             raise ValueError(f"--seed must be >= 0, got {self.seed}")
 
 
+#: what a demo folder holds (an interrupted demo holds some of it, demo.json first)
+DEMO_FILES = {"input", "reconstruction", "demo.png", "demo.json"}
+
+
 def _check_demo_folder(out: Path) -> None:
     if out.exists() and not out.is_dir():
         raise FileExistsError(f"{out} is an existing file: choose another --out folder")
-    if out.is_dir() and any(out.iterdir()) and not (out / "demo.json").is_file():
-        raise FileExistsError(f"{out} holds files that are not a gush3r demo; nothing was "
-                              "written: choose an empty or new --out folder")
+    if out.is_dir():
+        names = {p.name for p in out.iterdir()}
+        if names and ("demo.json" not in names or names - DEMO_FILES):
+            shown = ", ".join(sorted(names - DEMO_FILES or names)[:4])
+            raise FileExistsError(f"{out} holds files that are not a gush3r demo ({shown}); "
+                                  "nothing was written: choose an empty or new --out folder")
 
 
 def run_demo(out: str | Path = "demo_out", settings: DemoSettings | None = None, *,
@@ -60,7 +67,7 @@ def run_demo(out: str | Path = "demo_out", settings: DemoSettings | None = None,
     ``demo.json`` holds (the settings, the timings and the reconstruction's summary)."""
     from gush3r.app.videos import label_panels, orbit_camera_at, render_frame, scene_depth
     from gush3r.data.synth import generate_sequences
-    from gush3r.io.image import save_image
+    from gush3r.io.image import load_image, save_image
     from gush3r.io.video import VideoWriter  # noqa: F401 - fail early without an encoder
     from gush3r.stream import Reconstruction
 
@@ -68,6 +75,8 @@ def run_demo(out: str | Path = "demo_out", settings: DemoSettings | None = None,
     out = Path(out)
     _check_demo_folder(out)
     out.mkdir(parents=True, exist_ok=True)
+    write_json(out / "demo.json", {"format": DEMO_FORMAT, "status": "running",
+                                   "settings": settings.__dict__})
     t0 = time.perf_counter()
     log(f"gush3r demo: generating a {settings.frames}-frame sequence with "
         f"{settings.people} people ({settings.width}x{settings.height})")
@@ -78,17 +87,16 @@ def run_demo(out: str | Path = "demo_out", settings: DemoSettings | None = None,
     synth_s = time.perf_counter() - t0
     t1 = time.perf_counter()
     rec_dir = out / "reconstruction"
-    summary = reconstruct(seq / "rgb", rec_dir, model or ReconstructSettings(),
+    model = model or ReconstructSettings()
+    if not model.images:
+        raise ValueError("the demo's picture reads the reconstruction's images/: keep "
+                         "ReconstructSettings.images on")
+    summary = reconstruct(seq / "rgb", rec_dir, model,
                           progress=progress, log=log)
     rec_s = time.perf_counter() - t1
     rec = Reconstruction.load(rec_dir)
     t = len(rec) // 2
-    from gush3r.data.video import open_frames
-    from gush3r.foundation.preprocess import prepare_frame
-
-    frame = list(open_frames(seq / "rgb", max_frames=t + 1))[t]
-    size = max(rec.camera(t).width, rec.camera(t).height)
-    image = prepare_frame(frame, size).rgb01()[0].permute(1, 2, 0)
+    image = load_image(rec_dir / "images" / f"frame_{t:06d}.jpg")  # as the network saw it
     cam = rec.camera(t)
     rgb, _ = render_frame(rec, cam, t)
     novel = orbit_camera_at(cam, 25.0, scene_depth(rec))
@@ -96,7 +104,8 @@ def run_demo(out: str | Path = "demo_out", settings: DemoSettings | None = None,
     panel = label_panels([image, rgb, novel_rgb, novel_depth],
                          [f"input, frame {t}", "reconstruction", "novel view", "depth"])
     picture = save_image(out / "demo.png", panel)
-    result = {"format": DEMO_FORMAT, "settings": settings.__dict__, "sequence": str(seq),
+    result = {"format": DEMO_FORMAT, "status": "done", "settings": settings.__dict__,
+              "sequence": str(seq),
               "seconds": {"synth": synth_s, "reconstruct": rec_s,
                           "total": time.perf_counter() - t0},
               "picture": str(picture), "reconstruction": summary}

@@ -17,39 +17,62 @@ import torch
 from gush3r.io.atomic import atomic_write_bytes
 from gush3r.stream import Reconstruction
 
-__all__ = ["OPENCV_TO_OPENGL", "body_tracks", "cameras_json", "transforms_json",
-           "write_body_tracks", "write_json"]
+__all__ = ["OPENCV_TO_OPENGL", "body_tracks", "cameras_json", "source_intrinsics",
+           "transforms_json", "write_body_tracks", "write_json"]
 
 #: c2w (OpenCV: x right, y down, z forward) @ this = c2w in OpenGL / nerfstudio axes
 #: (x right, y up, z backward)
 OPENCV_TO_OPENGL = np.diag([1.0, -1.0, -1.0, 1.0])
 
 
-def cameras_json(rec: Reconstruction, *, every: int = 1, fps: float = 30.0) -> dict:
+def source_intrinsics(K: np.ndarray, crop: dict) -> np.ndarray:
+    """The network image's ``K (3, 3)`` in the source frame's pixels, given how the network
+    image was made (``crop``: ``source_size``, ``resized_size`` as ``[W, H]`` and ``crop_box``
+    ``[left, top]``: the source resized, then cropped)."""
+    (W0, H0), (Wr, Hr), (x0, y0) = crop["source_size"], crop["resized_size"], crop["crop_box"]
+    sx, sy = Wr / W0, Hr / H0
+    out = np.array(K, dtype=np.float64)
+    out[0, 0], out[0, 2] = out[0, 0] / sx, (out[0, 2] + x0) / sx
+    out[1, 1], out[1, 2] = out[1, 1] / sy, (out[1, 2] + y0) / sy
+    return out
+
+
+def cameras_json(rec: Reconstruction, *, every: int = 1, fps: float = 30.0,
+                 crop: dict | None = None) -> dict:
     """Every frame's camera, OpenCV axes, camera-to-world, in the prior's world (which it
     anchors near the first camera).
 
     Args:
         every: the source frames between two reconstructed frames (``--every``).
         fps: the source's frame rate (for ``timestamp_s``).
+        crop: how the network image was made from a source frame (``source_size``,
+            ``resized_size``, ``crop_box``); with it each frame also gets ``K_source``, the
+            intrinsics in the source's pixels.
 
     Returns:
-        ``{"convention", "world", "frames": [{"frame", "source_index", "timestamp_s",
-        "width", "height", "fx", "fy", "cx", "cy", "K" (3x3), "c2w" (4x4)}]}``.
+        ``{"convention", "world", "network_crop", "frames": [{"frame", "source_index",
+        "timestamp_s", "width", "height", "fx", "fy", "cx", "cy", "K" (3x3), "K_source",
+        "c2w" (4x4)}]}``; ``K``, ``width`` and ``height`` are the network image's.
     """
     frames = []
     for t in range(len(rec)):
         cam = rec.camera(t)
         K = cam.K.double()
-        frames.append({
+        row = {
             "frame": t, "source_index": t * every, "timestamp_s": t * every / fps,
             "width": cam.width, "height": cam.height,
             "fx": float(K[0, 0]), "fy": float(K[1, 1]), "cx": float(K[0, 2]),
-            "cy": float(K[1, 2]), "K": K.tolist(), "c2w": cam.c2w.double().tolist()})
+            "cy": float(K[1, 2]), "K": K.tolist()}
+        if crop is not None:
+            row["K_source"] = source_intrinsics(K.numpy(), crop).tolist()
+        row["c2w"] = cam.c2w.double().tolist()
+        frames.append(row)
     return {"convention": "OpenCV: x right, y down, z forward; c2w maps camera to world "
-                          "coordinates; pixel centres at +0.5",
+                          "coordinates; pixel centres at +0.5; K is the network image's "
+                          "(the source frame resized to resized_size, then cropped at "
+                          "crop_box), K_source the same camera in the source's pixels",
             "world": "the prior's world frame (about the first frame's camera), metres at the "
-                     "prior's scale", "frames": frames}
+                     "prior's scale", "network_crop": crop, "frames": frames}
 
 
 def transforms_json(rec: Reconstruction, image_paths: list[str] | None = None) -> dict:

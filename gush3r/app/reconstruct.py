@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import glob
 import math
+import os
 import platform
 import time
 import warnings
@@ -164,24 +165,50 @@ def _load_model(settings: ReconstructSettings):
                            decoders=settings.decoders)
 
 
-def _check_resumable(out: Path, source: str | None) -> tuple[str, ReconstructSettings]:
+def _absolute(settings: ReconstructSettings) -> ReconstructSettings:
+    """The settings with their file paths made absolute (a resume from another folder reads
+    the same files)."""
+    d = asdict(settings)
+    for key in ("model", "decoders", "smplx"):
+        v = d[key]
+        if v is not None and Path(v).is_file():
+            d[key] = str(Path(v).resolve())
+    return ReconstructSettings(**d)
+
+
+#: settings a resumed run may change: they do not change what the stream computes
+RESUME_OVERRIDES = ("device", "videos", "images", "posed_ply", "orbit_frames")
+
+
+def _check_resumable(out: Path, source: str | None) -> tuple[str, ReconstructSettings, dict]:
     from gush3r.stream.reconstruction import read_manifest
 
-    if not out.is_dir():
+    if not out.exists():
         raise FileNotFoundError(f"--resume: {out} does not exist (nothing to resume)")
+    if not out.is_dir():
+        raise ValueError(f"--resume: {out} is a file, not a reconstruction folder")
     m = read_manifest(out)
     meta = m.get("meta") or {}
     if "settings" not in meta or "input" not in meta:
         raise ValueError(f"--resume: {out} was not made by gush3r reconstruct (its manifest "
                          "records no input and settings)")
-    if source is not None and Path(str(source)).resolve() != Path(meta["input"]).resolve():
+    if source is not None and os.path.abspath(str(source)) != meta["input"]:
         raise ValueError(f"--resume: {out} reconstructs {meta['input']}, not {source}")
-    return meta["input"], ReconstructSettings.from_dict(meta["settings"])
+    return meta["input"], ReconstructSettings.from_dict(meta["settings"]), meta
+
+
+def _bar(progress: bool, total: int | None, desc: str, initial: int = 0):
+    if not progress:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, initial=initial, desc=desc, unit="frame", dynamic_ncols=True,
+                leave=desc == "reconstruct")
 
 
 def reconstruct(source: str | Path | None, out: str | Path,
                 settings: ReconstructSettings | None = None, *, resume: bool = False,
-                progress: bool = True, log=print) -> dict:
+                overrides: dict | None = None, progress: bool = True, log=print) -> dict:
     """Reconstruct ``source`` into the folder ``out`` (see the module docstring).
 
     Args:
@@ -189,8 +216,9 @@ def reconstruct(source: str | Path | None, out: str | Path,
             with ``resume`` it may be None (the one recorded in ``out``).
         out: the result folder: new, empty, or a previous gush3r reconstruction (replaced).
         settings: how to run (default :class:`ReconstructSettings`); with ``resume`` the
-            recorded ones are used.
-        resume: continue the interrupted run in ``out`` from its last saved frame.
+            recorded ones are used, changed by ``overrides`` (only :data:`RESUME_OVERRIDES`).
+        resume: continue the interrupted run in ``out`` from its last saved frame (or write
+            the outputs of a stream that finished but whose outputs did not).
         progress: show a progress bar (frames/s, people, Gaussians).
         log: where notes and the outputs' list go (one line each).
 
@@ -209,27 +237,33 @@ def reconstruct(source: str | Path | None, out: str | Path,
 
     out = Path(out)
     t_start = time.perf_counter()
+    earlier_notes: list[str] = []
     if resume:
-        source, settings = _check_resumable(out, None if source is None else str(source))
+        source, settings, meta = _check_resumable(out, None if source is None else str(source))
+        bad = sorted(set(overrides or {}) - set(RESUME_OVERRIDES))
+        if bad:
+            raise ValueError(f"--resume keeps the recorded settings; it can change only "
+                             f"{', '.join('--' + k.replace('_', '-') for k in RESUME_OVERRIDES)}"
+                             f", not {', '.join('--' + k.replace('_', '-') for k in bad)}")
+        settings = ReconstructSettings.from_dict({**asdict(settings), **(overrides or {})})
+        earlier_notes = list(meta.get("notes") or [])
     elif source is None:
         raise ValueError("reconstruct: give the input video, image folder or glob")
-    settings = settings or ReconstructSettings()
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always", TruncatedVideoWarning)
-        frames = open_source(source, settings)
+    settings = _absolute(settings or ReconstructSettings())
+    frames = open_source(source, settings)
     if not resume:
         check_writable(out)
-    notes = [str(w.message) for w in caught if issubclass(w.category, TruncatedVideoWarning)]
-    notes += _input_notes(frames, settings.size)
-    for n in notes:
+    notes = earlier_notes or _input_notes(frames, settings.size)
+    for n in notes if not earlier_notes else []:
         log(f"note: {n}")
     t0 = time.perf_counter()
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         model = _load_model(settings)
     for w in caught:
-        notes.append(str(w.message))
-        log(f"note: {w.message}")
+        if str(w.message) not in notes:
+            notes.append(str(w.message))
+            log(f"note: {w.message}")
     load_s = time.perf_counter() - t0
     prior = _TimedPrior(model.foundation)
     if resume:
@@ -238,28 +272,29 @@ def reconstruct(source: str | Path | None, out: str | Path,
                                                model.body_model, save_every=settings.save_every,
                                                posed_ply=settings.posed_ply)
         if stream.reconstruction.complete:
-            log(f"{out} is complete ({len(stream.reconstruction)} frames): nothing to resume")
-            return _read_summary(out)
+            summary = _read_summary(out)
+            if summary.get("complete"):
+                log(f"{out} is complete ({len(stream.reconstruction)} frames): nothing to "
+                    "resume")
+                return summary
+            log(f"{out}: the stream is complete ({len(stream.reconstruction)} frames); "
+                "writing its outputs")
+            timing = {"load_s": load_s, "stream_s": 0.0, "prior_s": 0.0, "frames_this_run": 0}
+            return _write_outputs(stream, out, frames, settings, notes, timing, complete=True,
+                                  t_start=t_start, error=None, log=log, progress=progress)
     else:
         stream = StreamingReconstructor(prior, model.scene_decoder, model.human_decoder,
                                         model.config, model.body_model, out=out,
                                         save_every=settings.save_every,
                                         posed_ply=settings.posed_ply)
     rec = stream.reconstruction
-    rec.meta = {"input": str(Path(str(source)).resolve()) if Path(str(source)).exists()
-                else str(source), "settings": asdict(settings), "fps": frames.fps}
+    rec.meta = {"input": os.path.abspath(str(source)), "settings": asdict(settings),
+                "fps": frames.fps, "notes": notes}
     done_before = len(rec)
-    total = frames.num_frames
-    bar = None
-    if progress:
-        from tqdm import tqdm
-        bar = tqdm(total=total, initial=done_before, desc="reconstruct", unit="frame",
-                   dynamic_ncols=True)
-    people: list[int] = []
+    bar = _bar(progress, frames.num_frames, "reconstruct", done_before)
     t_stream = time.perf_counter()
 
     def step_done(result) -> None:
-        people.append(len(result.track_ids))
         if bar is not None:
             bar.update(1)
             bar.set_postfix(people=len(result.track_ids), tracks=len(rec.tracks),
@@ -281,32 +316,28 @@ def reconstruct(source: str | Path | None, out: str | Path,
             log(f"note: {w.message}")
         else:
             warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
-    stream_s = time.perf_counter() - t_stream
-    new_frames = len(rec) - done_before
-    timing = {"load_s": load_s, "stream_s": stream_s, "prior_s": prior.seconds,
-              "frames_this_run": new_frames}
+    timing = {"load_s": load_s, "stream_s": time.perf_counter() - t_stream,
+              "prior_s": prior.seconds, "frames_this_run": len(rec) - done_before}
     if len(rec) == 0:
         if error is not None:
             raise error
         raise ValueError(f"{source}: no frame could be reconstructed")
-    if not people or max(people) == 0:
-        if done_before == 0:
-            notes.append("no people were detected: the result holds the scene only")
-            log(f"note: {notes[-1]}")
-    complete = error is None
-    if not complete:
-        # what was saved by run(): the frames done so far, marked incomplete
-        _write_outputs(stream, out, frames, settings, notes, timing, people, complete=False,
+    if not rec.tracks:
+        notes.append("no people were detected: the result holds the scene only")
+        log(f"note: {notes[-1]}")
+    if error is not None:
+        # run() saved the frames done so far, marked incomplete: describe them
+        _write_outputs(stream, out, frames, settings, notes, timing, complete=False,
                        t_start=t_start, error=error, log=None)
-        kept = f"the {len(rec)} frames before it are saved in {out} (incomplete); " \
-               f"`gush3r reconstruct --resume --out {out}` continues"
+        kept = (f"the {len(rec)} frames before it are saved in {out} (incomplete); "
+                f"`gush3r reconstruct --resume --out {out}` continues from frame {len(rec)}")
         if isinstance(error, KeyboardInterrupt):
             log(f"interrupted: {kept}")
             raise error
-        if isinstance(error, (ValueError, FileNotFoundError, OSError)):
-            raise type(error)(f"{error}; {kept}") from None
+        if isinstance(error, (ValueError, OSError)):
+            raise ValueError(f"{error}; {kept} once that is fixed") from None
         raise error
-    return _write_outputs(stream, out, frames, settings, notes, timing, people, complete=True,
+    return _write_outputs(stream, out, frames, settings, notes, timing, complete=True,
                           t_start=t_start, error=None, log=log, progress=progress)
 
 
@@ -314,41 +345,103 @@ def _read_summary(out: Path) -> dict:
     from gush3r.io.jsonfile import read_json
 
     p = out / "summary.json"
-    return read_json(p) if p.is_file() else {}
+    try:
+        return read_json(p) if p.is_file() else {}
+    except ValueError:
+        return {}
 
 
 def _network_images(stream, frames: FrameSource, n: int):
     """The first ``n`` frames of ``frames`` as the network saw them: ``(H, W, 3)``."""
+    from gush3r.data.video import TruncatedVideoWarning
+
     prior = stream.prior
-    for t, frame in enumerate(frames):
-        if t >= n:
-            return
-        yield prior.prepare(frame).rgb01()[0].permute(1, 2, 0).cpu()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", TruncatedVideoWarning)  # said by the first pass
+        for t, frame in enumerate(frames):
+            if t >= n:
+                return
+            yield prior.prepare(frame).rgb01()[0].permute(1, 2, 0).cpu()
+
+
+def _network_crop(stream, frames: FrameSource) -> dict | None:
+    """How the network image is made from a source frame (from the first frame)."""
+    from gush3r.data.video import TruncatedVideoWarning
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", TruncatedVideoWarning)
+            first = next(iter(frames))
+        prep = stream.prior.prepare(first)
+    except (ValueError, OSError, StopIteration):
+        return None
+    (H0, W0), (Hr, Wr) = prep.source_size, prep.resized_size
+    return {"source_size": [W0, H0], "resized_size": [Wr, Hr],
+            "crop_box": list(prep.crop_box)}
+
+
+def _people_stats(rec) -> dict:
+    counts = [len(rec.frame(t).humans) for t in range(len(rec))]
+    return {"tracks": len(rec.tracks), "max_per_frame": max(counts, default=0),
+            "mean_per_frame": sum(counts) / max(len(counts), 1)}
 
 
 def _write_outputs(stream, out: Path, frames: FrameSource, settings: ReconstructSettings,
-                   notes: list[str], timing: dict, people: list[int], *, complete: bool,
-                   t_start: float, error: BaseException | None, log, progress: bool = False
-                   ) -> dict:
+                   notes: list[str], timing: dict, *, complete: bool, t_start: float,
+                   error: BaseException | None, log, progress: bool = False) -> dict:
+    """Everything beside the reconstruction: the cheap files first (cameras, bodies and a
+    summary that says the outputs are being written), then the frames and videos, then the
+    final summary; an interruption in between leaves ``complete: false`` (``--resume``
+    writes them again)."""
     from gush3r.app.exports import cameras_json, transforms_json, write_body_tracks, write_json
     from gush3r.app.videos import write_orbit_video, write_render_input_video
     from gush3r.io.image import save_image
 
     rec = stream.reconstruction
     T = len(rec)
-    written: list[Path] = []
-    t0 = time.perf_counter()
-    image_paths = None
     fps = frames.fps / settings.every
-    if complete and (settings.images or settings.videos):
-        images_dir = out / "images"
-        images_dir.mkdir(exist_ok=True)
-        image_paths = [] if settings.images else None
-        bar = None
-        if progress:
-            from tqdm import tqdm
-            bar = tqdm(total=T, desc="render_input.mp4" if settings.videos else "images",
-                       unit="frame", leave=False)
+    t0 = time.perf_counter()
+    written: list[Path] = [write_json(out / "cameras.json", cameras_json(
+        rec, every=settings.every, fps=frames.fps, crop=_network_crop(stream, frames)))]
+    written.append(write_json(out / "transforms.json", transforms_json(rec)))
+    written += write_body_tracks(rec, out)
+
+    def summary(done: bool, err: str | None, outputs_s: float) -> dict:
+        n_new = max(timing["frames_this_run"], 1)
+        stream_s, prior_s = max(timing["stream_s"], 1e-9), timing["prior_s"]
+        return {
+            "format": SUMMARY_FORMAT, "complete": done, "error": err,
+            "input": {"path": rec.meta.get("input"), "kind": frames.kind, "fps": frames.fps,
+                      "width": frames.source_width, "height": frames.source_height,
+                      "source_frames": frames.source_num_frames},
+            "frames": T, "network_size": [rec.camera(0).width, rec.camera(0).height],
+            "fps": {"total": timing["frames_this_run"] / stream_s,
+                    "prior": n_new / max(prior_s, 1e-9),
+                    "decoders_and_map": n_new / max(stream_s - prior_s, 1e-9)},
+            "frames_this_run": timing["frames_this_run"],
+            "seconds": {"model_load": timing["load_s"], "stream": timing["stream_s"],
+                        "prior": prior_s, "outputs": outputs_s,
+                        "total": time.perf_counter() - t_start},
+            "scene_gaussians": rec.scene_gaussians().num, "people": _people_stats(rec),
+            "settings": asdict(settings), "notes": notes,
+            "versions": {"gush3r": __version__, "torch": torch.__version__,
+                         "python": platform.python_version()},
+            "threads": torch.get_num_threads(),
+            "outputs": sorted({str(p.relative_to(out)) for p in written}
+                              | {"manifest.json", "scene.ply"}),
+        }
+
+    if not complete:
+        result = summary(False, str(error) or type(error).__name__, 0.0)
+        write_json(out / "summary.json", result)
+        return result
+    write_json(out / "summary.json", summary(False, "the outputs are being written", 0.0))
+    image_paths = None
+    if settings.images or settings.videos:
+        if settings.images:
+            (out / "images").mkdir(exist_ok=True)
+        image_paths = []
+        bar = _bar(progress, T, "render_input.mp4" if settings.videos else "images")
 
         def inputs():
             for t, image in enumerate(_network_images(stream, frames, T)):
@@ -369,64 +462,30 @@ def _write_outputs(stream, out: Path, frames: FrameSource, settings: Reconstruct
                 pass
         if bar is not None:
             bar.close()
-        if not settings.images:
-            images_dir.rmdir()
-        elif len(image_paths) != T:
-            image_paths = None
-        else:
-            written.append(images_dir)
-    if complete and settings.videos:
+        if settings.images and len(image_paths) == T:
+            written.append(out / "images")
+            written.append(write_json(out / "transforms.json",
+                                      transforms_json(rec, image_paths)))
+    if settings.videos:
         n = settings.orbit_frames or max(T, 24)
-        bar = None
-        if progress:
-            from tqdm import tqdm
-            bar = tqdm(total=n, desc="orbit.mp4", unit="frame", leave=False)
+        bar = _bar(progress, n, "orbit.mp4")
         write_orbit_video(rec, out / "orbit.mp4", max(fps, 1.0), n,
                           progress=None if bar is None else lambda _: bar.update(1))
         if bar is not None:
             bar.close()
         written.append(out / "orbit.mp4")
-    outputs_s = time.perf_counter() - t0
-    written.append(write_json(out / "cameras.json",
-                              cameras_json(rec, every=settings.every, fps=frames.fps)))
-    written.append(write_json(out / "transforms.json", transforms_json(rec, image_paths)))
-    written += write_body_tracks(rec, out)
-    n_new = max(timing["frames_this_run"], 1)
-    stream_s = max(timing["stream_s"], 1e-9)
-    prior_s = timing["prior_s"]
-    summary = {
-        "format": SUMMARY_FORMAT, "complete": complete,
-        "error": None if error is None else (str(error) or type(error).__name__),
-        "input": {"path": rec.meta.get("input"), "kind": frames.kind, "fps": frames.fps,
-                  "width": frames.source_width, "height": frames.source_height,
-                  "source_frames": frames.source_num_frames},
-        "frames": T, "network_size": [rec.camera(0).width, rec.camera(0).height] if T else None,
-        "fps": {"total": timing["frames_this_run"] / stream_s,
-                "prior": n_new / max(prior_s, 1e-9),
-                "decoders_and_map": n_new / max(stream_s - prior_s, 1e-9)},
-        "seconds": {"model_load": timing["load_s"], "stream": stream_s, "prior": prior_s,
-                    "outputs": outputs_s, "total": time.perf_counter() - t_start},
-        "scene_gaussians": rec.scene_gaussians().num,
-        "people": {"tracks": len(rec.tracks), "max_per_frame": max(people, default=0),
-                   "mean_per_frame": sum(people) / max(len(people), 1)},
-        "settings": asdict(settings), "notes": notes,
-        "versions": {"gush3r": __version__, "torch": torch.__version__,
-                     "python": platform.python_version()},
-        "threads": torch.get_num_threads(),
-        "outputs": sorted(str(p.relative_to(out)) for p in written) + ["manifest.json",
-                                                                       "scene.ply"],
-    }
-    write_json(out / "summary.json", summary)
+    result = summary(True, None, time.perf_counter() - t0)
+    write_json(out / "summary.json", result)
     if log is not None:
-        f = summary["fps"]
-        log(f"gush3r reconstruct: {T} frames, {summary['scene_gaussians']} scene Gaussians, "
+        f = result["fps"]
+        log(f"gush3r reconstruct: {T} frames, {result['scene_gaussians']} scene Gaussians, "
             f"{len(rec.tracks)} people tracked; {f['total']:.2f} frames/s (prior "
             f"{f['prior']:.2f}, decoders and map {f['decoders_and_map']:.2f}) -> {out}")
         for name in ("scene.ply", "humans", "cameras.json", "transforms.json",
                      "render_input.mp4", "orbit.mp4", "summary.json"):
             if (out / name).exists():
                 log(f"  {out / name}")
-    return summary
+    return result
 
 
 def summary_line(summary: dict) -> str:

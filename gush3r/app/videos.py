@@ -25,10 +25,11 @@ def render_frame(rec: Reconstruction, camera: Camera, t: int,
                  background: tuple[float, float, float] = (0.0, 0.0, 0.0)
                  ) -> tuple[Tensor, Tensor]:
     """The reconstruction at frame ``t`` (scene and the people seen then) seen by ``camera``:
-    ``(rgb (H, W, 3), depth image (H, W, 3))`` in [0, 1]."""
+    ``(rgb (H, W, 3), depth image (H, W, 3))`` in [0, 1], on the CPU."""
     with torch.no_grad():
         out = rec.render(camera, t, background=torch.tensor(background))
-    return out.rgb.clamp(0, 1), depth_to_image(out.depth, out.alpha)
+    rgb, depth, alpha = out.rgb.cpu(), out.depth.cpu(), out.alpha.cpu()
+    return rgb.clamp(0, 1), depth_to_image(depth, alpha)
 
 
 def label_panels(images: list[Tensor], labels: list[str]) -> np.ndarray:

@@ -45,18 +45,32 @@ def reconstruct(
         help="write render_input.mp4 and orbit.mp4")] = True,
     save_every: Annotated[int, typer.Option(
         min=1, metavar="N", help="save every N frames (what an interrupted run keeps)")] = 25,
+    orbit_frames: Annotated[int, typer.Option(
+        min=0, metavar="N", help="frames of orbit.mp4 (0: as many as reconstructed, at "
+                                 "least 24)")] = 0,
     resume: Annotated[bool, typer.Option(
-        help="continue the interrupted run in --out from its last saved frame")] = False,
+        help="continue the interrupted run in --out from its last saved frame, with its "
+             "recorded settings (--device, --videos, --images, --posed-ply and "
+             "--orbit-frames may change)")] = False,
     progress: Annotated[bool, typer.Option(help="show a progress bar")] = True,
 ) -> int:
+    from dataclasses import asdict
+
     from gush3r.app import ReconstructSettings
     from gush3r.app import reconstruct as run
 
-    settings = None if resume else ReconstructSettings(
+    given = ReconstructSettings(
         model=model, decoders=decoders, body=BodyModelName(body).value, smplx=smplx,
         device=Device(device).value, size=size, every=every, max_frames=max_frames,
-        posed_ply=posed_ply, save_every=save_every, images=images, videos=videos)
-    if not resume and source is None:
+        posed_ply=posed_ply, save_every=save_every, images=images, videos=videos,
+        orbit_frames=orbit_frames)
+    if resume:
+        # the options given on the command line (those that differ from the defaults)
+        defaults = asdict(ReconstructSettings())
+        changed = {k: v for k, v in asdict(given).items() if v != defaults[k]}
+        run(source, out, resume=True, overrides=changed, progress=progress)
+        return 0
+    if source is None:
         raise ValueError("give the INPUT video, image folder or glob")
-    run(source, out, settings, resume=resume, progress=progress)
+    run(source, out, given, progress=progress)
     return 0

@@ -225,10 +225,7 @@ def _image_array(im) -> np.ndarray:
     would clip those to 255: a 16-bit PNG would read almost white)."""
     if im.mode in _DEEP_GREY:
         a = np.asarray(im, dtype=np.float32)
-        white = _DEEP_GREY[im.mode]
-        if im.mode == "I" and a.size and a.max() <= 255.0 and im.format != "PNG":
-            white = 255.0
-        grey = np.clip(a / white, 0.0, 1.0)
+        grey = np.clip(a / _DEEP_GREY[im.mode], 0.0, 1.0)  # one scale per mode: no flicker
         return np.repeat(grey[..., None], 3, axis=2)
     return np.asarray(im.convert("RGB"))
 
@@ -241,6 +238,8 @@ def _read_image(path: Path) -> np.ndarray:
             return _image_array(im)
     except FileNotFoundError:
         raise FileNotFoundError(f"{path} does not exist") from None
+    except Image.DecompressionBombError as exc:
+        raise ValueError(f"{path}: the image is too large to read safely ({exc})") from None
     except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as exc:
         raise ValueError(f"{path}: cannot read the image ({exc})") from None
 
@@ -288,6 +287,11 @@ def mp4_truncation(path: Path) -> str | None:
     return None
 
 
+def _truncated(path: Path, why: str) -> str:
+    return (f"{path}: the video is truncated ({why}): an unfinished download or recording? "
+            "No frame can be read from it")
+
+
 def _open_container(path: Path):
     import av
 
@@ -298,8 +302,7 @@ def _open_container(path: Path):
     except (av.FFmpegError, UnicodeDecodeError, EOFError) as exc:
         why = mp4_truncation(path)
         if why is not None:
-            raise ValueError(f"{path}: the video is truncated ({why}): an unfinished download "
-                             "or recording? Nothing can be read from it") from None
+            raise ValueError(_truncated(path, why)) from None
         raise ValueError(
             f"{path}: cannot open as a video ({exc}); supported: "
             f"{', '.join(VIDEO_EXTENSIONS)} via FFmpeg, or a folder of images"
@@ -327,13 +330,11 @@ def _probe_video(path: Path
             first = next(iter(container.decode(stream)), None)
         except (av.FFmpegError, EOFError) as exc:
             if why is not None:
-                raise ValueError(f"{path}: the video is truncated ({why}) and no frame can be "
-                                 "decoded") from None
+                raise ValueError(_truncated(path, why)) from None
             raise ValueError(f"{path}: cannot decode the video ({exc})") from None
         if first is None:
             if why is not None:
-                raise ValueError(f"{path}: the video is truncated ({why}) and no frame can be "
-                                 "decoded")
+                raise ValueError(_truncated(path, why))
             raise ValueError(f"{path}: the video has no decodable frames")
         rotation = float(getattr(first, "rotation", 0) or 0)
         w, h = first.width, first.height

@@ -56,7 +56,7 @@ def depth_to_image(depth: Tensor, alpha: Tensor | None = None) -> Tensor:
     """(H,W) depth -> (H,W,3) grey image, near bright, far dark; empty pixels black.
     Normalised by the 2nd and 98th percentiles of the covered pixels."""
     covered = depth > 0 if alpha is None else alpha > 0.5
-    out = torch.zeros(*depth.shape, 3)
+    out = torch.zeros(*depth.shape, 3, device=depth.device)
     if covered.any():
         d = depth[covered].float()
         lo, hi = torch.quantile(d, 0.02), torch.quantile(d, 0.98)

@@ -216,7 +216,11 @@ class ReconstructionViewer:
     def set_time(self, t: int) -> None:
         """Show frame ``t``: its people posed, and (when following) its input camera."""
         t = int(min(max(t, 0), self.num_frames - 1))
+        # one lock for every reader of the reconstruction (the player thread, GUI callbacks):
+        # re-entrant, since setting the slider calls its callback in this thread
         with self._lock:
+            if self.server is None or self._stop.is_set():
+                return
             self.t = t
             posed = self.rec.humans_at(t)
             for tid in self.rec.tracks:
@@ -229,10 +233,10 @@ class ReconstructionViewer:
                 elif handle is not None:
                     handle.remove()
             self.status.content = self._status_text()
-        if int(self.slider.value) != t:
-            self.slider.value = t
-        if self.follow.value:
-            self._follow_all()
+            if int(self.slider.value) != t:
+                self.slider.value = t
+            if self.follow.value:
+                self._follow_all()
 
     def _refresh_track(self, tid: int) -> None:
         h = self._humans.get(tid)
@@ -240,13 +244,16 @@ class ReconstructionViewer:
             h.visible = bool(self._track_boxes[tid].value)
 
     def _follow_all(self) -> None:
-        cam = self.rec.camera(self.t)
-        c2w = cam.c2w.double().numpy()
-        for client in self.server.get_clients().values():
-            with client.atomic():
-                client.camera.wxyz = _wxyz(c2w[:3, :3])
-                client.camera.position = tuple(c2w[:3, 3])
-                client.camera.fov = self._fov(cam)
+        with self._lock:
+            if self.server is None:
+                return
+            cam = self.rec.camera(self.t)
+            c2w = cam.c2w.double().numpy()
+            for client in self.server.get_clients().values():
+                with client.atomic():
+                    client.camera.wxyz = _wxyz(c2w[:3, :3])
+                    client.camera.position = tuple(c2w[:3, 3])
+                    client.camera.fov = self._fov(cam)
 
     def _play_loop(self) -> None:
         while not self._stop.is_set():
@@ -286,7 +293,12 @@ class ReconstructionViewer:
             self.stop()
 
     def stop(self) -> None:
+        """Stop the player, then the server (safe to call twice)."""
         self._stop.set()
-        if self.server is not None:
-            self.server.stop()
-            self.server = None
+        player = getattr(self, "_player", None)
+        if player is not None and player is not threading.current_thread():
+            player.join(timeout=10)
+        with self._lock:
+            if self.server is not None:
+                self.server.stop()
+                self.server = None
