@@ -292,6 +292,44 @@ def stream_memory(name: str, n: int, device: torch.device, humans: int) -> list[
     return rows
 
 
+def bench_precision(name: str, args, device: torch.device) -> dict:
+    """float32 against bfloat16 autocast on one model: the two alternate frame by frame from
+    the same state (a shared machine's drifts hit both alike); also how far bf16's depth and
+    camera move from float32's, and whether the people found agree."""
+    from dataclasses import replace
+
+    hw = SIZES.get(name, DEFAULT_SIZE)
+    model = Human3R.from_preset(name, StreamConfig(image_size=PRESET_IMAGE_SIZE.get(name,
+                                                                                   max(hw))))
+    model = model.to(device)
+    if args.humans >= 0:
+        inject_humans(model, args.humans)
+    prepared = [model.prepare(f) for f in frames(args.frames + 1, hw)]
+    streams = {p: replace(model.stream, precision=p) for p in ("fp32", "bf16")}
+    states = {p: model.init_state() for p in streams}
+    times: dict[str, list[float]] = {p: [] for p in streams}
+    depth_diff, cam_diff, same_people = [], [], 0
+    for i, frame in enumerate(prepared):
+        out = {}
+        for p, sc in streams.items():
+            model.stream = sc
+            (step_s, prior, states[p]) = time_steps(model, [frame], states[p], device)
+            out[p] = prior
+            if i:  # the first frame warms up
+                times[p] += step_s
+        a, b = out["fp32"], out["bf16"]
+        za, zb = a.pts_self[..., 2], b.pts_self[..., 2]
+        depth_diff.append(float(((za - zb).abs() / za.abs().clamp_min(1e-3)).median()))
+        cam_diff.append(float((a.c2w - b.c2w)[0, :3, 3].norm()))
+        same_people += int(len(a.humans) == len(b.humans))
+    model.stream = streams["fp32"]
+    fp32, bf16 = statistics.median(times["fp32"]), statistics.median(times["bf16"])
+    return {"preset": name, "size": f"{hw[1]}x{hw[0]}", "fp32_s": fp32, "bf16_s": bf16,
+            "speedup": fp32 / bf16, "depth_rel_diff": statistics.median(depth_diff),
+            "camera_diff_m": max(cam_diff), "same_people_frames": same_people,
+            "frames": len(prepared)}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--presets", nargs="+", default=["tiny", "672S"])
@@ -307,6 +345,8 @@ def main(argv=None) -> int:
     ap.add_argument("--json", type=Path, default=None, help="also write the results here")
     ap.add_argument("--no-baseline", dest="baseline", action="store_false",
                     help="skip the upstream-style timing")
+    ap.add_argument("--precision", action="store_true",
+                    help="only compare float32 with bfloat16 autocast (gush3r.precision)")
     ap.add_argument("--no-malloc-tuning", dest="malloc", action="store_false",
                     help="leave glibc malloc's defaults (see gush3r.allocator)")
     args = ap.parse_args(argv)
@@ -321,6 +361,22 @@ def main(argv=None) -> int:
     print(f"device {device}, {torch.get_num_threads()} threads, float32 matmul "
           f"{rate / 1e9:.0f} GFLOP/s ({args.gemm}^3, measured now), glibc malloc tuning "
           f"{'on' if tuned else 'off'}\n")
+    if args.precision:
+        from gush3r.precision import fast_bf16
+
+        print(f"fast bf16 on {device}: {fast_bf16(device)}\n")
+        with torch.no_grad():
+            rows = [bench_precision(name, args, device) for name in args.presets]
+        print("| preset | input | fp32 s/frame | bf16 s/frame | speed-up | median relative "
+              "depth change | largest camera change (m) | frames with the same people |")
+        print("|---|---|---|---|---|---|---|---|")
+        for r in rows:
+            print(f"| {r['preset']} | {r['size']} | {r['fp32_s']:.3f} | {r['bf16_s']:.3f} | "
+                  f"{r['speedup']:.2f} | {r['depth_rel_diff']:.4f} | {r['camera_diff_m']:.4f} | "
+                  f"{r['same_people_frames']}/{r['frames']} |")
+        if args.json:
+            args.json.write_text(json.dumps({"precision": rows}, indent=1))
+        return 0
     results = []
     with torch.no_grad():
         for name in args.presets:

@@ -19,7 +19,7 @@ from pathlib import Path
 #: below. The package root re-exports ``Camera`` and ``Gaussians`` (floor 1); ``__main__`` runs
 #: the command line.
 FLOORS: dict[str, int] = {
-    **dict.fromkeys(("gaussians", "camera", "io", "render", "sh", "rotation", "cache",
+    **dict.fromkeys(("gaussians", "camera", "io", "render", "sh", "rotation", "cache", "precision",
                      "allocator", "procedural"), 1),
     **dict.fromkeys(("body", "data"), 2),
     "foundation": 3,

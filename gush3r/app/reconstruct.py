@@ -60,6 +60,8 @@ class ReconstructSettings:
         images: save the frames as the network saw them (``images/``, for nerfstudio).
         videos: write ``render_input.mp4`` and ``orbit.mp4``.
         orbit_frames: frames of ``orbit.mp4`` (0: as many as reconstructed, at least 24).
+        precision: ``"fp32"`` or ``"bf16"`` (bfloat16 autocast in the prior and decoders:
+            2.6x faster for 672S on AMX CPUs, no faster for tiny; docs/performance.md).
     """
 
     model: str = "tiny"
@@ -75,6 +77,7 @@ class ReconstructSettings:
     images: bool = True
     videos: bool = True
     orbit_frames: int = 0
+    precision: str = "fp32"
 
     def __post_init__(self) -> None:
         for name in ("every", "save_every"):
@@ -95,6 +98,8 @@ class ReconstructSettings:
         if self.device == "cuda" and not torch.cuda.is_available():
             raise ValueError("--device cuda: no CUDA device is available to this torch "
                              f"({torch.__version__})")
+        if self.precision not in ("fp32", "bf16"):
+            raise ValueError(f"--precision must be fp32 or bf16, got {self.precision!r}")
         if self.orbit_frames < 0:
             raise ValueError(f"--orbit-frames must be >= 0, got {self.orbit_frames}")
 
@@ -162,7 +167,7 @@ def _load_model(settings: ReconstructSettings):
                       "scene|human --prior MODEL` and pass --decoders", stacklevel=3)
     return load_eval_model(settings.model, body=settings.body, smplx=settings.smplx,
                            device=settings.device, image_size=settings.size,
-                           decoders=settings.decoders)
+                           decoders=settings.decoders, precision=settings.precision)
 
 
 def _absolute(settings: ReconstructSettings) -> ReconstructSettings:
@@ -177,7 +182,7 @@ def _absolute(settings: ReconstructSettings) -> ReconstructSettings:
 
 
 #: settings a resumed run may change: they do not change what the stream computes
-RESUME_OVERRIDES = ("device", "videos", "images", "posed_ply", "orbit_frames")
+RESUME_OVERRIDES = ("device", "precision", "videos", "images", "posed_ply", "orbit_frames")
 
 
 def _check_resumable(out: Path, source: str | None) -> tuple[str, ReconstructSettings, dict]:

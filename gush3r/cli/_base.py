@@ -107,6 +107,11 @@ class Device(str, Enum):
     cuda = "cuda"
 
 
+class Precision(str, Enum):
+    fp32 = "fp32"
+    bf16 = "bf16"
+
+
 SizeOption = Annotated[str, typer.Option(parser=parse_size, metavar="WxH", help="image size WxH")]
 
 

@@ -13,6 +13,7 @@ import typer
 from gush3r.cli._base import (
     BodyModelName,
     Device,
+    Precision,
     cli_command,
 )
 
@@ -94,6 +95,8 @@ def evaluate(
         min=32, help="network image long side (default: the preset's)")] = None,
     device: Annotated[Device, typer.Option(help="cpu or cuda")] = Device.cpu,
     seed: Annotated[int, typer.Option(help="seed of any random initialisation")] = 0,
+    precision: Annotated[Precision, typer.Option(
+        help="fp32, or bf16 (bfloat16 autocast in the prior and decoders)")] = Precision.fp32,
 ) -> int:
     import json
 
@@ -127,6 +130,7 @@ def evaluate(
         m = load_eval_model(model, oracle=oracle, body=BodyModelName(body_model).value,
                             smplx=smplx, device=Device(device).value, seed=seed,
                             image_size=image_size, pretrained=not random_weights,
+                            precision=Precision(precision).value,
                             decoders=decoders)
         bar = tqdm(seqs, desc=f"{proto}: {m.name}", unit="seq")
         if proto == "nvs":

@@ -6,7 +6,7 @@ from typing import Annotated
 
 import typer
 
-from gush3r.cli._base import BodyModelName, Device, cli_command
+from gush3r.cli._base import BodyModelName, Device, Precision, cli_command
 
 
 @cli_command("reconstruct", help="reconstruct a video (any FFmpeg format), an image folder or "
@@ -45,13 +45,16 @@ def reconstruct(
         help="write render_input.mp4 and orbit.mp4")] = True,
     save_every: Annotated[int, typer.Option(
         min=1, metavar="N", help="save every N frames (what an interrupted run keeps)")] = 25,
+    precision: Annotated[Precision, typer.Option(
+        help="fp32, or bf16: bfloat16 matrix products in the prior and decoders (2.6x faster "
+             "for 672S on CPUs with AMX; no faster for tiny)")] = Precision.fp32,
     orbit_frames: Annotated[int, typer.Option(
         min=0, metavar="N", help="frames of orbit.mp4 (0: as many as reconstructed, at "
                                  "least 24)")] = 0,
     resume: Annotated[bool, typer.Option(
         help="continue the interrupted run in --out from its last saved frame, with its "
-             "recorded settings (--device, --videos, --images, --posed-ply and "
-             "--orbit-frames may change)")] = False,
+             "recorded settings (--device, --precision, --videos, --images, --posed-ply "
+             "and --orbit-frames may change)")] = False,
     progress: Annotated[bool, typer.Option(help="show a progress bar")] = True,
 ) -> int:
     from dataclasses import asdict
@@ -63,7 +66,7 @@ def reconstruct(
         model=model, decoders=decoders, body=BodyModelName(body).value, smplx=smplx,
         device=Device(device).value, size=size, every=every, max_frames=max_frames,
         posed_ply=posed_ply, save_every=save_every, images=images, videos=videos,
-        orbit_frames=orbit_frames)
+        orbit_frames=orbit_frames, precision=Precision(precision).value)
     if resume:
         # the options given on the command line (those that differ from the defaults)
         defaults = asdict(ReconstructSettings())

@@ -69,6 +69,14 @@ class GaussianAdapter(torch.nn.Module):
         """
         if raw.shape[-1] != self.channels:
             raise ValueError(f"expected {self.channels} raw channels, got {raw.shape[-1]}")
+        with torch.autocast(raw.device.type if raw.device.type in ("cpu", "cuda") else "cpu",
+                            enabled=False):
+            return self._activate(raw.float() if raw.dtype == torch.bfloat16 else raw, unit)
+
+    def _activate(self, raw: Tensor, unit: Tensor | float
+                  ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        # the Gaussians' attributes are never bf16: a network run under bf16 autocast hands
+        # its raw outputs over here and they are activated in float32
         r = self.ranges
         op = torch.sigmoid(raw[..., 0] + r.opacity_bias)
         quat = F.normalize(raw[..., 1:5] + self._quat_bias.to(raw), dim=-1)

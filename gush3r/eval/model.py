@@ -125,7 +125,7 @@ class EvalModel:
 def load_eval_model(model: str = "tiny", *, oracle: bool = False, body: str = "anny",
                     smplx: str | None = None, device: str = "cpu", seed: int = 0,
                     image_size: int | None = None, pretrained: bool = True,
-                    decoders: str | None = None) -> EvalModel:
+                    decoders: str | None = None, precision: str = "fp32") -> EvalModel:
     """Build an :class:`EvalModel` from a command-line style description.
 
     Args:
@@ -141,6 +141,8 @@ def load_eval_model(model: str = "tiny", *, oracle: bool = False, body: str = "a
             (False: random).
         decoders: a decoders file (``gush3r train export``) instead of the shipped one; its
             reconstructor settings (the confidence threshold) come with it.
+        precision: ``"fp32"`` or ``"bf16"`` (bfloat16 autocast in the prior and the
+            decoders, :mod:`gush3r.precision`).
     """
     from gush3r.foundation import Human3R, StreamConfig
     from gush3r.foundation.human3r import shipped_pretrained
@@ -157,6 +159,11 @@ def load_eval_model(model: str = "tiny", *, oracle: bool = False, body: str = "a
         body_model = SMPLXBody(smplx)
     else:
         raise ValueError(f"body must be 'anny' or 'smplx', got {body!r}")
+    from dataclasses import replace
+
+    from gush3r.precision import check_precision
+
+    check_precision(precision)
     stream = None if image_size is None else StreamConfig(image_size=image_size)
     if model in PRESETS and pretrained and model in shipped_pretrained():
         foundation = Human3R.from_pretrained(model, stream, body_model=body_model)
@@ -172,6 +179,7 @@ def load_eval_model(model: str = "tiny", *, oracle: bool = False, body: str = "a
         foundation = Human3R.from_official(path, stream, body_model=body_model)
         label = path.stem
     foundation = foundation.to(device).eval()
+    foundation.stream = replace(foundation.stream, precision=precision)
     from gush3r.decoders.weights import load_decoders, shipped_decoders_path
     from gush3r.stream.reconstructor import reconstructor_config_from_dict
 
@@ -188,5 +196,8 @@ def load_eval_model(model: str = "tiny", *, oracle: bool = False, body: str = "a
         hd = HumanGaussianDecoder(HumanDecoderConfig.for_foundation(foundation.cfg))
         sd, hd = sd.to(device).eval(), hd.to(device).eval()
         label += ", random decoders"
+    config = replace(config, precision=precision)
+    if precision != "fp32":
+        label += f", {precision}"
     name = f"gush3r {label}" + (" + GT prior" if oracle else "")
     return EvalModel(foundation, sd, hd, body_model, oracle=oracle, config=config, name=name)

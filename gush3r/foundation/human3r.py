@@ -30,6 +30,7 @@ from gush3r.foundation.heads.activations import pose_to_c2w
 from gush3r.foundation.model import Human3RNet, NetOutputs
 from gush3r.foundation.preprocess import PreparedFrame, mhmr_mask_to_image, prepare_frame
 from gush3r.foundation.prior import HumanPriors, PriorFrame
+from gush3r.precision import autocast, check_precision, to_float32
 
 
 @dataclass(frozen=True)
@@ -48,6 +49,9 @@ class StreamConfig:
         max_kept_tracks: most human tokens the tracker keeps (this frame's first, then the
             most recently unmatched); the official tracker keeps all, which grows with the
             number of distinct people. None: no cap.
+        precision: ``"fp32"``, or ``"bf16"``: the network runs under bfloat16 autocast and
+            its outputs (and the recurrent state) come back as float32
+            (:mod:`gush3r.precision`).
     """
 
     image_size: int = 512
@@ -56,8 +60,10 @@ class StreamConfig:
     focal: Literal["per_frame", "first", "mean"] = "per_frame"
     grad: bool = False
     max_kept_tracks: int | None = 256
+    precision: str = "fp32"
 
     def __post_init__(self) -> None:
+        check_precision(self.precision)
         if self.max_kept_tracks is not None and self.max_kept_tracks < 1:
             raise ValueError(f"max_kept_tracks must be >= 1 or None, got {self.max_kept_tracks}")
         if self.reset_every is not None and self.reset_every < 1:
@@ -239,8 +245,10 @@ class Human3R(Human3RNet):
     def _step(self, prep: PreparedFrame, img: Tensor, img_mhmr: Tensor, state: Human3RState,
               detections=None) -> tuple[PriorFrame, Human3RState]:
         sc = self.stream
-        r = self.forward_frame(img, img_mhmr, state.tokens, state.mem, fresh=state.fresh,
-                               use_ttt3r=sc.use_ttt3r, detections=detections)
+        with autocast(sc.precision, img.device):
+            r = self.forward_frame(img, img_mhmr, state.tokens, state.mem, fresh=state.fresh,
+                                   use_ttt3r=sc.use_ttt3r, detections=detections)
+        r = to_float32(r)
         tracks = state.tracks
         if r.n_humans:
             ids, tracks, _ = self._track(tracks, r)
@@ -255,7 +263,10 @@ class Human3R(Human3RNet):
             # runs again from the initial state to start the next chunk (its outputs are
             # dropped, the tracker sees it), and later poses are chained by this view's pose.
             s0, m0 = self.initial_state(1)
-            r2 = self.forward_frame(img, img_mhmr, s0, m0, fresh=True, use_ttt3r=sc.use_ttt3r)
+            with autocast(sc.precision, img.device):
+                r2 = self.forward_frame(img, img_mhmr, s0, m0, fresh=True,
+                                        use_ttt3r=sc.use_ttt3r)
+            r2 = to_float32(r2)
             if r2.n_humans:
                 _, tracks, _ = self._track(tracks, r2)
             new_tokens, new_mem, new_base = r2.state_out, r2.mem_out, c2w

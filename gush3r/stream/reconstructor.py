@@ -37,6 +37,7 @@ from gush3r.decoders.scene import PixelGaussians, SceneGaussianDecoder
 from gush3r.foundation.prior import Prior, PriorFrame
 from gush3r.gaussians import Gaussians
 from gush3r.io.state import load_state, state_files
+from gush3r.precision import autocast, check_precision
 from gush3r.stream.reconstruction import (
     FrameHuman,
     Reconstruction,
@@ -65,6 +66,8 @@ class ReconstructorConfig:
         retire_after: with an output folder, a track unseen for this many frames has its
             canonical Gaussians dropped from memory at the next save (read back from the
             folder when needed; a re-identified person gets new ones from the decoder).
+        precision: the decoders' compute, ``"fp32"`` or ``"bf16"`` (autocast; the Gaussians
+            come out float32 either way, :mod:`gush3r.precision`).
     """
 
     conf_threshold: float = 1.5
@@ -73,8 +76,10 @@ class ReconstructorConfig:
     voxel_size: float = 0.02
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
     retire_after: int = 30
+    precision: str = "fp32"
 
     def __post_init__(self) -> None:
+        check_precision(self.precision)
         if self.retire_after < 0:
             raise ValueError(f"retire_after must be >= 0, got {self.retire_after}")
 
@@ -274,7 +279,9 @@ class StreamingReconstructor:
         """
         H, W = prior.size
         camera = Camera(prior.K[0].double(), prior.c2w[0].double(), W, H)
-        pixels = self.scene_decoder(prior) if scene else None
+        region = autocast(self.config.precision, prior.image.device)
+        with region:
+            pixels = self.scene_decoder(prior) if scene else None
         keep = self._scene_keep(prior, camera) if scene else None
         h = prior.humans
         K = len(h) if humans else 0
@@ -284,8 +291,9 @@ class StreamingReconstructor:
             return DecodedFrame(pixels, keep, [], memory, None, camera)
         body = self._body(prior)
         canon = self.body_model.canonical(body.shape, body.expression).vertices
-        out = self.human_decoder(prior.image_tokens, h.tokens, canon.to(memory), memory)
-        return DecodedFrame(pixels, keep, out.gaussians, out.memory, body, camera)
+        with region:
+            out = self.human_decoder(prior.image_tokens, h.tokens, canon.to(memory), memory)
+        return DecodedFrame(pixels, keep, out.gaussians, out.memory.float(), body, camera)
 
     def _body(self, prior: PriorFrame) -> BodyParams:
         if self.body_model is None:
