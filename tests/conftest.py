@@ -1,9 +1,18 @@
-"""Shared fixtures: one short run of `gush3r demo` (a generated sequence with two people,
-reconstructed with the shipped model) that the application, viewer and bad-input tests read."""
+"""Shared fixtures: the Anny body model, and one short run of `gush3r demo` (a generated
+sequence with two people, reconstructed with the shipped model) that the application, viewer,
+precision and bad-input tests read."""
 
 from __future__ import annotations
 
 import pytest
+
+
+@pytest.fixture(scope="module")
+def body():
+    """An :class:`~gush3r.body.AnnyBody` (the training tests' people)."""
+    from gush3r.body import AnnyBody
+
+    return AnnyBody()
 
 
 @pytest.fixture(scope="session")

@@ -5,7 +5,6 @@ formats."""
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -14,14 +13,11 @@ import torch
 from videos import write_video
 
 from gush3r.cli import main
+from gush3r.io.jsonfile import read_json, write_json
 from gush3r.io.video import VideoWriter, count_video_frames
 
 INRIA = ["x", "y", "z", "f_dc_0", "f_dc_1", "f_dc_2", "opacity", "scale_0", "scale_1",
          "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"]
-
-
-def _read_json(path: Path) -> dict:
-    return json.loads(path.read_text())
 
 
 def _inria_count(path: Path) -> int:
@@ -40,7 +36,7 @@ def test_demo_writes_every_output(demo_dir):
     from gush3r.stream import Reconstruction
 
     rec_dir = demo_dir / "reconstruction"
-    summary = _read_json(rec_dir / "summary.json")
+    summary = read_json(rec_dir / "summary.json")
     assert summary["complete"] and summary["frames"] == 6 and summary["error"] is None
     assert summary["versions"]["gush3r"] and summary["fps"]["total"] > 0
     assert _inria_count(rec_dir / "scene.ply") == summary["scene_gaussians"] > 10_000
@@ -57,13 +53,13 @@ def test_demo_writes_every_output(demo_dir):
         assert z["rotations"].shape[1:] == rec.frame(seen[0]).humans[0].body.rotations.shape[1:]
         assert z["c2w"].shape == (len(seen), 4, 4) and str(z["body_model"]) == "anny"
     # cameras: OpenCV c2w per frame, the first at the origin; nerfstudio's in OpenGL axes
-    cams = _read_json(rec_dir / "cameras.json")["frames"]
+    cams = read_json(rec_dir / "cameras.json")["frames"]
     assert [c["frame"] for c in cams] == list(range(6))
     for c in cams:
         R = np.array(c["c2w"])[:3, :3]
         assert np.allclose(R @ R.T, np.eye(3), atol=1e-5)  # rigid
     assert np.allclose(cams[0]["c2w"], np.eye(4), atol=0.05)  # the world is near camera 0
-    tr = _read_json(rec_dir / "transforms.json")
+    tr = read_json(rec_dir / "transforms.json")
     assert tr["camera_model"] == "OPENCV" and len(tr["frames"]) == 6
     for c, f in zip(cams, tr["frames"], strict=True):
         assert np.allclose(np.array(f["transform_matrix"]),
@@ -83,7 +79,7 @@ def test_demo_writes_every_output(demo_dir):
     # the reconstruction from the input camera looks like the input (it is trained)
     err = (panels[20:, 0] - panels[20:, 1]).abs().mean()
     assert float(err) < 0.15
-    assert _read_json(demo_dir / "demo.json")["reconstruction"]["frames"] == 6
+    assert read_json(demo_dir / "demo.json")["reconstruction"]["frames"] == 6
 
 
 def test_demo_refuses_a_foreign_folder(tmp_path, capsys):
@@ -110,13 +106,13 @@ def test_reconstruct_a_video_with_posed_people(demo_frames, tmp_path, capsys):
     assert "3 frames" in text and "scene.ply" in text
     rec = Reconstruction.load(out)
     assert len(rec) == 3
-    cams = _read_json(out / "cameras.json")["frames"]
+    cams = read_json(out / "cameras.json")["frames"]
     assert [c["source_index"] for c in cams] == [0, 2, 4]
     assert [c["timestamp_s"] for c in cams] == pytest.approx([0.0, 0.2, 0.4])
     posed = sorted((out / "humans" / "posed").glob("*.ply"))
     assert len(posed) == sum(len(rec.frame(t).humans) for t in range(3))
     assert not (out / "render_input.mp4").exists() and not (out / "orbit.mp4").exists()
-    summary = _read_json(out / "summary.json")
+    summary = read_json(out / "summary.json")
     assert summary["input"]["kind"] == "video" and summary["settings"]["every"] == 2
     assert "orbit.mp4" not in summary["outputs"] and "cameras.json" in summary["outputs"]
 
@@ -126,11 +122,11 @@ def test_reconstruct_a_glob_then_replace_it(demo_frames, tmp_path):
     args = ["reconstruct", str(demo_frames / "*.png"), "--out", str(out), "--max-frames", "2",
             "--no-videos", "--no-images", "--no-progress"]
     assert main(args) == 0
-    tr = _read_json(out / "transforms.json")
+    tr = read_json(out / "transforms.json")
     assert len(tr["frames"]) == 2 and "file_path" not in tr["frames"][0]
     assert not (out / "images").exists()
     assert main(args[:5] + ["1"] + args[6:]) == 0  # a previous result is replaced
-    assert _read_json(out / "summary.json")["frames"] == 1
+    assert read_json(out / "summary.json")["frames"] == 1
 
 
 def test_an_interrupted_run_keeps_its_frames_and_resumes(demo_frames, tmp_path, monkeypatch,
@@ -157,7 +153,7 @@ def test_an_interrupted_run_keeps_its_frames_and_resumes(demo_frames, tmp_path, 
     assert "interrupted" in captured.err and "--resume" in captured.out
     cut = Reconstruction.load(out)
     assert len(cut) == 3 and not cut.complete
-    assert _read_json(out / "summary.json")["complete"] is False
+    assert read_json(out / "summary.json")["complete"] is False
     assert main(["reconstruct", "--resume", "--out", str(out), "--no-progress"]) == 0
     done, ref = Reconstruction.load(out), Reconstruction.load(full)
     assert len(done) == 6 and done.complete
@@ -244,8 +240,8 @@ def test_nerfstudio_cameras_see_what_opencv_cameras_see(demo_dir):
     to its right and below it (OpenCV) is in front (-z), right (+x) and below (-y) in the
     nerfstudio camera, and K_source maps it to the same place in the source frame."""
     rec_dir = demo_dir / "reconstruction"
-    cams = _read_json(rec_dir / "cameras.json")
-    tr = _read_json(rec_dir / "transforms.json")
+    cams = read_json(rec_dir / "cameras.json")
+    tr = read_json(rec_dir / "transforms.json")
     crop = cams["network_crop"]
     assert crop["source_size"] == [256, 192] and crop["resized_size"] == [256, 192]
     for c, f in zip(cams["frames"], tr["frames"], strict=True):
@@ -296,7 +292,7 @@ def test_an_interruption_while_writing_outputs_resumes_them(demo_frames, tmp_pat
         m.setattr(videos, "write_orbit_video", broken)
         assert main(["reconstruct", str(demo_frames), "--out", str(out), "--max-frames", "3",
                      "--no-progress", "--orbit-frames", "4"]) == 130
-    summary = _read_json(out / "summary.json")
+    summary = read_json(out / "summary.json")
     assert summary["complete"] is False and "being written" in summary["error"]
     assert not (out / "orbit.mp4").exists()
     assert main(["reconstruct", "--resume", "--out", str(out), "--max-frames", "3"]) == 2
@@ -304,6 +300,16 @@ def test_an_interruption_while_writing_outputs_resumes_them(demo_frames, tmp_pat
     assert main(["reconstruct", "--resume", "--out", str(out), "--no-progress",
                  "--orbit-frames", "5"]) == 0
     assert "writing its outputs" in capsys.readouterr().out
-    assert _read_json(out / "summary.json")["complete"] is True
+    assert read_json(out / "summary.json")["complete"] is True
     assert count_video_frames(out / "orbit.mp4") == 5
     assert count_video_frames(out / "render_input.mp4") == 3
+
+
+def test_write_json_is_atomic_and_writes_numbers(tmp_path):
+    path = write_json(tmp_path / "x.json", {"a": np.float32(1.5), "b": torch.arange(3),
+                                            "c": torch.tensor(2.0), "d": [np.int64(4)]})
+    assert read_json(path) == {"a": 1.5, "b": [0, 1, 2], "c": 2.0, "d": [4]}
+    with pytest.raises(TypeError, match="not JSON: object"):
+        write_json(tmp_path / "x.json", {"e": object()})
+    assert read_json(path)["a"] == 1.5  # the old file is untouched
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["x.json"]

@@ -12,7 +12,6 @@ import math
 import pytest
 import torch
 
-from gush3r.body import AnnyBody
 from gush3r.decoders import (
     HumanDecoderConfig,
     HumanGaussianDecoder,
@@ -33,11 +32,6 @@ from gush3r.train.decoder_losses import (
     silhouette_bce,
 )
 from gush3r.train.decoder_task import DecoderTask, DecoderTaskConfig, psnr_of_mse
-
-
-@pytest.fixture(scope="module")
-def body():
-    return AnnyBody()
 
 
 @pytest.fixture(scope="module")

@@ -11,17 +11,11 @@ from dataclasses import replace
 import pytest
 import torch
 
-from gush3r.body import AnnyBody
 from gush3r.foundation import Human3R
 from gush3r.foundation.detection import Detections
 from gush3r.foundation.human3r import anny_params_from_head, shipped_pretrained
 from gush3r.train.prior_data import ClipSpec, PriorClips, clip_length_at, clip_targets
 from gush3r.train.prior_task import PriorLoss, PriorTask, PriorTaskConfig
-
-
-@pytest.fixture(scope="module")
-def body():
-    return AnnyBody()
 
 
 @pytest.fixture(scope="module")

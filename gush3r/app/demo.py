@@ -17,8 +17,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from gush3r.app.exports import write_json
 from gush3r.app.reconstruct import ReconstructSettings, reconstruct
+from gush3r.io.jsonfile import write_json
 
 __all__ = ["DemoSettings", "run_demo"]
 

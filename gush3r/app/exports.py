@@ -8,17 +8,15 @@ result folder atomically (``docs/formats.md`` describes every field).
 from __future__ import annotations
 
 import io
-import json
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from gush3r.io.atomic import atomic_write_bytes
 from gush3r.stream import Reconstruction
 
 __all__ = ["OPENCV_TO_OPENGL", "body_tracks", "cameras_json", "source_intrinsics",
-           "transforms_json", "write_body_tracks", "write_json"]
+           "transforms_json", "write_body_tracks"]
 
 #: c2w (OpenCV: x right, y down, z forward) @ this = c2w in OpenGL / nerfstudio axes
 #: (x right, y up, z backward)
@@ -133,12 +131,3 @@ def write_body_tracks(rec: Reconstruction, folder: Path) -> list[Path]:
                                           [buf.getvalue()]))
     return written
 
-
-def write_json(path: Path, obj) -> Path:
-    """``obj`` as indented JSON, atomically."""
-    def default(x):
-        if isinstance(x, (np.generic, torch.Tensor)):
-            return x.item() if getattr(x, "ndim", 0) == 0 else x.tolist()
-        raise TypeError(f"not JSON: {type(x).__name__}")
-
-    return atomic_write_bytes(path, [json.dumps(obj, indent=1, default=default).encode()])

@@ -34,6 +34,7 @@ import torch
 
 from gush3r import __version__
 from gush3r.data.video import FrameSource, open_frames
+from gush3r.precision import PRECISIONS
 
 __all__ = ["ReconstructSettings", "open_source", "reconstruct"]
 
@@ -98,8 +99,9 @@ class ReconstructSettings:
         if self.device == "cuda" and not torch.cuda.is_available():
             raise ValueError("--device cuda: no CUDA device is available to this torch "
                              f"({torch.__version__})")
-        if self.precision not in ("fp32", "bf16"):
-            raise ValueError(f"--precision must be fp32 or bf16, got {self.precision!r}")
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"--precision must be one of {', '.join(PRECISIONS)}, got "
+                             f"{self.precision!r}")
         if self.orbit_frames < 0:
             raise ValueError(f"--orbit-frames must be >= 0, got {self.orbit_frames}")
 
@@ -120,24 +122,6 @@ def open_source(source: str | Path, settings: ReconstructSettings) -> FrameSourc
             raise FileNotFoundError(f"{text}: the pattern matches no files")
         return open_frames(files, stride=settings.every, max_frames=settings.max_frames)
     return open_frames(path, stride=settings.every, max_frames=settings.max_frames)
-
-
-class _TimedPrior:
-    """The prior, with the seconds spent in its ``step`` counted."""
-
-    def __init__(self, prior) -> None:
-        self._prior = prior
-        self.seconds = 0.0
-
-    def step(self, *args, **kwargs):
-        t0 = time.perf_counter()
-        try:
-            return self._prior.step(*args, **kwargs)
-        finally:
-            self.seconds += time.perf_counter() - t0
-
-    def __getattr__(self, name):
-        return getattr(self._prior, name)
 
 
 def _input_notes(frames: FrameSource, size: int) -> list[str]:
@@ -181,7 +165,8 @@ def _absolute(settings: ReconstructSettings) -> ReconstructSettings:
     return ReconstructSettings(**d)
 
 
-#: settings a resumed run may change: they do not change what the stream computes
+#: settings a resumed run may change: where and how fast it computes (bf16 rounds a little
+#: differently, docs/performance.md) and which outputs it writes, not the model or the frames
 RESUME_OVERRIDES = ("device", "precision", "videos", "images", "posed_ply", "orbit_frames")
 
 
@@ -247,9 +232,11 @@ def reconstruct(source: str | Path | None, out: str | Path,
         source, settings, meta = _check_resumable(out, None if source is None else str(source))
         bad = sorted(set(overrides or {}) - set(RESUME_OVERRIDES))
         if bad:
+            def options(names) -> str:
+                return ", ".join("--" + k.replace("_", "-") for k in names)
+
             raise ValueError(f"--resume keeps the recorded settings; it can change only "
-                             f"{', '.join('--' + k.replace('_', '-') for k in RESUME_OVERRIDES)}"
-                             f", not {', '.join('--' + k.replace('_', '-') for k in bad)}")
+                             f"{options(RESUME_OVERRIDES)}, not {options(bad)}")
         settings = ReconstructSettings.from_dict({**asdict(settings), **(overrides or {})})
         earlier_notes = list(meta.get("notes") or [])
     elif source is None:
@@ -258,9 +245,12 @@ def reconstruct(source: str | Path | None, out: str | Path,
     frames = open_source(source, settings)
     if not resume:
         check_writable(out)
-    notes = earlier_notes or _input_notes(frames, settings.size)
-    for n in notes if not earlier_notes else []:
-        log(f"note: {n}")
+    if earlier_notes:  # said by the run that made them
+        notes = earlier_notes
+    else:
+        notes = _input_notes(frames, settings.size)
+        for n in notes:
+            log(f"note: {n}")
     t0 = time.perf_counter()
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -270,7 +260,11 @@ def reconstruct(source: str | Path | None, out: str | Path,
             notes.append(str(w.message))
             log(f"note: {w.message}")
     load_s = time.perf_counter() - t0
-    prior = _TimedPrior(model.foundation)
+    from gush3r.eval.protocols import StageTimer
+
+    timer = StageTimer()  # the seconds in the prior's step (summary.json's fps per stage)
+    timer.wrap(model.foundation, "step", "prior")
+    prior = model.foundation
     if resume:
         stream = StreamingReconstructor.resume(out, prior, model.scene_decoder,
                                                model.human_decoder, model.config,
@@ -322,7 +316,8 @@ def reconstruct(source: str | Path | None, out: str | Path,
         else:
             warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
     timing = {"load_s": load_s, "stream_s": time.perf_counter() - t_stream,
-              "prior_s": prior.seconds, "frames_this_run": len(rec) - done_before}
+              "prior_s": timer.times.get("prior", 0.0), "frames_this_run": len(rec) - done_before}
+    timer.restore()
     if len(rec) == 0:
         if error is not None:
             raise error
@@ -398,9 +393,10 @@ def _write_outputs(stream, out: Path, frames: FrameSource, settings: Reconstruct
     summary that says the outputs are being written), then the frames and videos, then the
     final summary; an interruption in between leaves ``complete: false`` (``--resume``
     writes them again)."""
-    from gush3r.app.exports import cameras_json, transforms_json, write_body_tracks, write_json
+    from gush3r.app.exports import cameras_json, transforms_json, write_body_tracks
     from gush3r.app.videos import write_orbit_video, write_render_input_video
     from gush3r.io.image import save_image
+    from gush3r.io.jsonfile import write_json
 
     rec = stream.reconstruction
     T = len(rec)

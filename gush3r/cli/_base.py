@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import functools
 import sys
-import time
 from enum import Enum
 from typing import Annotated
 
@@ -113,11 +112,6 @@ class Precision(str, Enum):
 
 
 SizeOption = Annotated[str, typer.Option(parser=parse_size, metavar="WxH", help="image size WxH")]
-
-
-def elapsed(t0: float) -> str:
-    """Seconds since ``t0`` (perf_counter), for the commands' last lines."""
-    return f"{time.perf_counter() - t0:.1f} s"
 
 
 def _version(value: bool) -> None:

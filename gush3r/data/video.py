@@ -96,7 +96,7 @@ class FrameSource:
     def __init__(self, path: Path, kind: str, *, stride: int, max_frames: int | None,
                  size: SizeSpec, fps: float, source_size: tuple[int, int],
                  source_num_frames: int | None, files: list[Path] | None = None,
-                 rotation: float = 0.0) -> None:
+                 rotation: float = 0.0, truncated: str | None = None) -> None:
         self.path, self.kind = path, kind
         self.stride, self.max_frames = stride, max_frames
         self.fps = fps
@@ -107,7 +107,7 @@ class FrameSource:
         self._rotation = rotation
         self._pass: Iterator[VideoFrame] | None = None
         #: why the file looks truncated (a video whose index or data is cut short), or None
-        self.truncated: str | None = None
+        self.truncated = truncated
 
     @property
     def num_frames(self) -> int | None:
@@ -408,8 +408,6 @@ def open_frames(source: str | os.PathLike[str] | list, *, stride: int = 1,
                            source_size=_image_size(path), source_num_frames=1, files=[path],
                            **common)
     size_wh, video_fps, declared, rotation, why = _probe_video(path)
-    source = FrameSource(path, "video", fps=video_fps or float(fps or DEFAULT_FPS),
-                         source_size=size_wh, source_num_frames=declared, rotation=rotation,
-                         **common)
-    source.truncated = why
-    return source
+    return FrameSource(path, "video", fps=video_fps or float(fps or DEFAULT_FPS),
+                       source_size=size_wh, source_num_frames=declared, rotation=rotation,
+                       truncated=why, **common)

@@ -245,10 +245,8 @@ class Human3R(Human3RNet):
     def _step(self, prep: PreparedFrame, img: Tensor, img_mhmr: Tensor, state: Human3RState,
               detections=None) -> tuple[PriorFrame, Human3RState]:
         sc = self.stream
-        with autocast(sc.precision, img.device):
-            r = self.forward_frame(img, img_mhmr, state.tokens, state.mem, fresh=state.fresh,
-                                   use_ttt3r=sc.use_ttt3r, detections=detections)
-        r = to_float32(r)
+        r = self._forward(img, img_mhmr, state.tokens, state.mem, fresh=state.fresh,
+                          use_ttt3r=sc.use_ttt3r, detections=detections)
         tracks = state.tracks
         if r.n_humans:
             ids, tracks, _ = self._track(tracks, r)
@@ -263,10 +261,7 @@ class Human3R(Human3RNet):
             # runs again from the initial state to start the next chunk (its outputs are
             # dropped, the tracker sees it), and later poses are chained by this view's pose.
             s0, m0 = self.initial_state(1)
-            with autocast(sc.precision, img.device):
-                r2 = self.forward_frame(img, img_mhmr, s0, m0, fresh=True,
-                                        use_ttt3r=sc.use_ttt3r)
-            r2 = to_float32(r2)
+            r2 = self._forward(img, img_mhmr, s0, m0, fresh=True, use_ttt3r=sc.use_ttt3r)
             if r2.n_humans:
                 _, tracks, _ = self._track(tracks, r2)
             new_tokens, new_mem, new_base = r2.state_out, r2.mem_out, c2w
@@ -293,6 +288,16 @@ class Human3R(Human3RNet):
                             frames=state.frames + 1, tracks=tracks, base_c2w=new_base,
                             focal_first=f_first, focal_sum=f_sum, focal_count=f_count)
         return prior, new_state
+
+    def _forward(self, img: Tensor, *args, **kwargs) -> NetOutputs:
+        """:meth:`forward_frame` in the stream's precision; with bf16 its outputs come back as
+        float32 (with fp32 nothing is cast or copied)."""
+        precision = self.stream.precision
+        if precision == "fp32":
+            return self.forward_frame(img, *args, **kwargs)
+        with autocast(precision, img.device):
+            r = self.forward_frame(img, *args, **kwargs)
+        return to_float32(r)
 
     def _track(self, tracks: TrackMemory, r: NetOutputs):
         cfg = self.cfg

@@ -96,6 +96,7 @@ class ReconstructionViewer:
         self._track_boxes: dict[int, object] = {}
         self._playing = False
         self._stop = threading.Event()
+        self._player: threading.Thread | None = None
 
     # -- set-up -----------------------------------------------------------------------------------
     def start(self):
@@ -295,9 +296,8 @@ class ReconstructionViewer:
     def stop(self) -> None:
         """Stop the player, then the server (safe to call twice)."""
         self._stop.set()
-        player = getattr(self, "_player", None)
-        if player is not None and player is not threading.current_thread():
-            player.join(timeout=10)
+        if self._player is not None and self._player is not threading.current_thread():
+            self._player.join(timeout=10)
         with self._lock:
             if self.server is not None:
                 self.server.stop()
