@@ -10,6 +10,8 @@ from render_scenes import orbit_cameras, random_scene, rotated_camera
 
 from gush3r import Camera, Gaussians
 from gush3r.render import RasterSettings, rasterize
+from gush3r.render.reference import knife_edge_pixels
+from gush3r.render.settings import DEFAULT_SETTINGS
 
 FIELDS = ("means", "quats", "scales", "opacities", "sh")
 
@@ -26,6 +28,13 @@ def loss_weights(h: int, w: int, seed: int, batch: tuple[int, ...] = ()):
             torch.randn(*batch, h, w, generator=gen, dtype=torch.float64))
 
 
+def off_knife_edges(weights, knife):
+    """The loss weights with the knife-edge pixels set to 0, so that gradients compare only
+    where the two renderers must take the same decisions."""
+    keep = (~knife).to(torch.float64)
+    return (weights[0] * keep[..., None], weights[1] * keep, weights[2] * keep)
+
+
 def render_and_grad(g: Gaussians, cam: Camera, backend: str, weights, background, sh_degree=None):
     dtype = torch.float64 if backend == "reference" else torch.float32
     leaves = leaf_copy(g, dtype)
@@ -39,10 +48,33 @@ def render_and_grad(g: Gaussians, cam: Camera, backend: str, weights, background
     return out, grads
 
 
-def assert_images_close(a, b, atol=1e-4):
+def knife_edges(g: Gaussians, cam: Camera, settings: RasterSettings = DEFAULT_SETTINGS):
+    """(C,H,W) or (H,W) bool: the pixels where the float64 oracle takes a decision within
+    float32 rounding of a threshold (see reference.knife_edge_pixels)."""
+    views = cam.viewmat.reshape(-1, 4, 4)
+    Ks = cam.K.reshape(-1, 3, 3)
+    masks = torch.stack([knife_edge_pixels(g.means, g.quats, g.scales, g.opacities, views[c],
+                                           Ks[c], cam.width, cam.height, settings)
+                         for c in range(views.shape[0])])
+    return masks if cam.is_batched else masks[0]
+
+
+def assert_images_close(a, b, atol=1e-4, knife=None):
+    """Max abs error <= atol on every pixel; where ``knife`` (a knife_edges mask) is set, a
+    float32 renderer may take a threshold decision the other way: there at most 2 % of the
+    pixels may differ, each by at most about one alpha_min contribution (0.01 relative)."""
     for name in ("rgb", "depth", "alpha"):
-        x, y = getattr(a, name), getattr(b, name)
-        err = (x.double() - y.double()).abs().max().item()
+        x, y = getattr(a, name).double(), getattr(b, name).double()
+        err = (x - y).abs()
+        if knife is not None:
+            mask = knife[..., None] if err.ndim > knife.ndim else knife
+            mask = mask.expand_as(err)
+            assert mask.float().mean() <= 0.02, f"{name}: {mask.float().mean():.1%} knife edges"
+            edge = 0.01 * max(1.0, y.abs().max().item())
+            worst = err[mask].max().item() if mask.any() else 0.0
+            assert worst <= edge, f"{name}: error {worst:.3g} > {edge:.3g} at a knife edge"
+            err = torch.where(mask, torch.zeros_like(err), err)
+        err = err.max().item()
         assert err <= atol, f"{name}: max abs error {err:.3g} > {atol}"
 
 
@@ -64,12 +96,14 @@ def test_cpu_matches_reference_forward_and_gradients(seed, n, sh_degree):
     g = random_scene(n, seed, sh_degree, world_c2w=cam.c2w)
     bg = torch.tensor([0.2, 0.5, 0.9])
     weights = loss_weights(48, 64, seed)
+    knife = knife_edges(g, cam)
+    weights = off_knife_edges(weights, knife)
     out_c, g_c = render_and_grad(g, cam, "cpu", weights, bg)
     out_r, g_r = render_and_grad(g, cam, "reference", weights, bg)
     assert out_c.rgb.dtype == torch.float32 and out_r.rgb.dtype == torch.float64
     assert out_r.alpha.max() > 0.999  # some pixels reach the early stop
     assert out_r.rgb.std() > 0.05  # a structured image
-    assert_images_close(out_c, out_r)
+    assert_images_close(out_c, out_r, knife=knife)
     assert_grads_close(g_c, g_r)
 
 
@@ -78,9 +112,11 @@ def test_lower_sh_degree_than_stored():
     g = random_scene(600, 5, 3, world_c2w=cam.c2w)
     bg = torch.tensor([0.0, 0.1, 0.3])
     weights = loss_weights(32, 40, 5)
+    knife = knife_edges(g, cam)
+    weights = off_knife_edges(weights, knife)
     out_c, g_c = render_and_grad(g, cam, "cpu", weights, bg, sh_degree=1)
     out_r, g_r = render_and_grad(g, cam, "reference", weights, bg, sh_degree=1)
-    assert_images_close(out_c, out_r)
+    assert_images_close(out_c, out_r, knife=knife)
     assert g_c["sh"][:, 4:].abs().max() == 0  # bands above degree 1 are unused
     assert_grads_close(g_c, g_r)
 
@@ -94,7 +130,7 @@ def test_odd_image_sizes(size):
     out_r = rasterize(g, cam, backend="reference")
     assert out_c.rgb.shape == (h, w, 3) and out_c.depth.shape == (h, w)
     assert out_c.alpha.shape == (h, w)
-    assert_images_close(out_c, out_r)
+    assert_images_close(out_c, out_r, knife=knife_edges(g, cam))
 
 
 def test_huge_gaussians_cover_the_image():
@@ -108,11 +144,13 @@ def test_huge_gaussians_cover_the_image():
     g = Gaussians(means, quats, scales, torch.rand(n, generator=gen) * 0.3 + 0.05,
                   torch.randn(n, 4, 3, generator=gen) * 0.3)
     weights = loss_weights(40, 48, 8)
+    knife = knife_edges(g, cam)
+    weights = off_knife_edges(weights, knife)
     bg = torch.tensor([1.0, 1.0, 1.0])
     out_c, g_c = render_and_grad(g, cam, "cpu", weights, bg)
     out_r, g_r = render_and_grad(g, cam, "reference", weights, bg)
     assert out_r.alpha.min() > 0.2
-    assert_images_close(out_c, out_r)
+    assert_images_close(out_c, out_r, knife=knife)
     assert_grads_close(g_c, g_r)
 
 
@@ -129,7 +167,7 @@ def test_batched_cameras_equal_single_calls():
                                        rtol=0, atol=1e-5)  # batched viewmat rounding
     assert (batched.alpha[0] - batched.alpha[2]).abs().max() > 0.1  # the views differ
     ref = rasterize(g, cams, backend="reference")
-    assert_images_close(rasterize(g, cams, backend="cpu"), ref)
+    assert_images_close(rasterize(g, cams, backend="cpu"), ref, knife=knife_edges(g, cams))
 
 
 def test_modes_return_what_was_asked():
@@ -207,7 +245,7 @@ def test_float64_inputs_render_on_cpu_backend():
     g = random_scene(200, 14, 1, world_c2w=cam.c2w).to(dtype=torch.float64)
     out = rasterize(g, cam, backend="cpu")
     assert out.rgb.dtype == torch.float32
-    assert_images_close(out, rasterize(g, cam, backend="reference"))
+    assert_images_close(out, rasterize(g, cam, backend="reference"), knife=knife_edges(g, cam))
 
 
 def test_settings_change_the_rules():
@@ -216,7 +254,7 @@ def test_settings_change_the_rules():
     s = RasterSettings(eps2d=0.1, alpha_max=0.999, near_plane=0.5, transmittance_min=1e-3)
     a = rasterize(g, cam, backend="cpu", settings=s)
     b = rasterize(g, cam, backend="reference", settings=s)
-    assert_images_close(a, b)
+    assert_images_close(a, b, knife=knife_edges(g, cam, s))
     assert (a.alpha - rasterize(g, cam, backend="cpu").alpha).abs().max() > 1e-3
 
 
@@ -353,9 +391,10 @@ def test_extreme_gaussians_stay_finite():
     ref = rasterize(g, cam, backend="reference")
     for name in ("rgb", "alpha"):
         assert (getattr(out, name).double() - getattr(ref, name)).abs().max() <= 1e-4, name
-    # a splat 1e9 m away: float32 depth is exact to ~1e-7 relative, not to 1e-4 m
+    # a splat 1e9 m away: float32 depth is exact to ~1e-7 relative per step, not to 1e-4 m,
+    # and a build without FMA (GUSH3R_CPU_ARCH='') rounds its sums to about 2e-5
     rel = (out.depth.double() - ref.depth).abs() / ref.depth.abs().clamp_min(1.0)
-    assert rel.max() <= 1e-5
+    assert rel.max() <= 5e-5
     (out.rgb.sum() + out.depth.sum() + out.alpha.sum()).backward()
     for f in FIELDS:
         assert torch.isfinite(getattr(g, f).grad).all(), f
@@ -368,11 +407,13 @@ def test_lowered_alpha_min_matches_reference():
     g = g.replace(opacities=g.opacities.clamp_min(0.5))
     s = RasterSettings(alpha_min=1e-4)
     weights = loss_weights(64, 80, 23)
+    knife = knife_edges(g, cam, s)
+    weights = off_knife_edges(weights, knife)
     bg = torch.tensor([0.4, 0.4, 0.4])
     leaves_c, leaves_r = leaf_copy(g), leaf_copy(g, torch.float64)
     out_c = rasterize(leaves_c, cam, backend="cpu", settings=s, background=bg)
     out_r = rasterize(leaves_r, cam, backend="reference", settings=s, background=bg.double())
-    assert_images_close(out_c, out_r)
+    assert_images_close(out_c, out_r, knife=knife)
     for out in (out_c, out_r):
         wr, wd, wa = (w.to(out.rgb.dtype) for w in weights)
         ((out.rgb * wr).sum() + (out.depth * wd).sum() + (out.alpha * wa).sum()).backward()
@@ -401,3 +442,66 @@ def test_extension_rejects_wrong_inputs():
     with pytest.raises(RuntimeError, match="sh_degree must be in 0..3"):
         ext.project_forward(g.means, g.quats, g.scales, g.opacities, g.sh, cam.viewmat, cam.K,
                             8, 8, 2, 0.3, 0.01, 1e10, 1 / 255)
+
+
+def test_knife_edge_pixels_flag_threshold_decisions():
+    """A Gaussian whose alpha at one pixel is alpha_min to 1e-9 is flagged there; 1 % more
+    opacity moves it off the edge; an early stop right at T_min is flagged too."""
+    from gush3r.render.reference import project_reference
+
+    cam = rotated_camera(32, 32, 31)
+    f64 = torch.float64
+    means = (torch.tensor([[0.05, -0.03, 3.0]], dtype=f64) @ cam.c2w[:3, :3].T.to(f64)
+             + cam.c2w[:3, 3].to(f64))
+    quats = torch.nn.functional.normalize(torch.randn(1, 4, generator=torch.Generator()
+                                                      .manual_seed(31), dtype=f64), dim=-1)
+    scales = torch.tensor([[0.3, 0.2, 0.25]], dtype=f64)
+    view, K = cam.viewmat.to(f64), cam.K.to(f64)
+    s = DEFAULT_SETTINGS
+    m2, conic, _, _, _ = project_reference(means, quats, scales, torch.ones(1, dtype=f64), view,
+                                           K, 32, 32, s)
+    px, py = int(m2[0, 0]) + 3, int(m2[0, 1]) + 1  # a pixel on the flank
+    d = m2[0] - torch.tensor([px + 0.5, py + 0.5], dtype=f64)
+    sigma = 0.5 * (conic[0, 0, 0] * d[0] ** 2 + conic[0, 1, 1] * d[1] ** 2) \
+        + conic[0, 0, 1] * d[0] * d[1]
+    assert 0.5 < sigma.item() < 5.5, "the probe pixel must lie on the Gaussian's flank"
+    at_edge = (s.alpha_min * torch.exp(sigma)).reshape(1)
+    mask = knife_edge_pixels(means, quats, scales, at_edge, view, K, 32, 32, s)
+    assert mask[py, px] and mask.sum() <= 4
+    off = knife_edge_pixels(means, quats, scales, at_edge * 1.01, view, K, 32, 32, s)
+    assert not off.any()
+    # transmittance: alpha 1 - T_min at the centre pixel of an opaque splat stops exactly there
+    s2 = RasterSettings(transmittance_min=0.25)
+    c = m2[0].floor().long()
+    d = m2[0] - (c.to(f64) + 0.5)
+    sigma_c = 0.5 * (conic[0, 0, 0] * d[0] ** 2 + conic[0, 1, 1] * d[1] ** 2) \
+        + conic[0, 0, 1] * d[0] * d[1]
+    stop = (0.75 * torch.exp(sigma_c)).reshape(1)
+    assert stop.item() <= 1.0
+    mask = knife_edge_pixels(means, quats, scales, stop, view, K, 32, 32, s2)
+    assert mask[c[1], c[0]]
+
+
+@pytest.mark.parametrize("field,index,value", [
+    ("means", 0, float("nan")), ("means", 39999, float("-inf")), ("quats", 17000, float("nan")),
+    ("scales", 20000, float("inf")), ("scales", 5, 0.0), ("scales", 33333, -1e-30),
+    ("opacities", 16384, float("nan")), ("opacities", 2, -1e-7), ("opacities", 39998, 1.0001),
+    ("sh", 25000, float("inf")), ("quats", 12345, 0.0),
+])
+def test_the_fast_value_check_finds_each_bad_value(field, index, value):
+    """The extension's one-pass check (used by rasterize before the named torch checks) finds
+    one bad value among 40k Gaussians, wherever its parallel chunk puts it."""
+    from gush3r.render._extension import load_extension
+
+    ext = load_extension()
+    g = random_scene(40000, 33, 3)
+    g = g.replace(opacities=g.opacities.clone().index_fill_(0, torch.tensor([0, 1]), 0.0)
+                  .index_fill_(0, torch.tensor([2, 3]), 1.0))  # the bounds themselves are fine
+    args = [getattr(g, f) for f in FIELDS]
+    assert ext.all_valid(*args)
+    bad = getattr(g, field).clone()
+    if field == "quats" and value == 0.0:
+        bad[index] = 0.0  # the whole quaternion
+    else:
+        bad.view(bad.shape[0], -1)[index, -1] = value
+    assert not ext.all_valid(*[bad if f == field else getattr(g, f) for f in FIELDS])

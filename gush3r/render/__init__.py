@@ -78,9 +78,17 @@ def _background(background, num_cams: int, dtype, device) -> Tensor:
     )
 
 
-def _check_values(g: Gaussians) -> None:
+def _check_values(g: Gaussians, backend: str) -> None:
     # quaternions are normalised inside every backend, so any non-zero norm is accepted
     # (validate rejects zero quaternions whatever the tolerance)
+    fields = [getattr(g, f) for f in Gaussians.FIELDS]
+    if backend == "cpu" and all(t.dtype == torch.float32 for t in fields):
+        # one parallel C++ pass (about 15 ms for 1M Gaussians of degree 3, against 230 for
+        # the torch checks); the torch checks run only to name what it found wrong
+        from gush3r.render._extension import load_extension
+
+        if load_extension().all_valid(*(t.detach() for t in fields)):
+            return
     try:
         g.validate(check_values=True, quat_atol=float("inf"))
     except ValueError as exc:
@@ -132,12 +140,12 @@ def rasterize(
         raise ValueError(
             f"rasterize: sh_degree must be in [0, {own}] (the Gaussians' SH degree), got {deg}"
         )
-    if check_inputs:
-        _check_values(gaussians)
     device = gaussians.means.device
     if camera.K.device != device:
         camera = camera.to(device)
     backend = _resolve_backend(backend, device)
+    if check_inputs:
+        _check_values(gaussians, backend)
     width, height = int(camera.width), int(camera.height)
     batched = camera.is_batched
     viewmats = camera.viewmat.reshape(-1, 4, 4)

@@ -14,7 +14,7 @@ import torch
 from gush3r.cache import cache_root
 
 _SRC_DIR = Path(__file__).resolve().parent / "csrc"
-_SOURCES = ("bindings.cpp", "projection.cpp", "rasterize.cpp")
+_SOURCES = ("bindings.cpp", "projection.cpp", "rasterize.cpp", "validate.cpp")
 _HEADERS = ("common.h", "ops.h", "simd.h")
 _module: ModuleType | None = None
 

@@ -68,7 +68,6 @@ def render_reference(means: Tensor, quats: Tensor, scales: Tensor, opacities: Te
     means, quats, scales = means.to(f64), quats.to(f64), scales.to(f64)
     opacities, sh = opacities.to(f64), sh.to(f64)
     viewmat, K = viewmat.detach().to(f64), K.detach().to(f64)
-    dev = means.device
     mean2d, conic, depth, radii, valid = project_reference(
         means, quats, scales, opacities, viewmat, K, width, height, settings)
 
@@ -83,7 +82,30 @@ def render_reference(means: Tensor, quats: Tensor, scales: Tensor, opacities: Te
     order = order[valid[order]]
     mean2d, conic, depth, radii = mean2d[order], conic[order], depth[order], radii[order]
     colors, op = colors[order], opacities[order]
+    alpha, _reach, ok = _pixel_alphas(mean2d, conic, radii, op, width, height, settings)
+    a = torch.where(ok, alpha, torch.zeros_like(alpha))
+    with torch.no_grad():
+        t_next = torch.cumprod(1 - a, dim=1)
+        fin = ok & (t_next <= settings.transmittance_min)
+        stopped = torch.cumsum(fin.to(torch.int64), dim=1) > 0
+        keep = ok & ~stopped
+    a = torch.where(keep, a, torch.zeros_like(a))
+    one_minus = 1 - a
+    trans = torch.cumprod(torch.cat([torch.ones_like(a[:, :1]), one_minus[:, :-1]], 1), 1)
+    wgt = a * trans  # (P,N)
+    alpha_img = wgt.sum(1).reshape(height, width)
+    rgb = (wgt @ colors).reshape(height, width, 3) if want_rgb else None
+    dep = (wgt @ depth).reshape(height, width) if want_depth else None
+    return rgb, dep, alpha_img
 
+
+def _pixel_alphas(mean2d: Tensor, conic: Tensor, radii: Tensor, op: Tensor, width: int,
+                  height: int, settings: RasterSettings) -> tuple[Tensor, Tensor, Tensor]:
+    """Every pixel against every (depth-sorted, valid) Gaussian: alpha (P,N) = min(alpha_max,
+    op exp(-sigma)), reach (P,N), True where the Gaussian's tiles reach the pixel and
+    sigma >= 0, and ok (P,N) = reach and alpha >= alpha_min (not skipped). P = H W in
+    row-major order."""
+    dev, f64 = mean2d.device, mean2d.dtype
     ys, xs = torch.meshgrid(torch.arange(height, device=dev), torch.arange(width, device=dev),
                             indexing="ij")
     pix = torch.stack([xs, ys], -1).reshape(-1, 2).to(f64) + 0.5  # (P,2)
@@ -104,18 +126,32 @@ def render_reference(means: Tensor, quats: Tensor, scales: Tensor, opacities: Te
         ptx = torch.div(pix[:, 0] - 0.5, ts, rounding_mode="floor")[:, None]
         pty = torch.div(pix[:, 1] - 0.5, ts, rounding_mode="floor")[:, None]
         reach = (ptx >= x0) & (ptx < x1) & (pty >= y0) & (pty < y1)
-        ok = reach & (sigma >= 0) & (alpha >= settings.alpha_min)
-    a = torch.where(ok, alpha, torch.zeros_like(alpha))
+        reach = reach & (sigma >= 0)
+        ok = reach & (alpha >= settings.alpha_min)
+    return alpha, reach, ok
+
+
+def knife_edge_pixels(means: Tensor, quats: Tensor, scales: Tensor, opacities: Tensor,
+                      viewmat: Tensor, K: Tensor, width: int, height: int,
+                      settings: RasterSettings, rel: float = 1e-5) -> Tensor:
+    """Pixels (H,W) bool whose compositing takes a decision within ``rel`` (relative) of a
+    threshold, in float64: a reached Gaussian whose alpha lies within rel * alpha_min of
+    alpha_min (skipped or not), or a transmittance step within rel * T_min of T_min (early
+    stop or not). There a float32 renderer may decide the other way and differ by up to about
+    one alpha_min-weighted contribution; everywhere else it must match the oracle closely."""
+    f64 = torch.float64
     with torch.no_grad():
+        means, quats, scales = means.to(f64), quats.to(f64), scales.to(f64)
+        opacities, viewmat, K = opacities.to(f64), viewmat.to(f64), K.to(f64)
+        mean2d, conic, depth, radii, valid = project_reference(
+            means, quats, scales, opacities, viewmat, K, width, height, settings)
+        order = torch.argsort(depth, stable=True)
+        order = order[valid[order]]
+        alpha, reach, ok = _pixel_alphas(mean2d[order], conic[order], radii[order],
+                                         opacities[order], width, height, settings)
+        near_amin = reach & ((alpha - settings.alpha_min).abs() <= rel * settings.alpha_min)
+        a = torch.where(ok, alpha, torch.zeros_like(alpha))
         t_next = torch.cumprod(1 - a, dim=1)
-        fin = ok & (t_next <= settings.transmittance_min)
-        stopped = torch.cumsum(fin.to(torch.int64), dim=1) > 0
-        keep = ok & ~stopped
-    a = torch.where(keep, a, torch.zeros_like(a))
-    one_minus = 1 - a
-    trans = torch.cumprod(torch.cat([torch.ones_like(a[:, :1]), one_minus[:, :-1]], 1), 1)
-    wgt = a * trans  # (P,N)
-    alpha_img = wgt.sum(1).reshape(height, width)
-    rgb = (wgt @ colors).reshape(height, width, 3) if want_rgb else None
-    dep = (wgt @ depth).reshape(height, width) if want_depth else None
-    return rgb, dep, alpha_img
+        tmin = settings.transmittance_min
+        near_tmin = ok & ((t_next - tmin).abs() <= rel * tmin)
+        return (near_amin | near_tmin).any(1).reshape(height, width)

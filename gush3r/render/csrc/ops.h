@@ -23,6 +23,9 @@ std::vector<torch::Tensor> project_backward(torch::Tensor means, torch::Tensor q
                                             torch::Tensor v_conics, torch::Tensor v_depths,
                                             torch::Tensor v_colors);
 
+bool all_valid(torch::Tensor means, torch::Tensor quats, torch::Tensor scales,
+               torch::Tensor opacities, torch::Tensor sh);
+
 std::vector<torch::Tensor> bin_gaussians(torch::Tensor means2d, torch::Tensor depths,
                                          torch::Tensor radii, int64_t width, int64_t height);
 

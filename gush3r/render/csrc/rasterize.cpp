@@ -68,38 +68,85 @@ void dynamic_for(int64_t n, Fn fn) {
   });
 }
 
-// LSD radix sort of indices by non-negative float keys (their bit patterns order like the
-// values). Stable, so equal depths keep index order.
-void radix_sort_by_key(std::vector<uint32_t>& keys, std::vector<int32_t>& vals) {
-  const size_t n = keys.size();
-  std::vector<uint32_t> k2(n);
-  std::vector<int32_t> v2(n);
-  for (int pass = 0; pass < 4; ++pass) {
-    const int shift = pass * 8;
-    size_t count[257] = {0};
-    for (size_t i = 0; i < n; ++i) ++count[((keys[i] >> shift) & 0xFF) + 1];
-    if (count[1] == n && pass > 0) continue;  // all in one bucket at this digit
-    for (int b = 0; b < 256; ++b) count[b + 1] += count[b];
-    for (size_t i = 0; i < n; ++i) {
-      const size_t pos = count[(keys[i] >> shift) & 0xFF]++;
-      k2[pos] = keys[i];
-      v2[pos] = vals[i];
-    }
-    keys.swap(k2);
-    vals.swap(v2);
-  }
+// Order-preserving map of a float to an unsigned key: keys compare like the floats (negative
+// values flip all bits, non-negative ones set the sign bit), so a radix sort sorts by value.
+inline uint32_t float_key(float v) {
+  uint32_t bits;
+  std::memcpy(&bits, &v, sizeof(float));
+  return (bits & 0x80000000u) ? ~bits : (bits | 0x80000000u);
 }
 
-struct Splat {
-  float x, y, a, b, c, o;
+// What binning needs of one visible Gaussian, packed so that the sort moves it whole and the
+// pair passes read their input in order (20 bytes).
+struct BinRec {
+  uint32_t key;   // float_key(depth)
+  int32_t g;      // Gaussian id
+  int32_t slot;   // first Gaussian-major pair slot (gauss_offsets[g])
+  int16_t x0, x1, y0, y1;  // tiles [x0, x1) x [y0, y1)
 };
+
+// The contiguous share [begin, end) of chunk c of n items split into `chunks` parts.
+inline int64_t chunk_begin(int64_t n, int64_t c, int64_t chunks) { return n * c / chunks; }
+
+// Stable LSD radix sort of records by key, 8-bit digits, in parallel over `chunks` contiguous
+// parts: each pass counts digits per part, gives each part its own run of every bucket (parts
+// in order), and scatters. Passes whose digit is the same for every record are skipped (depths
+// in a narrow range share their top bits).
+void radix_sort_records(std::vector<BinRec>& recs, int64_t chunks) {
+  const int64_t n = static_cast<int64_t>(recs.size());
+  if (n < 2) return;
+  chunks = std::max<int64_t>(1, std::min<int64_t>(chunks, n / 4096 + 1));
+  std::vector<BinRec> tmp(static_cast<size_t>(n));
+  std::vector<int64_t> hist(static_cast<size_t>(chunks * 256));
+  // which digits vary at all: OR and AND of every key
+  uint32_t all_or = 0, all_and = ~0u;
+  for (int64_t i = 0; i < n; ++i) {
+    all_or |= recs[i].key;
+    all_and &= recs[i].key;
+  }
+  const uint32_t varies = all_or ^ all_and;
+  BinRec* src = recs.data();
+  BinRec* dst = tmp.data();
+  for (int shift = 0; shift < 32; shift += 8) {
+    if (((varies >> shift) & 0xFFu) == 0) continue;
+    std::fill(hist.begin(), hist.end(), 0);
+    at::parallel_for(0, chunks, 1, [&](int64_t cb, int64_t ce) {
+      for (int64_t c = cb; c < ce; ++c) {
+        int64_t* h = hist.data() + c * 256;
+        for (int64_t i = chunk_begin(n, c, chunks); i < chunk_begin(n, c + 1, chunks); ++i)
+          ++h[(src[i].key >> shift) & 0xFFu];
+      }
+    });
+    int64_t run = 0;
+    for (int b = 0; b < 256; ++b)
+      for (int64_t c = 0; c < chunks; ++c) {
+        const int64_t k = hist[c * 256 + b];
+        hist[c * 256 + b] = run;
+        run += k;
+      }
+    at::parallel_for(0, chunks, 1, [&](int64_t cb, int64_t ce) {
+      for (int64_t c = cb; c < ce; ++c) {
+        int64_t* h = hist.data() + c * 256;
+        for (int64_t i = chunk_begin(n, c, chunks); i < chunk_begin(n, c + 1, chunks); ++i)
+          dst[h[(src[i].key >> shift) & 0xFFu]++] = src[i];
+      }
+    });
+    std::swap(src, dst);
+  }
+  if (src != recs.data()) recs.swap(tmp);
+}
 
 }  // namespace
 
 // Bins Gaussians into tiles. radii (N,2) int32 (0,0 = culled), means2d (N,2), depths (N,).
 // Returns tile_offsets (n_tiles+1) int32, tile_list (M) int32 of Gaussian ids sorted by tile
-// then depth, pair_src (M) int32 (slot of each pair in Gaussian-major order), gauss_offsets
-// (N+1) int32 (the Gaussian-major slots of Gaussian g are [off[g], off[g+1])).
+// then depth (ties in id order), pair_src (M) int32 (slot of each pair in Gaussian-major
+// order), gauss_offsets (N+1) int32 (the Gaussian-major slots of Gaussian g are
+// [off[g], off[g+1])).
+//
+// Steps: tiles per Gaussian and their prefix sums (parallel, two-level); one record per
+// visible Gaussian; a parallel radix sort of the records by depth; a stable counting sort of
+// the (Gaussian, tile) pairs by tile, in parallel over contiguous parts of the depth order.
 std::vector<torch::Tensor> bin_gaussians(torch::Tensor means2d, torch::Tensor depths,
                                          torch::Tensor radii, int64_t width, int64_t height) {
   check_cpu_float(means2d, "means2d", 2);
@@ -107,6 +154,9 @@ std::vector<torch::Tensor> bin_gaussians(torch::Tensor means2d, torch::Tensor de
   TORCH_CHECK(radii.device().is_cpu() && radii.scalar_type() == torch::kInt32,
               "gush3r cpu rasterizer: radii must be a CPU int32 tensor");
   TORCH_CHECK(width >= 1 && height >= 1, "gush3r cpu rasterizer: image size must be >= 1");
+  TORCH_CHECK(width <= 32767 * TILE && height <= 32767 * TILE,
+              "gush3r cpu rasterizer: image sides must be at most ", 32767 * TILE,
+              " pixels, got ", width, "x", height);
   means2d = means2d.contiguous();
   depths = depths.contiguous();
   radii = radii.contiguous();
@@ -116,62 +166,84 @@ std::vector<torch::Tensor> bin_gaussians(torch::Tensor means2d, torch::Tensor de
   const float* dp = depths.data_ptr<float>();
   const int32_t* rad = radii.data_ptr<int32_t>();
   auto i32 = torch::TensorOptions().dtype(torch::kInt32);
+  const int64_t threads = std::max<int64_t>(1, at::get_num_threads());
+  auto rect_of = [&](int64_t g) {
+    return tile_rect(grid, m2[2 * g], m2[2 * g + 1], rad[2 * g], rad[2 * g + 1]);
+  };
+  auto visible = [&](int64_t g) { return rad[2 * g] > 0 || rad[2 * g + 1] > 0; };
 
-  auto goff_t = torch::zeros({N + 1}, i32);
+  // tiles per Gaussian, then per-part sums of pairs and of visible Gaussians
+  auto goff_t = torch::empty({N + 1}, i32);
   int32_t* goff = goff_t.data_ptr<int32_t>();
-  // tiles per Gaussian
-  at::parallel_for(0, N, 4096, [&](int64_t b, int64_t e) {
-    for (int64_t g = b; g < e; ++g) {
-      if (rad[2 * g] <= 0 && rad[2 * g + 1] <= 0) continue;
-      const Rect r = tile_rect(grid, m2[2 * g], m2[2 * g + 1], rad[2 * g], rad[2 * g + 1]);
-      goff[g + 1] = (r.x1 - r.x0) * (r.y1 - r.y0);
+  const int64_t parts = std::max<int64_t>(1, std::min<int64_t>(threads, N / 16384 + 1));
+  std::vector<int64_t> part_pairs(parts + 1, 0), part_vis(parts + 1, 0);
+  at::parallel_for(0, parts, 1, [&](int64_t pb, int64_t pe) {
+    for (int64_t p = pb; p < pe; ++p) {
+      int64_t pairs = 0, vis = 0;
+      for (int64_t g = chunk_begin(N, p, parts); g < chunk_begin(N, p + 1, parts); ++g) {
+        int32_t c = 0;
+        if (visible(g)) {
+          const Rect r = rect_of(g);
+          c = (r.x1 - r.x0) * (r.y1 - r.y0);
+        }
+        goff[g + 1] = c;
+        pairs += c;
+        vis += c > 0;
+      }
+      part_pairs[p + 1] = pairs;
+      part_vis[p + 1] = vis;
     }
   });
-  int64_t total = 0;
-  std::vector<int32_t> valid;
-  valid.reserve(N);
-  for (int64_t g = 0; g < N; ++g) {
-    const int64_t c = goff[g + 1];
-    if (c > 0) valid.push_back(static_cast<int32_t>(g));
-    goff[g + 1] = static_cast<int32_t>(total + c);
-    total += c;
-    TORCH_CHECK(total < INT32_MAX, "gush3r cpu rasterizer: more than 2^31 tile intersections");
+  for (int64_t p = 0; p < parts; ++p) {
+    part_pairs[p + 1] += part_pairs[p];
+    part_vis[p + 1] += part_vis[p];
   }
+  const int64_t M = part_pairs[parts];
+  TORCH_CHECK(M < INT32_MAX, "gush3r cpu rasterizer: more than 2^31 tile intersections");
+  const int64_t nv = part_vis[parts];
+  std::vector<BinRec> recs(static_cast<size_t>(nv));
   goff[0] = 0;
-  const int64_t M = total;
+  at::parallel_for(0, parts, 1, [&](int64_t pb, int64_t pe) {
+    for (int64_t p = pb; p < pe; ++p) {
+      int64_t run = part_pairs[p], out = part_vis[p];
+      for (int64_t g = chunk_begin(N, p, parts); g < chunk_begin(N, p + 1, parts); ++g) {
+        const int32_t c = goff[g + 1];
+        if (c > 0) {
+          const Rect r = rect_of(g);
+          recs[out++] = BinRec{float_key(dp[g]), static_cast<int32_t>(g),
+                               static_cast<int32_t>(run), static_cast<int16_t>(r.x0),
+                               static_cast<int16_t>(r.x1), static_cast<int16_t>(r.y0),
+                               static_cast<int16_t>(r.y1)};
+        }
+        run += c;
+        goff[g + 1] = static_cast<int32_t>(run);
+      }
+    }
+  });
 
-  // depth order of the Gaussians that touch a tile
-  std::vector<uint32_t> keys(valid.size());
-  for (size_t i = 0; i < valid.size(); ++i) {
-    float d = dp[valid[i]];
-    uint32_t bits;
-    std::memcpy(&bits, &d, sizeof(float));
-    keys[i] = bits;
-  }
-  radix_sort_by_key(keys, valid);
+  radix_sort_records(recs, threads);
 
-  // counting sort by tile, in parallel over chunks of the depth-sorted list; each chunk writes
-  // its pairs after the earlier chunks' pairs of the same tile, so tiles stay depth-sorted.
-  const int64_t nv = static_cast<int64_t>(valid.size());
-  const int64_t nchunks = std::max<int64_t>(1, std::min<int64_t>(at::get_num_threads(), nv / 1024 + 1));
+  // counting sort of the pairs by tile, in parallel over parts of the depth-sorted records;
+  // each part writes its pairs after the earlier parts' pairs of the same tile, so tiles stay
+  // depth-sorted.
+  const int64_t nchunks = std::max<int64_t>(1, std::min<int64_t>(threads, nv / 1024 + 1));
   const int64_t T = grid.n_tiles;
   std::vector<int32_t> counts(static_cast<size_t>(nchunks * T), 0);
-  // fn(chunk, gaussian, tile, k) for the k-th tile of each Gaussian of each chunk, in order.
+  // fn(chunk, record, tile, k) for the k-th tile of each record of each chunk, in order.
   auto for_each_pair = [&](auto fn) {
     at::parallel_for(0, nchunks, 1, [&](int64_t cb, int64_t ce) {
       for (int64_t c = cb; c < ce; ++c) {
-        for (int64_t i = nv * c / nchunks; i < nv * (c + 1) / nchunks; ++i) {
-          const int32_t g = valid[i];
-          const Rect r = tile_rect(grid, m2[2 * g], m2[2 * g + 1], rad[2 * g], rad[2 * g + 1]);
+        for (int64_t i = chunk_begin(nv, c, nchunks); i < chunk_begin(nv, c + 1, nchunks); ++i) {
+          const BinRec& r = recs[i];
           int32_t k = 0;
           for (int ty = r.y0; ty < r.y1; ++ty)
-            for (int tx = r.x0; tx < r.x1; ++tx) fn(c, g, ty * grid.tiles_x + tx, k++);
+            for (int tx = r.x0; tx < r.x1; ++tx) fn(c, r, ty * grid.tiles_x + tx, k++);
         }
       }
     });
   };
-  for_each_pair([&](int64_t c, int32_t, int tile, int32_t) { ++counts[c * T + tile]; });
-  auto toff_t = torch::zeros({T + 1}, i32);
+  for_each_pair([&](int64_t c, const BinRec&, int tile, int32_t) { ++counts[c * T + tile]; });
+  auto toff_t = torch::empty({T + 1}, i32);
   int32_t* toff = toff_t.data_ptr<int32_t>();
   {
     int64_t run = 0;
@@ -185,14 +257,14 @@ std::vector<torch::Tensor> bin_gaussians(torch::Tensor means2d, torch::Tensor de
     }
     toff[T] = static_cast<int32_t>(run);
   }
-  auto list_t = torch::empty({M}, i32);
-  auto src_t = torch::empty({M}, i32);
+  auto list_t = empty_output({M}, i32);
+  auto src_t = empty_output({M}, i32);
   int32_t* list = list_t.data_ptr<int32_t>();
   int32_t* src = src_t.data_ptr<int32_t>();
-  for_each_pair([&](int64_t c, int32_t g, int tile, int32_t k) {
+  for_each_pair([&](int64_t c, const BinRec& r, int tile, int32_t k) {
     const int32_t pos = counts[c * T + tile]++;
-    list[pos] = g;
-    src[pos] = goff[g] + k;
+    list[pos] = r.g;
+    src[pos] = r.slot + k;
   });
   return {toff_t, list_t, src_t, goff_t};
 }
@@ -453,7 +525,7 @@ std::vector<torch::Tensor> rasterize_backward(
   const int64_t G = 6 + F;
   const int64_t M = tile_list.size(0);
   auto f32 = means2d.options();
-  auto pair_grad = torch::empty({M, G}, f32);
+  auto pair_grad = empty_output({M, G}, f32);
   GUSH3R_DISPATCH_F(F, backward_tiles<F>(grid, means2d.data_ptr<float>(), conics.data_ptr<float>(),
                                          opacities.data_ptr<float>(), feats.data_ptr<float>(),
                                          radii.data_ptr<int32_t>(),
@@ -464,10 +536,10 @@ std::vector<torch::Tensor> rasterize_backward(
                                          static_cast<float>(alpha_min),
                                          static_cast<float>(alpha_max),
                                          pair_grad.data_ptr<float>()));
-  auto v_m2 = torch::zeros({N, 2}, f32);
-  auto v_con = torch::zeros({N, 3}, f32);
-  auto v_op = torch::zeros({N}, f32);
-  auto v_feat = torch::zeros({N, F}, f32);
+  auto v_m2 = empty_output({N, 2}, f32);
+  auto v_con = empty_output({N, 3}, f32);
+  auto v_op = empty_output({N}, f32);
+  auto v_feat = empty_output({N, F}, f32);
   const float* pg = pair_grad.data_ptr<float>();
   const int32_t* goff = gauss_offsets.data_ptr<int32_t>();
   float* o2 = v_m2.data_ptr<float>();

@@ -2,7 +2,12 @@
 // AVX, SSE or NEON, so the pixel loops are vectorised whatever the auto-vectoriser decides.
 #pragma once
 
+#include <cmath>
 #include <cstdint>
+
+#if defined(__AVX__)
+#include <immintrin.h>
+#endif
 
 namespace gush3r {
 
@@ -41,5 +46,53 @@ inline vf exp_neg(vf s) {
   const vi bits = (n + 127) << 23;
   return e * (vf)bits;  // same-size vector cast: reinterprets the bits
 }
+
+// Lane-wise square root and ceiling: one AVX instruction each where the target has AVX, a
+// loop over the lanes (correctly rounded either way) elsewhere.
+inline vf vsqrt(vf v) {
+#if defined(__AVX__)
+  return (vf)_mm256_sqrt_ps((__m256)v);
+#else
+  vf r;
+  for (int l = 0; l < LANES; ++l) r[l] = std::sqrt(v[l]);
+  return r;
+#endif
+}
+inline vf vceil(vf v) {
+#if defined(__AVX__)
+  return (vf)_mm256_ceil_ps((__m256)v);
+#else
+  vf r;
+  for (int l = 0; l < LANES; ++l) r[l] = std::ceil(v[l]);
+  return r;
+#endif
+}
+// Natural log lane by lane (the C library's, so it rounds as the scalar code did).
+inline vf vlog(vf v) {
+  vf r;
+  for (int l = 0; l < LANES; ++l) r[l] = std::log(v[l]);
+  return r;
+}
+inline bool any(vi m) {
+  int32_t a = 0;
+  for (int l = 0; l < LANES; ++l) a |= m[l];
+  return a != 0;
+}
+// Lanes base[0], base[stride], ..., base[(LANES-1) stride].
+inline vf gather(const float* base, int64_t stride) {
+  vf r;
+  for (int l = 0; l < LANES; ++l) r[l] = base[l * stride];
+  return r;
+}
+inline vi gatheri(const int32_t* base, int64_t stride) {
+  vi r;
+  for (int l = 0; l < LANES; ++l) r[l] = base[l * stride];
+  return r;
+}
+
+// A literal as a float or as a vector of equal lanes, for code written once for both.
+template <typename T> inline T lit(float v);
+template <> inline float lit<float>(float v) { return v; }
+template <> inline vf lit<vf>(float v) { return splat(v); }
 
 }  // namespace gush3r
