@@ -25,6 +25,8 @@ import time
 NEIGHBOURS = {
     "torch": "import torch\ntorch.set_num_threads(2)\na = torch.randn(256, 256)\n"
              "while True:\n    torch.relu(a @ a)\n",
+    "torch4": "import torch\ntorch.set_num_threads(4)\na = torch.randn(256, 256)\n"
+              "while True:\n    torch.relu(a @ a)\n",
     "python": "while True:\n    pass\n",
 }
 
@@ -47,14 +49,19 @@ def median_ms():
         rasterize(g, cam, background=bg)
         ts.append(time.perf_counter() - t)
     return 1e3 * statistics.median(ts)
+from gush3r.render._extension import load_extension
+ext = load_extension()
 alone = median_ms()
+late_alone = ext.parallel_state()[0]
 nb = subprocess.Popen([sys.executable, "-c", neighbour])
 time.sleep(0.5)
 try:
     busy = median_ms()
 finally:
     nb.kill()
-print(json.dumps({"alone_ms": alone, "busy_ms": busy}))
+late_busy = ext.parallel_state()[0] - late_alone
+print(json.dumps({"alone_ms": alone, "busy_ms": busy, "late_alone": late_alone,
+                  "late_busy": late_busy}))
 """
 
 
@@ -73,15 +80,20 @@ def main(argv=None) -> int:
     ap.add_argument("--rounds", type=int, default=2)
     ap.add_argument("--neighbour", choices=sorted(NEIGHBOURS), default="torch")
     ap.add_argument("--json", default=None, help="also write the rows here")
+    ap.add_argument("--spincounts", nargs="*", type=int, default=[],
+                    help="also run 2 threads with each GOMP_SPINCOUNT given")
     args = ap.parse_args(argv)
     configs = [("2 threads, default wait", 2, {}),
                ("2 threads, OMP_WAIT_POLICY=PASSIVE", 2, {"OMP_WAIT_POLICY": "PASSIVE"}),
+               *[(f"2 threads, GOMP_SPINCOUNT={k}", 2, {"GOMP_SPINCOUNT": str(k)})
+                 for k in args.spincounts],
                ("1 thread", 1, {})]
     rows = []
     print(f"neighbour: {args.neighbour}; {args.repeats} renders per median; "
           f"{args.rounds} rounds; {time.strftime('%Y-%m-%d %H:%M')}\n")
-    print("| Gaussians | size | configuration | alone ms | beside the neighbour ms | slow-down |")
-    print("|---|---|---|---|---|---|")
+    print("| Gaussians | size | configuration | alone ms | beside the neighbour ms | slow-down "
+          "| late regions alone / beside |")
+    print("|---|---|---|---|---|---|---|")
     for spec in args.sizes:
         n, side = (int(x) for x in spec.split(":"))
         for name, threads, env in configs:
@@ -91,7 +103,8 @@ def main(argv=None) -> int:
                 rows.append({"gaussians": n, "size": side, "config": name, **r,
                              "slowdown": ratio})
                 print(f"| {n} | {side}x{side} | {name} | {r['alone_ms']:.1f} | "
-                      f"{r['busy_ms']:.1f} | {ratio:.1f}x |", flush=True)
+                      f"{r['busy_ms']:.1f} | {ratio:.1f}x | {r['late_alone']} / "
+                      f"{r['late_busy']} |", flush=True)
     if args.json:
         with open(args.json, "w") as f:
             json.dump(rows, f, indent=1)

@@ -505,3 +505,28 @@ def test_the_fast_value_check_finds_each_bad_value(field, index, value):
     else:
         bad.view(bad.shape[0], -1)[index, -1] = value
     assert not ext.all_valid(*[bad if f == field else getattr(g, f) for f in FIELDS])
+
+
+def test_one_thread_fallback_renders_the_same_bits():
+    """While the machine is busy the loops run on the calling thread (parallel.h): the images
+    and every gradient are bit-identical to the multi-threaded run's."""
+    from gush3r.render._extension import load_extension
+
+    ext = load_extension()
+    cam = rotated_camera(80, 64, 41)
+    g = random_scene(3000, 41, 3, world_c2w=cam.c2w)
+    weights = loss_weights(64, 80, 41)
+    bg = torch.tensor([0.3, 0.2, 0.1])
+    ext.run_serially_for(0.0)
+    out_p, g_p = render_and_grad(g, cam, "cpu", weights, bg)
+    ext.run_serially_for(60.0)
+    try:
+        assert ext.parallel_state()[1] > 50.0
+        out_s, g_s = render_and_grad(g, cam, "cpu", weights, bg)
+    finally:
+        ext.run_serially_for(0.0)
+    assert ext.parallel_state()[1] == 0.0
+    for name in ("rgb", "depth", "alpha"):
+        assert torch.equal(getattr(out_p, name), getattr(out_s, name)), name
+    for name in g_p:
+        assert torch.equal(g_p[name], g_s[name]), name

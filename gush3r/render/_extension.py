@@ -15,7 +15,7 @@ from gush3r.cache import cache_root
 
 _SRC_DIR = Path(__file__).resolve().parent / "csrc"
 _SOURCES = ("bindings.cpp", "projection.cpp", "rasterize.cpp", "validate.cpp")
-_HEADERS = ("common.h", "ops.h", "simd.h")
+_HEADERS = ("common.h", "ops.h", "parallel.h", "simd.h")
 _module: ModuleType | None = None
 
 

@@ -9,13 +9,13 @@
 // Gaussians' attributes into vectors, computes every lane without branches (a lane mask
 // records which are culled) and writes back the lanes that survive. Threads take blocks.
 #include <torch/types.h>  // not torch/extension.h: no pybind11 and Python headers (2.3x faster to compile)
-#include <ATen/Parallel.h>
 
 #include <algorithm>
 #include <cmath>
 
 #include "common.h"
 #include "ops.h"
+#include "parallel.h"
 #include "simd.h"
 
 namespace gush3r {
@@ -252,7 +252,7 @@ std::vector<torch::Tensor> project_forward(torch::Tensor means, torch::Tensor qu
   const int nb = (deg + 1) * (deg + 1);
   const int64_t blocks = (N + LANES - 1) / LANES;
 
-  at::parallel_for(0, blocks, 256, [&](int64_t bb, int64_t be) {
+  parallel_range(blocks, 256, [&](int64_t bb, int64_t be) {
     for (int64_t blk = bb; blk < be; ++blk) {
       const int64_t g0 = blk * LANES;
       const Block B = load_block(pm, pq, ps, g0, N);
@@ -359,7 +359,7 @@ std::vector<torch::Tensor> project_backward(torch::Tensor means, torch::Tensor q
     std::fill(osh + g * KB * 3, osh + (g + 1) * KB * 3, 0.f);
   };
 
-  at::parallel_for(0, blocks, 256, [&](int64_t bb, int64_t be) {
+  parallel_range(blocks, 256, [&](int64_t bb, int64_t be) {
     for (int64_t blk = bb; blk < be; ++blk) {
       const int64_t g0 = blk * LANES;
       const int lanes = static_cast<int>(std::min<int64_t>(LANES, N - g0));

@@ -9,16 +9,15 @@
 // The pixel loops are written lane-wise over the 256 pixels of a tile so that the compiler
 // vectorises them; each tile is one task and threads take tiles dynamically.
 #include <torch/types.h>  // not torch/extension.h: no pybind11 and Python headers (2.3x faster to compile)
-#include <ATen/Parallel.h>
 
 #include <algorithm>
-#include <atomic>
 #include <cmath>
 #include <cstdint>
 #include <vector>
 
 #include "common.h"
 #include "ops.h"
+#include "parallel.h"
 #include "simd.h"
 
 namespace gush3r {
@@ -57,17 +56,6 @@ inline Rect tile_rect(const Grid& grid, float mx, float my, int rx, int ry) {
   return r;
 }
 
-// Runs fn(task) for task in [0, n) with threads taking tasks one at a time (tiles differ a
-// lot in cost, so a static split would leave threads idle).
-template <typename Fn>
-void dynamic_for(int64_t n, Fn fn) {
-  std::atomic<int64_t> next{0};
-  const int64_t workers = std::max<int64_t>(1, std::min<int64_t>(at::get_num_threads(), n));
-  at::parallel_for(0, workers, 1, [&](int64_t, int64_t) {
-    for (int64_t t = next.fetch_add(1); t < n; t = next.fetch_add(1)) fn(t);
-  });
-}
-
 // Order-preserving map of a float to an unsigned key: keys compare like the floats (negative
 // values flip all bits, non-negative ones set the sign bit), so a radix sort sorts by value.
 inline uint32_t float_key(float v) {
@@ -88,14 +76,14 @@ struct BinRec {
 // The contiguous share [begin, end) of chunk c of n items split into `chunks` parts.
 inline int64_t chunk_begin(int64_t n, int64_t c, int64_t chunks) { return n * c / chunks; }
 
-// Stable LSD radix sort of records by key, 8-bit digits, in parallel over `chunks` contiguous
+// Stable LSD radix sort of records by key, 8-bit digits, in parallel over up to 64 contiguous
 // parts: each pass counts digits per part, gives each part its own run of every bucket (parts
 // in order), and scatters. Passes whose digit is the same for every record are skipped (depths
 // in a narrow range share their top bits).
-void radix_sort_records(std::vector<BinRec>& recs, int64_t chunks) {
+void radix_sort_records(std::vector<BinRec>& recs) {
   const int64_t n = static_cast<int64_t>(recs.size());
   if (n < 2) return;
-  chunks = std::max<int64_t>(1, std::min<int64_t>(chunks, n / 4096 + 1));
+  const int64_t chunks = std::min<int64_t>(64, n / 16384 + 1);
   std::vector<BinRec> tmp(static_cast<size_t>(n));
   std::vector<int64_t> hist(static_cast<size_t>(chunks * 256));
   // which digits vary at all: OR and AND of every key
@@ -110,7 +98,7 @@ void radix_sort_records(std::vector<BinRec>& recs, int64_t chunks) {
   for (int shift = 0; shift < 32; shift += 8) {
     if (((varies >> shift) & 0xFFu) == 0) continue;
     std::fill(hist.begin(), hist.end(), 0);
-    at::parallel_for(0, chunks, 1, [&](int64_t cb, int64_t ce) {
+    parallel_range(chunks, 1, [&](int64_t cb, int64_t ce) {
       for (int64_t c = cb; c < ce; ++c) {
         int64_t* h = hist.data() + c * 256;
         for (int64_t i = chunk_begin(n, c, chunks); i < chunk_begin(n, c + 1, chunks); ++i)
@@ -124,7 +112,7 @@ void radix_sort_records(std::vector<BinRec>& recs, int64_t chunks) {
         hist[c * 256 + b] = run;
         run += k;
       }
-    at::parallel_for(0, chunks, 1, [&](int64_t cb, int64_t ce) {
+    parallel_range(chunks, 1, [&](int64_t cb, int64_t ce) {
       for (int64_t c = cb; c < ce; ++c) {
         int64_t* h = hist.data() + c * 256;
         for (int64_t i = chunk_begin(n, c, chunks); i < chunk_begin(n, c + 1, chunks); ++i)
@@ -166,7 +154,6 @@ std::vector<torch::Tensor> bin_gaussians(torch::Tensor means2d, torch::Tensor de
   const float* dp = depths.data_ptr<float>();
   const int32_t* rad = radii.data_ptr<int32_t>();
   auto i32 = torch::TensorOptions().dtype(torch::kInt32);
-  const int64_t threads = std::max<int64_t>(1, at::get_num_threads());
   auto rect_of = [&](int64_t g) {
     return tile_rect(grid, m2[2 * g], m2[2 * g + 1], rad[2 * g], rad[2 * g + 1]);
   };
@@ -175,9 +162,9 @@ std::vector<torch::Tensor> bin_gaussians(torch::Tensor means2d, torch::Tensor de
   // tiles per Gaussian, then per-part sums of pairs and of visible Gaussians
   auto goff_t = torch::empty({N + 1}, i32);
   int32_t* goff = goff_t.data_ptr<int32_t>();
-  const int64_t parts = std::max<int64_t>(1, std::min<int64_t>(threads, N / 16384 + 1));
+  const int64_t parts = std::min<int64_t>(64, N / 16384 + 1);
   std::vector<int64_t> part_pairs(parts + 1, 0), part_vis(parts + 1, 0);
-  at::parallel_for(0, parts, 1, [&](int64_t pb, int64_t pe) {
+  parallel_range(parts, 1, [&](int64_t pb, int64_t pe) {
     for (int64_t p = pb; p < pe; ++p) {
       int64_t pairs = 0, vis = 0;
       for (int64_t g = chunk_begin(N, p, parts); g < chunk_begin(N, p + 1, parts); ++g) {
@@ -203,7 +190,7 @@ std::vector<torch::Tensor> bin_gaussians(torch::Tensor means2d, torch::Tensor de
   const int64_t nv = part_vis[parts];
   std::vector<BinRec> recs(static_cast<size_t>(nv));
   goff[0] = 0;
-  at::parallel_for(0, parts, 1, [&](int64_t pb, int64_t pe) {
+  parallel_range(parts, 1, [&](int64_t pb, int64_t pe) {
     for (int64_t p = pb; p < pe; ++p) {
       int64_t run = part_pairs[p], out = part_vis[p];
       for (int64_t g = chunk_begin(N, p, parts); g < chunk_begin(N, p + 1, parts); ++g) {
@@ -221,17 +208,17 @@ std::vector<torch::Tensor> bin_gaussians(torch::Tensor means2d, torch::Tensor de
     }
   });
 
-  radix_sort_records(recs, threads);
+  radix_sort_records(recs);
 
   // counting sort of the pairs by tile, in parallel over parts of the depth-sorted records;
   // each part writes its pairs after the earlier parts' pairs of the same tile, so tiles stay
   // depth-sorted.
-  const int64_t nchunks = std::max<int64_t>(1, std::min<int64_t>(threads, nv / 1024 + 1));
+  const int64_t nchunks = std::min<int64_t>(16, nv / 16384 + 1);
   const int64_t T = grid.n_tiles;
   std::vector<int32_t> counts(static_cast<size_t>(nchunks * T), 0);
   // fn(chunk, record, tile, k) for the k-th tile of each record of each chunk, in order.
   auto for_each_pair = [&](auto fn) {
-    at::parallel_for(0, nchunks, 1, [&](int64_t cb, int64_t ce) {
+    parallel_range(nchunks, 1, [&](int64_t cb, int64_t ce) {
       for (int64_t c = cb; c < ce; ++c) {
         for (int64_t i = chunk_begin(nv, c, nchunks); i < chunk_begin(nv, c + 1, nchunks); ++i) {
           const BinRec& r = recs[i];
@@ -311,7 +298,7 @@ void forward_tiles(const Grid& grid, const float* m2, const float* con, const fl
                    const float* feat, const int32_t* rad, const int32_t* toff,
                    const int32_t* list, float amin,
                    float amax, float tmin, float* out_feat, float* out_T, int32_t* out_last) {
-  dynamic_for(grid.n_tiles, [&](int64_t tile) {
+  parallel_pieces(grid.n_tiles, [&](int64_t tile) {
     const int tx = static_cast<int>(tile % grid.tiles_x), ty = static_cast<int>(tile / grid.tiles_x);
     const int x0 = tx * TILE, y0 = ty * TILE;
     vf px[NV], py[NV], T[NV], acc[F][NV];
@@ -376,7 +363,7 @@ void backward_tiles(const Grid& grid, const float* m2, const float* con, const f
                     const float* g_feat, const float* g_alpha, float amin, float amax,
                     float* pair_grad) {
   constexpr int G = 6 + F;  // mean2d (2), conic (3), opacity (1), features (F)
-  dynamic_for(grid.n_tiles, [&](int64_t tile) {
+  parallel_pieces(grid.n_tiles, [&](int64_t tile) {
     const int32_t beg = toff[tile], end = toff[tile + 1];
     if (end <= beg) return;
     const int tx = static_cast<int>(tile % grid.tiles_x), ty = static_cast<int>(tile / grid.tiles_x);
@@ -547,7 +534,7 @@ std::vector<torch::Tensor> rasterize_backward(
   float* oo = v_op.data_ptr<float>();
   float* of = v_feat.data_ptr<float>();
   // deterministic reduction: each Gaussian sums its own contiguous slots
-  at::parallel_for(0, N, 4096, [&](int64_t b, int64_t e) {
+  parallel_range(N, 4096, [&](int64_t b, int64_t e) {
     for (int64_t g = b; g < e; ++g) {
       float acc[10] = {0.f};
       for (int32_t s = goff[g]; s < goff[g + 1]; ++s)

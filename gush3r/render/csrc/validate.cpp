@@ -1,12 +1,12 @@
 // One fast pass over a scene's values before rendering: are all of them usable?
 #include <torch/types.h>  // not torch/extension.h: no pybind11 and Python headers (2.3x faster to compile)
-#include <ATen/Parallel.h>
 
 #include <atomic>
 #include <cstring>
 
 #include "common.h"
 #include "ops.h"
+#include "parallel.h"
 
 namespace gush3r {
 namespace {
@@ -51,7 +51,7 @@ bool all_valid(torch::Tensor means, torch::Tensor quats, torch::Tensor scales,
   const float* po = opacities.data_ptr<float>();
   const float* psh = sh.data_ptr<float>();
   std::atomic<bool> ok{true};
-  at::parallel_for(0, N, 16384, [&](int64_t b, int64_t e) {
+  parallel_range(N, 16384, [&](int64_t b, int64_t e) {
     if (!ok.load(std::memory_order_relaxed)) return;
     uint32_t bad = any_not_finite(pm + 3 * b, 3 * (e - b)) | any_not_finite(pq + 4 * b, 4 * (e - b)) |
                    any_not_finite(ps + 3 * b, 3 * (e - b)) | any_not_finite(po + b, e - b) |
