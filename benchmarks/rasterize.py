@@ -10,7 +10,9 @@ What is measured, for every scene and image size:
   projection and binning alone, would take more than about a minute for the row: N = 1M);
 - ``backend="reference"`` (dense float64 torch) forward, only where ``N * H * W`` is small
   enough for its memory (about 80 bytes per element);
-- the speed-ups ``torch_tiles / cpu``, and the number of (tile, Gaussian) pairs.
+- the speed-ups ``torch_tiles / cpu``, and the number of (tile, Gaussian) pairs;
+- where the time goes (``--stages``, default 1M Gaussians at 512x512): each extension call
+  on its own, and the glue around them in ``rasterize``.
 
 Each time is the median of ``--repeats`` runs after one warm-up. Before timing, the baseline is
 checked against ``backend="cpu"`` on a small scene (``torch_tiles.check_agreement``).
@@ -32,6 +34,7 @@ Run from the repository root::
     python benchmarks/rasterize.py                     # sizes 256 512, counts 10k 100k 1M
     python benchmarks/rasterize.py --quick             # counts 10k 100k, size 256, 2 repeats
     python benchmarks/rasterize.py --counts 10000 --sizes 256 --repeats 1 --threads 2
+    python benchmarks/rasterize.py --counts 1000000 --sizes 512 --no-garden --stages 1000000:512
 
 Results (table rows, machine info) go to ``--json`` (default
 ``benchmarks/results/rasterize.json``), written atomically.
@@ -325,6 +328,54 @@ def measure(scene: str, g: Gaussians, cam: Camera, repeats: int) -> Row:
     return row
 
 
+# ---------------------------------------------------------------------- stages
+
+
+def stage_times(n: int, size: int, repeats: int) -> dict[str, float]:
+    """Where the time of ``backend="cpu"`` goes on ``random_scene(n, size)``: each extension
+    call on its own (median ms), and the full forward and forward+backward through
+    ``rasterize`` for the glue around them (value check, feature concatenation, autograd)."""
+    from gush3r.render._extension import load_extension
+    from gush3r.render.settings import DEFAULT_SETTINGS as S
+
+    ext = load_extension()
+    g, cam = random_scene(n, size, seed=0)
+    vm, K = cam.viewmat, cam.K
+    fields = [getattr(g, f) for f in Gaussians.FIELDS]
+    proj = (*fields, vm, K, size, size, 3, S.eps2d, S.near_plane, S.far_plane, S.alpha_min)
+    m2, con, dep, rad, col = ext.project_forward(*proj)
+    toff, tlist, psrc, goff = ext.bin_gaussians(m2, dep, rad, size, size)
+    feats = torch.cat([col, dep[:, None]], 1).contiguous()
+    raster = (m2, con, g.opacities, feats, rad, toff, tlist, size, size, S.alpha_min,
+              S.alpha_max, S.transmittance_min)
+    _out, t_final, last = ext.rasterize_forward(*raster)
+    gen = torch.Generator().manual_seed(2)
+    g_feat = torch.rand(size, size, 4, generator=gen)
+    g_alpha = torch.rand(size, size, generator=gen)
+    v_proj = [torch.randn(n, 2, generator=gen), torch.randn(n, 3, generator=gen),
+              torch.randn(n, generator=gen), torch.randn(n, 3, generator=gen)]
+    times = {
+        "value check": median_ms(lambda: ext.all_valid(*fields), repeats),
+        "project": median_ms(lambda: ext.project_forward(*proj), repeats),
+        "bin (sort)": median_ms(lambda: ext.bin_gaussians(m2, dep, rad, size, size), repeats),
+        "composite": median_ms(lambda: ext.rasterize_forward(*raster), repeats),
+        "composite backward": median_ms(lambda: ext.rasterize_backward(
+            m2, con, g.opacities, feats, rad, toff, tlist, psrc, goff, t_final, last, g_feat,
+            g_alpha, size, size, S.alpha_min, S.alpha_max), repeats),
+        "project backward": median_ms(lambda: ext.project_backward(
+            g.means, g.quats, g.scales, g.sh, vm, K, size, size, 3, S.eps2d, S.near_plane,
+            S.far_plane, rad, *v_proj), repeats),
+        "forward (rasterize)": time_forward(cpu_render, g, cam, repeats),
+        "forward+backward (rasterize)": time_forward_backward(cpu_render, g, cam, repeats),
+    }
+    fwd_parts = times["value check"] + times["project"] + times["bin (sort)"] + times["composite"]
+    bwd_parts = times["composite backward"] + times["project backward"]
+    times["glue, forward"] = times["forward (rasterize)"] - fwd_parts
+    times["glue, backward"] = times["forward+backward (rasterize)"] - times["forward (rasterize)"] \
+        - bwd_parts
+    return times
+
+
 # ---------------------------------------------------------------------- gsplat comparison
 
 
@@ -476,9 +527,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--small", type=int, nargs=2, default=[2000, 96], metavar=("N", "SIZE"),
                     help="one small random scene where the float64 reference fits too "
                          "(default 2000 Gaussians at 96x96; N=0 to skip)")
+    ap.add_argument("--stages", default="1000000:512", metavar="N:SIZE",
+                    help="time each stage of the cpu backend on this random scene "
+                         "(default 1000000:512; 'none' to skip)")
     args = ap.parse_args(argv)
     if args.quick:
         args.counts, args.sizes, args.repeats = [10000, 100000], [256], 2
+        args.stages = "100000:256" if args.stages == "1000000:512" else args.stages
     return args
 
 
@@ -520,6 +575,14 @@ def main(argv: list[str] | None = None) -> int:
         for note in r.notes:
             print(f"  {r.scene} N={r.n} {r.width}x{r.height}: {note}")
 
+    stages: dict[str, float] = {}
+    if args.stages != "none":
+        n_st, size_st = (int(x) for x in args.stages.split(":"))
+        stages = stage_times(n_st, size_st, args.repeats)
+        print(f"\nstages of the cpu backend, random N={n_st} {size_st}x{size_st} (median ms):")
+        for k, v in stages.items():
+            print(f"  {k:30s} {v:8.1f}")
+
     gs = compare_gsplat(args.repeats)
     if "skipped" in gs:
         print(f"cpu vs gsplat comparison skipped: {gs['skipped']}")
@@ -538,6 +601,7 @@ def main(argv: list[str] | None = None) -> int:
         "agreement_max_abs_diff": diffs,
         "garden": garden_note,
         "rows": [r.as_dict() for r in rows],
+        "stages": {"scene": args.stages, "median_ms": stages},
         "gsplat": gs,
         "wall_s": wall,
     }

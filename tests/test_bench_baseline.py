@@ -110,3 +110,12 @@ def test_table_and_atomic_json(tmp_path):
     data = json.loads(path.read_text())
     assert data["rows"][0]["speedup_fwdbwd"] == 15.0
     assert [p.name for p in path.parent.iterdir()] == ["r.json"]
+
+
+def test_stage_times_name_every_stage():
+    times = bench.stage_times(3000, 64, repeats=1)
+    stages = ("value check", "project", "bin (sort)", "composite", "composite backward",
+              "project backward", "forward (rasterize)", "forward+backward (rasterize)")
+    assert all(times[k] > 0 for k in stages), times
+    assert times["forward+backward (rasterize)"] > times["composite backward"]
+    assert {"glue, forward", "glue, backward"} <= set(times)

@@ -73,10 +73,15 @@ inline vf vlog(vf v) {
   for (int l = 0; l < LANES; ++l) r[l] = std::log(v[l]);
   return r;
 }
+// Is any lane of a mask (lanes 0 or -1) set?
 inline bool any(vi m) {
+#if defined(__AVX__)
+  return _mm256_movemask_ps((__m256)m) != 0;
+#else
   int32_t a = 0;
   for (int l = 0; l < LANES; ++l) a |= m[l];
   return a != 0;
+#endif
 }
 // Lanes base[0], base[stride], ..., base[(LANES-1) stride].
 inline vf gather(const float* base, int64_t stride) {
