@@ -12,7 +12,9 @@ What is measured, for every scene and image size:
   enough for its memory (about 80 bytes per element);
 - the speed-ups ``torch_tiles / cpu``, and the number of (tile, Gaussian) pairs;
 - where the time goes (``--stages``, default 1M Gaussians at 512x512): each extension call
-  on its own, and the glue around them in ``rasterize``.
+  on its own, and the glue around them in ``rasterize``;
+- with ``--against REV``: the same stages of the extension as it was at an earlier git
+  revision, built from that revision's sources, calls alternating in one process.
 
 Each time is the median of ``--repeats`` runs after one warm-up. Before timing, the baseline is
 checked against ``backend="cpu"`` on a small scene (``torch_tiles.check_agreement``).
@@ -35,6 +37,7 @@ Run from the repository root::
     python benchmarks/rasterize.py --quick             # counts 10k 100k, size 256, 2 repeats
     python benchmarks/rasterize.py --counts 10000 --sizes 256 --repeats 1 --threads 2
     python benchmarks/rasterize.py --counts 1000000 --sizes 512 --no-garden --stages 1000000:512
+    python benchmarks/rasterize.py --counts 1000000 --sizes 512 --no-garden --against 38b5059
 
 Results (table rows, machine info) go to ``--json`` (default
 ``benchmarks/results/rasterize.json``), written atomically.
@@ -44,6 +47,7 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import hashlib
 import json
 import math
 import os
@@ -376,6 +380,88 @@ def stage_times(n: int, size: int, repeats: int) -> dict[str, float]:
     return times
 
 
+def build_revision(rev: str) -> tuple[object, list[str]]:
+    """The CPU extension as it was at git revision ``rev`` of this repository, compiled (once,
+    cached under a name of its own) with the current flags; returns the module and the source
+    files it was built from."""
+    from torch.utils import cpp_extension
+
+    from gush3r.render import _extension
+
+    csrc = "gush3r/render/csrc"
+    names = subprocess.run(["git", "-C", str(ROOT), "ls-tree", "--name-only", f"{rev}:{csrc}"],
+                           capture_output=True, text=True, check=True).stdout.split()
+    commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", rev],
+                            capture_output=True, text=True, check=True).stdout.strip()
+    flags = _extension.build_flags()
+    tag = hashlib.sha256(" ".join(flags).encode()).hexdigest()[:8]
+    name = f"gush3r_cpu_rev_{commit}_{tag}"
+    src_dir = _extension.cache_dir() / name / "src"
+    src_dir.mkdir(parents=True, exist_ok=True)
+    for n in names:
+        text = subprocess.run(["git", "-C", str(ROOT), "show", f"{rev}:{csrc}/{n}"],
+                              capture_output=True, check=True).stdout
+        (src_dir / n).write_bytes(text)
+    sources = sorted(str(src_dir / n) for n in names if n.endswith(".cpp"))
+    print(f"building the extension of {rev} ({commit}): {', '.join(Path(x).name for x in sources)}",
+          flush=True)
+    module = cpp_extension.load(name=name, sources=sources, extra_cflags=flags,
+                                extra_ldflags=["-fopenmp"] if "-fopenmp" in flags else [],
+                                build_directory=str(src_dir.parent))
+    return module, sources
+
+
+def compare_revision(rev: str, n: int, size: int, repeats: int) -> list[tuple[str, float, float]]:
+    """Each extension stage of revision ``rev`` against the current build on
+    ``random_scene(n, size)``, calls alternating in one process; rows (stage, then ms, now ms),
+    medians. The value check compares the torch checks (what rasterize ran before the
+    extension had one) with the extension's one pass."""
+    from gush3r.render._extension import load_extension
+    from gush3r.render.settings import DEFAULT_SETTINGS as S
+
+    old, _ = build_revision(rev)
+    new = load_extension()
+    g, cam = random_scene(n, size, seed=0)
+    vm, K = cam.viewmat, cam.K
+    fields = [getattr(g, f) for f in Gaussians.FIELDS]
+    proj = (*fields, vm, K, size, size, 3, S.eps2d, S.near_plane, S.far_plane, S.alpha_min)
+    m2, con, dep, rad, col = new.project_forward(*proj)
+    toff, tlist, psrc, goff = new.bin_gaussians(m2, dep, rad, size, size)
+    feats = torch.cat([col, dep[:, None]], 1).contiguous()
+    raster = (m2, con, g.opacities, feats, rad, toff, tlist, size, size, S.alpha_min,
+              S.alpha_max, S.transmittance_min)
+    _out, t_final, last = new.rasterize_forward(*raster)
+    gen = torch.Generator().manual_seed(2)
+    g_feat = torch.rand(size, size, 4, generator=gen)
+    g_alpha = torch.rand(size, size, generator=gen)
+    v_proj = [torch.randn(n, 2, generator=gen), torch.randn(n, 3, generator=gen),
+              torch.randn(n, generator=gen), torch.randn(n, 3, generator=gen)]
+    stages = {
+        "value check": (lambda e: g.validate(check_values=True, quat_atol=float("inf")),
+                        lambda e: e.all_valid(*fields)),
+        "project": (lambda e: e.project_forward(*proj),) * 2,
+        "bin (sort)": (lambda e: e.bin_gaussians(m2, dep, rad, size, size),) * 2,
+        "composite": (lambda e: e.rasterize_forward(*raster),) * 2,
+        "composite backward": (lambda e: e.rasterize_backward(
+            m2, con, g.opacities, feats, rad, toff, tlist, psrc, goff, t_final, last, g_feat,
+            g_alpha, size, size, S.alpha_min, S.alpha_max),) * 2,
+        "project backward": (lambda e: e.project_backward(
+            g.means, g.quats, g.scales, g.sh, vm, K, size, size, 3, S.eps2d, S.near_plane,
+            S.far_plane, rad, *v_proj),) * 2,
+    }
+    rows = []
+    for name, (f_old, f_new) in stages.items():
+        f_old(old), f_new(new)  # warm-up
+        t_old, t_new = [], []
+        for _ in range(max(1, repeats)):
+            for f, e, ts in ((f_old, old, t_old), (f_new, new, t_new)):
+                t0 = time.perf_counter()
+                f(e)
+                ts.append(1e3 * (time.perf_counter() - t0))
+        rows.append((name, statistics.median(t_old), statistics.median(t_new)))
+    return rows
+
+
 # ---------------------------------------------------------------------- gsplat comparison
 
 
@@ -527,6 +613,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--small", type=int, nargs=2, default=[2000, 96], metavar=("N", "SIZE"),
                     help="one small random scene where the float64 reference fits too "
                          "(default 2000 Gaussians at 96x96; N=0 to skip)")
+    ap.add_argument("--against", default=None, metavar="REV",
+                    help="also time each stage of the extension as it was at git revision REV "
+                         "against the current one, alternating in this process (on --stages' "
+                         "scene)")
     ap.add_argument("--stages", default="1000000:512", metavar="N:SIZE",
                     help="time each stage of the cpu backend on this random scene "
                          "(default 1000000:512; 'none' to skip)")
@@ -583,6 +673,18 @@ def main(argv: list[str] | None = None) -> int:
         for k, v in stages.items():
             print(f"  {k:30s} {v:8.1f}")
 
+    against: list[tuple[str, float, float]] = []
+    if args.against:
+        spec = args.stages if args.stages != "none" else "1000000:512"
+        n_ab, size_ab = (int(x) for x in spec.split(":"))
+        against = compare_revision(args.against, n_ab, size_ab, args.repeats)
+        print(f"\n{args.against} against now, random N={n_ab} {size_ab}x{size_ab} "
+              "(median ms, calls alternating):")
+        for k, a, b in against:
+            print(f"  {k:22s} {a:8.1f} -> {b:8.1f}  ({a / b:.2f}x)")
+        print(f"  {'sum':22s} {sum(r[1] for r in against):8.1f} -> "
+              f"{sum(r[2] for r in against):8.1f}")
+
     gs = compare_gsplat(args.repeats)
     if "skipped" in gs:
         print(f"cpu vs gsplat comparison skipped: {gs['skipped']}")
@@ -602,6 +704,8 @@ def main(argv: list[str] | None = None) -> int:
         "garden": garden_note,
         "rows": [r.as_dict() for r in rows],
         "stages": {"scene": args.stages, "median_ms": stages},
+        "against": {"revision": args.against,
+                    "rows": [{"stage": k, "then_ms": a, "now_ms": b} for k, a, b in against]},
         "gsplat": gs,
         "wall_s": wall,
     }
