@@ -335,14 +335,15 @@ def measure(scene: str, g: Gaussians, cam: Camera, repeats: int) -> Row:
 # ---------------------------------------------------------------------- stages
 
 
-def stage_times(n: int, size: int, repeats: int) -> dict[str, float]:
-    """Where the time of ``backend="cpu"`` goes on ``random_scene(n, size)``: each extension
-    call on its own (median ms), and the full forward and forward+backward through
-    ``rasterize`` for the glue around them (value check, feature concatenation, autograd)."""
-    from gush3r.render._extension import load_extension
+StageFn = Callable[[object], object]
+
+
+def stage_calls(ext, n: int, size: int) -> tuple[Gaussians, Camera, dict[str, StageFn]]:
+    """``random_scene(n, size)`` and one call per stage of the CPU extension, each a function of
+    the extension module (so that two builds can run the same calls); the inputs of the later
+    stages are made once with ``ext``. The value check is the extension's one pass."""
     from gush3r.render.settings import DEFAULT_SETTINGS as S
 
-    ext = load_extension()
     g, cam = random_scene(n, size, seed=0)
     vm, K = cam.viewmat, cam.K
     fields = [getattr(g, f) for f in Gaussians.FIELDS]
@@ -358,20 +359,32 @@ def stage_times(n: int, size: int, repeats: int) -> dict[str, float]:
     g_alpha = torch.rand(size, size, generator=gen)
     v_proj = [torch.randn(n, 2, generator=gen), torch.randn(n, 3, generator=gen),
               torch.randn(n, generator=gen), torch.randn(n, 3, generator=gen)]
-    times = {
-        "value check": median_ms(lambda: ext.all_valid(*fields), repeats),
-        "project": median_ms(lambda: ext.project_forward(*proj), repeats),
-        "bin (sort)": median_ms(lambda: ext.bin_gaussians(m2, dep, rad, size, size), repeats),
-        "composite": median_ms(lambda: ext.rasterize_forward(*raster), repeats),
-        "composite backward": median_ms(lambda: ext.rasterize_backward(
+    calls: dict[str, StageFn] = {
+        "value check": lambda e: e.all_valid(*fields),
+        "project": lambda e: e.project_forward(*proj),
+        "bin (sort)": lambda e: e.bin_gaussians(m2, dep, rad, size, size),
+        "composite": lambda e: e.rasterize_forward(*raster),
+        "composite backward": lambda e: e.rasterize_backward(
             m2, con, g.opacities, feats, rad, toff, tlist, psrc, goff, t_final, last, g_feat,
-            g_alpha, size, size, S.alpha_min, S.alpha_max), repeats),
-        "project backward": median_ms(lambda: ext.project_backward(
+            g_alpha, size, size, S.alpha_min, S.alpha_max),
+        "project backward": lambda e: e.project_backward(
             g.means, g.quats, g.scales, g.sh, vm, K, size, size, 3, S.eps2d, S.near_plane,
-            S.far_plane, rad, *v_proj), repeats),
-        "forward (rasterize)": time_forward(cpu_render, g, cam, repeats),
-        "forward+backward (rasterize)": time_forward_backward(cpu_render, g, cam, repeats),
+            S.far_plane, rad, *v_proj),
     }
+    return g, cam, calls
+
+
+def stage_times(n: int, size: int, repeats: int) -> dict[str, float]:
+    """Where the time of ``backend="cpu"`` goes on ``random_scene(n, size)``: each extension
+    call on its own (median ms), and the full forward and forward+backward through
+    ``rasterize`` for the glue around them (value check, feature concatenation, autograd)."""
+    from gush3r.render._extension import load_extension
+
+    ext = load_extension()
+    g, cam, calls = stage_calls(ext, n, size)
+    times = {name: median_ms(lambda f=f: f(ext), repeats) for name, f in calls.items()}
+    times["forward (rasterize)"] = time_forward(cpu_render, g, cam, repeats)
+    times["forward+backward (rasterize)"] = time_forward_backward(cpu_render, g, cam, repeats)
     fwd_parts = times["value check"] + times["project"] + times["bin (sort)"] + times["composite"]
     bwd_parts = times["composite backward"] + times["project backward"]
     times["glue, forward"] = times["forward (rasterize)"] - fwd_parts
@@ -417,38 +430,14 @@ def compare_revision(rev: str, n: int, size: int, repeats: int) -> list[tuple[st
     medians. The value check compares the torch checks (what rasterize ran before the
     extension had one) with the extension's one pass."""
     from gush3r.render._extension import load_extension
-    from gush3r.render.settings import DEFAULT_SETTINGS as S
 
     old, _ = build_revision(rev)
     new = load_extension()
-    g, cam = random_scene(n, size, seed=0)
-    vm, K = cam.viewmat, cam.K
-    fields = [getattr(g, f) for f in Gaussians.FIELDS]
-    proj = (*fields, vm, K, size, size, 3, S.eps2d, S.near_plane, S.far_plane, S.alpha_min)
-    m2, con, dep, rad, col = new.project_forward(*proj)
-    toff, tlist, psrc, goff = new.bin_gaussians(m2, dep, rad, size, size)
-    feats = torch.cat([col, dep[:, None]], 1).contiguous()
-    raster = (m2, con, g.opacities, feats, rad, toff, tlist, size, size, S.alpha_min,
-              S.alpha_max, S.transmittance_min)
-    _out, t_final, last = new.rasterize_forward(*raster)
-    gen = torch.Generator().manual_seed(2)
-    g_feat = torch.rand(size, size, 4, generator=gen)
-    g_alpha = torch.rand(size, size, generator=gen)
-    v_proj = [torch.randn(n, 2, generator=gen), torch.randn(n, 3, generator=gen),
-              torch.randn(n, generator=gen), torch.randn(n, 3, generator=gen)]
-    stages = {
-        "value check": (lambda e: g.validate(check_values=True, quat_atol=float("inf")),
-                        lambda e: e.all_valid(*fields)),
-        "project": (lambda e: e.project_forward(*proj),) * 2,
-        "bin (sort)": (lambda e: e.bin_gaussians(m2, dep, rad, size, size),) * 2,
-        "composite": (lambda e: e.rasterize_forward(*raster),) * 2,
-        "composite backward": (lambda e: e.rasterize_backward(
-            m2, con, g.opacities, feats, rad, toff, tlist, psrc, goff, t_final, last, g_feat,
-            g_alpha, size, size, S.alpha_min, S.alpha_max),) * 2,
-        "project backward": (lambda e: e.project_backward(
-            g.means, g.quats, g.scales, g.sh, vm, K, size, size, 3, S.eps2d, S.near_plane,
-            S.far_plane, rad, *v_proj),) * 2,
-    }
+    g, _cam, calls = stage_calls(new, n, size)
+    # the old tree checked values with the torch checks alone
+    stages = {name: (f, f) for name, f in calls.items()}
+    stages["value check"] = (lambda e: g.validate(check_values=True, quat_atol=float("inf")),
+                             calls["value check"])
     rows = []
     for name, (f_old, f_new) in stages.items():
         f_old(old), f_new(new)  # warm-up
