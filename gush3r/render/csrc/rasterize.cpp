@@ -368,7 +368,9 @@ void backward_tiles(const Grid& grid, const float* m2, const float* con, const f
     if (end <= beg) return;
     const int tx = static_cast<int>(tile % grid.tiles_x), ty = static_cast<int>(tile / grid.tiles_x);
     const int x0 = tx * TILE, y0 = ty * TILE;
-    vf px[NV], py[NV], T[NV], gAT[NV], gF[F][NV], S[F][NV];
+    // B = sum_f gF_f S_f, S_f the features composited behind the current Gaussian: all that
+    // dL/dalpha needs of them (B grows by w A per Gaussian, A = sum_f gF_f feature_f)
+    vf px[NV], py[NV], T[NV], gAT[NV], gF[F][NV], B[NV];
     vi last[NV];
     tile_pixels(x0, y0, px, py);
     int32_t max_last = -1;
@@ -380,10 +382,8 @@ void backward_tiles(const Grid& grid, const float* m2, const float* con, const f
       T[v][l] = inside ? T_final[pix] : 1.f;
       last[v][l] = inside ? last_idx[pix] : -1;
       gAT[v][l] = inside ? g_alpha[pix] * T_final[pix] : 0.f;  // dL/dalpha_out * T_N
-      for (int f = 0; f < F; ++f) {
-        gF[f][v][l] = inside ? g_feat[pix * F + f] : 0.f;
-        S[f][v][l] = 0.f;
-      }
+      for (int f = 0; f < F; ++f) gF[f][v][l] = inside ? g_feat[pix * F + f] : 0.f;
+      B[v][l] = 0.f;
       max_last = std::max(max_last, last[v][l]);
     }
     // Pairs behind every pixel's last contributor got no gradient: zero their slots.
@@ -416,12 +416,12 @@ void backward_tiles(const Grid& grid, const float* m2, const float* con, const f
         const vf ra = 1.f / (1.f - alpha);
         const vf Ti = select(ok, T[v] * ra, T[v]);
         const vf w = select(ok, alpha * Ti, zero);
-        vf v_alpha = gAT[v] * ra;
-        for (int f = 0; f < F; ++f) {
-          r_f[f] += w * gF[f][v];
-          v_alpha += gF[f][v] * (fv[f] * Ti - S[f][v] * ra);
-          S[f][v] += fv[f] * w;
-        }
+        vf A = gF[0][v] * fv[0];
+        for (int f = 1; f < F; ++f) A += gF[f][v] * fv[f];
+        for (int f = 0; f < F; ++f) r_f[f] += w * gF[f][v];
+        // dL/dalpha = gAT / (1 - alpha) + sum_f gF_f (feature_f Ti - S_f / (1 - alpha))
+        const vf v_alpha = (gAT[v] - B[v]) * ra + A * Ti;
+        B[v] += w * A;
         T[v] = Ti;
         const vi pass = ok & (raw < vamax);
         const vf v_sig = select(pass, -op * G_ * v_alpha, zero);  // dL/d(sigma)
