@@ -25,6 +25,23 @@ inline void check_cpu_float(const torch::Tensor& t, const char* name, int64_t di
               " dimensions, got ", t.dim());
 }
 
+// The five attributes of N Gaussians as the entry points take them: checked (CPU, float32:
+// means (N,3), quats (N,4), scales (N,3), opacities (N,), sh (N,K,3) by rank) and made
+// contiguous in place.
+inline void prepare_gaussians(torch::Tensor& means, torch::Tensor& quats, torch::Tensor& scales,
+                              torch::Tensor& opacities, torch::Tensor& sh) {
+  check_cpu_float(means, "means", 2);
+  check_cpu_float(quats, "quats", 2);
+  check_cpu_float(scales, "scales", 2);
+  check_cpu_float(opacities, "opacities", 1);
+  check_cpu_float(sh, "sh", 3);
+  means = means.contiguous();
+  quats = quats.contiguous();
+  scales = scales.contiguous();
+  opacities = opacities.contiguous();
+  sh = sh.contiguous();
+}
+
 // An uninitialised float32/int32 tensor for a large output. On Linux, outputs of 8 MB and
 // more are marked for transparent huge pages before their first write: such a buffer is a
 // fresh mapping on every call, and faulting it in 4 KB pages costs more than filling it (a

@@ -212,21 +212,12 @@ std::vector<torch::Tensor> project_forward(torch::Tensor means, torch::Tensor qu
                                            torch::Tensor K, int64_t width, int64_t height,
                                            int64_t sh_degree, double eps2d, double near_plane,
                                            double far_plane, double alpha_min) {
-  check_cpu_float(means, "means", 2);
-  check_cpu_float(quats, "quats", 2);
-  check_cpu_float(scales, "scales", 2);
-  check_cpu_float(opacities, "opacities", 1);
-  check_cpu_float(sh, "sh", 3);
+  prepare_gaussians(means, quats, scales, opacities, sh);
   check_cpu_float(viewmat, "viewmat", 2);
   check_cpu_float(K, "K", 2);
   TORCH_CHECK(sh_degree >= 0 && sh_degree <= 3 && (sh_degree + 1) * (sh_degree + 1) <= sh.size(1),
               "gush3r cpu rasterizer: sh_degree must be in 0..3 and fit sh's ", sh.size(1),
               " coefficients, got ", sh_degree);
-  means = means.contiguous();
-  quats = quats.contiguous();
-  scales = scales.contiguous();
-  opacities = opacities.contiguous();
-  sh = sh.contiguous();
   const int64_t N = means.size(0);
   const int64_t KB = sh.size(1);
   const Cam cam = make_cam(viewmat, K, static_cast<int>(width), static_cast<int>(height));

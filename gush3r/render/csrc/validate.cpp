@@ -33,16 +33,7 @@ inline uint32_t any_not_finite(const float* p, int64_t n) {
 // count and the first index) only when this returns false.
 bool all_valid(torch::Tensor means, torch::Tensor quats, torch::Tensor scales,
                torch::Tensor opacities, torch::Tensor sh) {
-  check_cpu_float(means, "means", 2);
-  check_cpu_float(quats, "quats", 2);
-  check_cpu_float(scales, "scales", 2);
-  check_cpu_float(opacities, "opacities", 1);
-  check_cpu_float(sh, "sh", 3);
-  means = means.contiguous();
-  quats = quats.contiguous();
-  scales = scales.contiguous();
-  opacities = opacities.contiguous();
-  sh = sh.contiguous();
+  prepare_gaussians(means, quats, scales, opacities, sh);
   const int64_t N = means.size(0);
   const int64_t KS = sh.size(1) * 3;
   const float* pm = means.data_ptr<float>();
