@@ -98,12 +98,10 @@ void radix_sort_records(std::vector<BinRec>& recs) {
   for (int shift = 0; shift < 32; shift += 8) {
     if (((varies >> shift) & 0xFFu) == 0) continue;
     std::fill(hist.begin(), hist.end(), 0);
-    parallel_range(chunks, 1, [&](int64_t cb, int64_t ce) {
-      for (int64_t c = cb; c < ce; ++c) {
-        int64_t* h = hist.data() + c * 256;
-        for (int64_t i = chunk_begin(n, c, chunks); i < chunk_begin(n, c + 1, chunks); ++i)
-          ++h[(src[i].key >> shift) & 0xFFu];
-      }
+    parallel_pieces(chunks, [&](int64_t c) {
+      int64_t* h = hist.data() + c * 256;
+      for (int64_t i = chunk_begin(n, c, chunks); i < chunk_begin(n, c + 1, chunks); ++i)
+        ++h[(src[i].key >> shift) & 0xFFu];
     });
     int64_t run = 0;
     for (int b = 0; b < 256; ++b)
@@ -112,12 +110,10 @@ void radix_sort_records(std::vector<BinRec>& recs) {
         hist[c * 256 + b] = run;
         run += k;
       }
-    parallel_range(chunks, 1, [&](int64_t cb, int64_t ce) {
-      for (int64_t c = cb; c < ce; ++c) {
-        int64_t* h = hist.data() + c * 256;
-        for (int64_t i = chunk_begin(n, c, chunks); i < chunk_begin(n, c + 1, chunks); ++i)
-          dst[h[(src[i].key >> shift) & 0xFFu]++] = src[i];
-      }
+    parallel_pieces(chunks, [&](int64_t c) {
+      int64_t* h = hist.data() + c * 256;
+      for (int64_t i = chunk_begin(n, c, chunks); i < chunk_begin(n, c + 1, chunks); ++i)
+        dst[h[(src[i].key >> shift) & 0xFFu]++] = src[i];
     });
     std::swap(src, dst);
   }
@@ -164,22 +160,20 @@ std::vector<torch::Tensor> bin_gaussians(torch::Tensor means2d, torch::Tensor de
   int32_t* goff = goff_t.data_ptr<int32_t>();
   const int64_t parts = std::min<int64_t>(64, N / 16384 + 1);
   std::vector<int64_t> part_pairs(parts + 1, 0), part_vis(parts + 1, 0);
-  parallel_range(parts, 1, [&](int64_t pb, int64_t pe) {
-    for (int64_t p = pb; p < pe; ++p) {
-      int64_t pairs = 0, vis = 0;
-      for (int64_t g = chunk_begin(N, p, parts); g < chunk_begin(N, p + 1, parts); ++g) {
-        int32_t c = 0;
-        if (visible(g)) {
-          const Rect r = rect_of(g);
-          c = (r.x1 - r.x0) * (r.y1 - r.y0);
-        }
-        goff[g + 1] = c;
-        pairs += c;
-        vis += c > 0;
+  parallel_pieces(parts, [&](int64_t p) {
+    int64_t pairs = 0, vis = 0;
+    for (int64_t g = chunk_begin(N, p, parts); g < chunk_begin(N, p + 1, parts); ++g) {
+      int32_t c = 0;
+      if (visible(g)) {
+        const Rect r = rect_of(g);
+        c = (r.x1 - r.x0) * (r.y1 - r.y0);
       }
-      part_pairs[p + 1] = pairs;
-      part_vis[p + 1] = vis;
+      goff[g + 1] = c;
+      pairs += c;
+      vis += c > 0;
     }
+    part_pairs[p + 1] = pairs;
+    part_vis[p + 1] = vis;
   });
   for (int64_t p = 0; p < parts; ++p) {
     part_pairs[p + 1] += part_pairs[p];
@@ -190,21 +184,19 @@ std::vector<torch::Tensor> bin_gaussians(torch::Tensor means2d, torch::Tensor de
   const int64_t nv = part_vis[parts];
   std::vector<BinRec> recs(static_cast<size_t>(nv));
   goff[0] = 0;
-  parallel_range(parts, 1, [&](int64_t pb, int64_t pe) {
-    for (int64_t p = pb; p < pe; ++p) {
-      int64_t run = part_pairs[p], out = part_vis[p];
-      for (int64_t g = chunk_begin(N, p, parts); g < chunk_begin(N, p + 1, parts); ++g) {
-        const int32_t c = goff[g + 1];
-        if (c > 0) {
-          const Rect r = rect_of(g);
-          recs[out++] = BinRec{float_key(dp[g]), static_cast<int32_t>(g),
-                               static_cast<int32_t>(run), static_cast<int16_t>(r.x0),
-                               static_cast<int16_t>(r.x1), static_cast<int16_t>(r.y0),
-                               static_cast<int16_t>(r.y1)};
-        }
-        run += c;
-        goff[g + 1] = static_cast<int32_t>(run);
+  parallel_pieces(parts, [&](int64_t p) {
+    int64_t run = part_pairs[p], out = part_vis[p];
+    for (int64_t g = chunk_begin(N, p, parts); g < chunk_begin(N, p + 1, parts); ++g) {
+      const int32_t c = goff[g + 1];
+      if (c > 0) {
+        const Rect r = rect_of(g);
+        recs[out++] = BinRec{float_key(dp[g]), static_cast<int32_t>(g),
+                             static_cast<int32_t>(run), static_cast<int16_t>(r.x0),
+                             static_cast<int16_t>(r.x1), static_cast<int16_t>(r.y0),
+                             static_cast<int16_t>(r.y1)};
       }
+      run += c;
+      goff[g + 1] = static_cast<int32_t>(run);
     }
   });
 
@@ -218,14 +210,12 @@ std::vector<torch::Tensor> bin_gaussians(torch::Tensor means2d, torch::Tensor de
   std::vector<int32_t> counts(static_cast<size_t>(nchunks * T), 0);
   // fn(chunk, record, tile, k) for the k-th tile of each record of each chunk, in order.
   auto for_each_pair = [&](auto fn) {
-    parallel_range(nchunks, 1, [&](int64_t cb, int64_t ce) {
-      for (int64_t c = cb; c < ce; ++c) {
-        for (int64_t i = chunk_begin(nv, c, nchunks); i < chunk_begin(nv, c + 1, nchunks); ++i) {
-          const BinRec& r = recs[i];
-          int32_t k = 0;
-          for (int ty = r.y0; ty < r.y1; ++ty)
-            for (int tx = r.x0; tx < r.x1; ++tx) fn(c, r, ty * grid.tiles_x + tx, k++);
-        }
+    parallel_pieces(nchunks, [&](int64_t c) {
+      for (int64_t i = chunk_begin(nv, c, nchunks); i < chunk_begin(nv, c + 1, nchunks); ++i) {
+        const BinRec& r = recs[i];
+        int32_t k = 0;
+        for (int ty = r.y0; ty < r.y1; ++ty)
+          for (int tx = r.x0; tx < r.x1; ++tx) fn(c, r, ty * grid.tiles_x + tx, k++);
       }
     });
   };
