@@ -23,13 +23,18 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 CURVE_TERMS = ("loss", "self", "world", "self_metric", "pose", "rgb", "score", "mask",
                "joints_cam", "head", "rotation")
+#: the validation's streamed test protocol (gush3r.train.prior_run.stream_metrics)
+VAL_TERMS = ("stream_abs_rel_median", "stream_abs_rel_metric", "stream_ate", "stream_recall",
+             "stream_precision", "stream_mpjpe", "stream_conf_auroc")
+VAL_LABELS = ("AbsRel", "AbsRel metric", "ATE (m)", "recall", "precision", "MPJPE (mm)",
+              "conf AUROC")
 
 
 def curves(run: Path, every: int, png: Path | None) -> str:
     rows = [json.loads(x) for x in (run / "log.jsonl").read_text().splitlines()]
     train = [r for r in rows if r["split"] == "train"]
     val = {r["step"]: r for r in rows if r["split"] == "val"}
-    lines = ["| step | clip | " + " | ".join(CURVE_TERMS) + " | val AbsRel (median) |",
+    lines = ["| step | clip | " + " | ".join(CURVE_TERMS) + " | val AbsRel (clips) |",
              "|" + "---|" * (len(CURVE_TERMS) + 3)]
     for r in train:
         if r["step"] % every and r is not train[-1]:
@@ -43,13 +48,25 @@ def curves(run: Path, every: int, png: Path | None) -> str:
         v = val.get(r["step"], {}).get("depth_abs_rel")
         lines.append(f"| {r['step']} | {int(r['clip_length'])} | " + " | ".join(cells)
                      + f" | {'-' if v is None else f'{v:.3f}'} |")
+    if any(VAL_TERMS[0] in r for r in val.values()):
+        lines += ["", "Validation, streamed as inference streams (the val sequences' first "
+                  "frames, the test protocol):", "",
+                  "| step | " + " | ".join(VAL_LABELS) + " |",
+                  "|" + "---|" * (len(VAL_TERMS) + 1)]
+        for step in sorted(val):
+            r = val[step]
+            lines.append(f"| {step} | " + " | ".join(
+                f"{r[k]:.3f}" if k != "stream_mpjpe" else f"{r[k]:.0f}" for k in VAL_TERMS)
+                + " |")
     if png is not None:
         import matplotlib
 
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
 
-        fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+        streamed = [s for s in sorted(val) if VAL_TERMS[0] in val[s]]
+        fig, axes = plt.subplots(1, 3 if streamed else 2,
+                                 figsize=(15 if streamed else 10, 3.6))
         for k in ("loss", "self", "self_metric", "pose", "score", "joints_cam"):
             xs = [r["step"] for r in train if k in r]
             ys = [r[k] for r in train if k in r]
@@ -64,6 +81,15 @@ def curves(run: Path, every: int, png: Path | None) -> str:
         axes[1].plot(vs, [val[s]["depth_abs_rel"] for s in vs], "o-")
         axes[1].set_xlabel("step")
         axes[1].set_title("validation depth AbsRel (median-aligned)")
+        if streamed:
+            for k, label in zip(VAL_TERMS, VAL_LABELS, strict=True):
+                if k in ("stream_mpjpe", "stream_ate"):
+                    continue
+                axes[2].plot(streamed, [val[s][k] for s in streamed], "o-", label=label)
+            axes[2].set_xlabel("step")
+            axes[2].set_ylim(0, 1)
+            axes[2].set_title("validation, streamed (test protocol)")
+            axes[2].legend(fontsize=7)
         fig.tight_layout()
         png.parent.mkdir(parents=True, exist_ok=True)
         fig.savefig(png, dpi=80)
@@ -83,7 +109,7 @@ def evaluate(weights: Path, test: Path, frames: int | None) -> dict:
         t0 = time.perf_counter()
         r = video_depth(m, seqs, align=align, max_frames=frames, render=False)
         out[align] = {"depth": r["prior"], "camera": r["camera"], "people": r.get("people"),
-                      "seconds": time.perf_counter() - t0}
+                      "confidence": r.get("confidence"), "seconds": time.perf_counter() - t0}
     return out
 
 
@@ -127,16 +153,18 @@ def detection_sweep(weights: Path, test: Path, frames: int | None, low: float = 
 def table(results: list[dict]) -> str:
     lines = ["| weights | AbsRel (median) | δ<1.25 (median) | AbsRel (metric) | δ<1.25 (metric) "
              "| ATE (m) | RPE trans (m) | RPE rot (°) | recall | precision | MPJPE (mm) "
-             "| PVE (mm) | PA-MPJPE (mm) |", "|" + "---|" * 13]
+             "| PVE (mm) | PA-MPJPE (mm) | conf AUROC |", "|" + "---|" * 14]
     for r in results:
         md, mt = r["median"]["depth"], r["metric"]["depth"]
         c, p = r["median"]["camera"], r["median"]["people"] or {}
+        auroc = (r["median"].get("confidence") or {}).get("auroc", float("nan"))
         lines.append(
             f"| {Path(r['weights']).name} | {md['abs_rel']:.3f} | {md['delta_1.25']:.3f} | "
             f"{mt['abs_rel']:.3f} | {mt['delta_1.25']:.3f} | {c['ate']:.3f} | "
             f"{c['rpe_trans']:.3f} | {c['rpe_rot_deg']:.2f} | {p.get('recall', float('nan')):.3f}"
             f" | {p.get('precision', float('nan')):.3f} | {p.get('mpjpe', float('nan')):.0f} | "
-            f"{p.get('pve', float('nan')):.0f} | {p.get('pa_mpjpe', float('nan')):.0f} |")
+            f"{p.get('pve', float('nan')):.0f} | {p.get('pa_mpjpe', float('nan')):.0f} | "
+            f"{auroc:.3f} |")
     return "\n".join(lines)
 
 
@@ -157,6 +185,15 @@ def main() -> None:
         results = [evaluate(w, args.test, args.frames) for w in args.weights]
         res["eval"] = results
         md += ["## Test sequences", "", table(results), ""]
+        conf = results[0]["median"].get("confidence")
+        if conf:
+            md += ["## What a world-confidence threshold keeps", "",
+                   f"{Path(results[0]['weights']).name}: AUROC of the confidence against the "
+                   f"per-pixel depth error {conf['auroc']:.3f} (self), "
+                   f"{conf['auroc_world']:.3f} (world), mean of {conf['sequences']} sequences",
+                   "", "| keep | threshold | AbsRel kept | AbsRel dropped |", "|---|---|---|---|"]
+            md += [f"| {r['keep']:.2f} | {r['threshold']:.4f} | {r['abs_rel_kept']:.3f} | "
+                   f"{r['abs_rel_dropped']:.3f} |" for r in conf["sweep_world"]] + [""]
         sweep = detection_sweep(args.weights[0], args.test, args.frames)
         res["detection_sweep"] = sweep
         md += ["## Detection against the score threshold", "",

@@ -409,12 +409,10 @@ def test_anny_body_model_gives_world_vertices(tiny):
     m = Human3R(tiny.cfg, StreamConfig(image_size=128), body_model=body).eval()
     m.load_state_dict(tiny.state_dict())
     assert "body_model" not in dict(m.named_modules())
-    for f in _frames(3, seed=4):
-        p, _ = m.step(f)
-        if len(p.humans):
-            break
-    else:
-        pytest.skip("random tiny weights detected nobody in these frames")
+    # random weights score every cell near the head prior: keep the local maxima of any score
+    m.cfg = m.cfg.replace(det_threshold=0.0, nms_kernel=3)
+    p, _ = m.step(_frames(1, seed=4)[0])
+    assert len(p.humans) > 0
     h = p.humans
     assert h.vertices.shape == (len(h), body.num_vertices, 3)
     assert h.body.model == "anny" and (h.body.shape >= 0).all() and (h.body.shape <= 1).all()

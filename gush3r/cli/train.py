@@ -59,6 +59,9 @@ def train_prior_cmd(
     set_: Annotated[list[str] | None, typer.Option(
         "--set", help="override a setting: NAME=VALUE (lr=3e-4, batch_size=4, "
                       "task.clip_max=8, ...); repeatable")] = None,
+    init: Annotated[str | None, typer.Option(
+        help="warm start from these weights: tiny (the shipped prior) or a prior "
+             ".safetensors of the same layout; a fresh warm-up and schedule")] = None,
     device: Annotated[Device, typer.Option(help="cpu or cuda")] = Device.cpu,
     progress: _TrainProgress = True,
 ) -> int:
@@ -74,7 +77,7 @@ def train_prior_cmd(
     trainer = train_prior(out, data, cfg, val=val, generate=generate, resume=resume,
                           device=Device(device).value,
                           time_limit_s=None if hours is None else hours * 3600.0,
-                          stop_at=stop_at, progress=progress)
+                          stop_at=stop_at, progress=progress, init=init)
     _report_run("prior", trainer, out, t0)
     return 0
 

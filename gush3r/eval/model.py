@@ -67,7 +67,8 @@ class EvalModel:
 
     Attributes:
         foundation: a :class:`~gush3r.foundation.Human3R`.
-        scene_decoder, human_decoder: the decoders.
+        scene_decoder, human_decoder: the decoders (None for an evaluation of the prior
+            alone: ``video_depth(..., render=False)``, which never builds a reconstructor).
         body_model: the body model of the foundation's body head (and of the oracle's bodies).
         oracle: use :class:`~gush3r.stream.OraclePrior` (ground-truth geometry, cameras,
             bodies and masks; the foundation gives tokens) instead of the foundation's own.
@@ -76,8 +77,8 @@ class EvalModel:
     """
 
     foundation: object
-    scene_decoder: SceneGaussianDecoder
-    human_decoder: HumanGaussianDecoder
+    scene_decoder: SceneGaussianDecoder | None
+    human_decoder: HumanGaussianDecoder | None
     body_model: object
     oracle: bool = False
     config: ReconstructorConfig = field(default_factory=ReconstructorConfig)
@@ -102,6 +103,9 @@ class EvalModel:
 
     def reconstructor(self, prior) -> StreamingReconstructor:
         """A fresh reconstructor over ``prior``."""
+        if self.scene_decoder is None or self.human_decoder is None:
+            raise ValueError(f"{self.name}: a prior-only model has no decoders to reconstruct "
+                             "with (evaluate it with render=False)")
         return StreamingReconstructor(prior, self.scene_decoder, self.human_decoder, self.config,
                                       body_model=self.body_model)
 

@@ -57,7 +57,13 @@ import torch
 from torch import Tensor
 
 from gush3r.camera import Camera, sim3_to_matrix
-from gush3r.eval.depth import aggregate, video_depth_metrics
+from gush3r.eval.depth import (
+    aggregate,
+    confidence_auroc,
+    confidence_sweep,
+    valid_depth_mask,
+    video_depth_metrics,
+)
 from gush3r.eval.metrics import LPIPS, masked_lpips, psnr, ssim
 from gush3r.eval.model import EvalModel
 from gush3r.eval.people import detection_metrics, head_radius, match_people, mpjpe, pa_mpjpe, pve
@@ -386,6 +392,23 @@ def _gt_people_in_camera(frame, body_model, crop) -> dict | None:
     return {"joints": torch.stack(joints)[idx], "verts": torch.stack(verts)[idx], "uv": uv[idx]}
 
 
+def _confidence_scores(pred: Tensor, gt: Tensor, conf_self: Tensor, conf_world: Tensor,
+                       metrics: dict, max_depth: float, pool: dict[str, list[Tensor]],
+                       sample: int = 4) -> dict[str, float]:
+    """The AUROC of the prior's confidences (self and world) against the per-pixel relative
+    depth error of the aligned prediction ``scale * pred + shift`` (``(F, H, W)`` each), and
+    every ``sample``-th valid pixel's world confidence and error added to ``pool``."""
+    valid = valid_depth_mask(pred, gt, max_depth=max_depth)
+    if int(valid.sum()) < 2:
+        return {}
+    p, g = pred.double()[valid], gt.double()[valid]
+    err = ((metrics["scale"] * p + metrics["shift"]) - g).abs() / g
+    pool["world"].append(conf_world[valid][::sample].double())
+    pool["error"].append(err[::sample])
+    return {"conf_auroc": confidence_auroc(conf_self[valid], err),
+            "conf_world_auroc": confidence_auroc(conf_world[valid], err)}
+
+
 def video_depth(model: EvalModel, sequences: Iterable, *, align: str = "scale",
                 max_depth: float = 70.0, max_frames: int | None = None,
                 progress: Callable[[str], None] | None = None, render: bool = True) -> dict:
@@ -395,7 +418,11 @@ def video_depth(model: EvalModel, sequences: Iterable, *, align: str = "scale",
     over sequences as CUT3R averages them) and people (``"people"``: detection recall /
     precision by head matching within :func:`~gush3r.eval.people.head_radius` of the network
     image, MPJPE / PVE / PA-MPJPE in mm of the matched people when the sequence's body model
-    is the prior's; not for the oracle, whose people are the ground truth).
+    is the prior's; not for the oracle, whose people are the ground truth), and the meaning
+    of the prior's confidences (``"confidence"``: the mean per-sequence AUROC of the self and
+    world confidence against the per-pixel depth error after the sequence's alignment,
+    :func:`~gush3r.eval.depth.confidence_auroc`, and what world-confidence thresholds keep,
+    :func:`~gush3r.eval.depth.confidence_sweep`, the ``scene`` reconstructor's filter).
 
     Args:
         align: ``"scale"`` (default: the per-sequence L1 scale CUT3R and Human3R report),
@@ -411,6 +438,7 @@ def video_depth(model: EvalModel, sequences: Iterable, *, align: str = "scale",
     """
     per: dict[str, list[dict]] = {"prior": [], "render": []}
     cams: list[dict] = []
+    conf_pool: dict[str, list[Tensor]] = {"world": [], "error": []}
     det = {"pred": [], "gt": [], "radius": []}
     errs: dict[str, list[Tensor]] = {"mpjpe": [], "pve": [], "pa_mpjpe": []}
     bm = model.body_model
@@ -420,7 +448,7 @@ def video_depth(model: EvalModel, sequences: Iterable, *, align: str = "scale",
         rec = model.reconstructor(prior) if render else None
         pstate = None if render else prior.init_state()
         same_body = seq.has_bodies and seq.meta.body_model == getattr(bm, "name", None)
-        pd, rd, gd, pc, gc = [], [], [], [], []
+        pd, rd, gd, pc, gc, cs, cw = [], [], [], [], [], [], []
         for i in range(n):
             fr = seq.frame(i)
             inp, crop = model.prior_input(prior, seq, i, fr.rgb)
@@ -436,6 +464,8 @@ def video_depth(model: EvalModel, sequences: Iterable, *, align: str = "scale",
                     pf, pstate = prior.step(inp, pstate)
                 c2w = pf.c2w[0]
             pd.append(pf.pts_self[0, ..., 2].float().cpu())
+            cs.append(pf.conf_self[0].float().cpu())
+            cw.append(pf.conf_world[0].float().cpu())
             gd.append(crop.apply(torch.where(fr.depth_valid, fr.depth, torch.zeros_like(fr.depth))))
             pc.append(c2w.double().cpu())
             gc.append(fr.c2w.double())
@@ -457,6 +487,9 @@ def video_depth(model: EvalModel, sequences: Iterable, *, align: str = "scale",
             except ValueError as exc:  # e.g. a median alignment of a non-positive prediction
                 m = {"error": str(exc)}
             m["sequence"] = str(seq.path)
+            if name == "prior" and "error" not in m:
+                m.update(_confidence_scores(pred, gt, torch.stack(cs), torch.stack(cw), m,
+                                            max_depth, conf_pool))
             per[name].append(m)
         if progress:
             progress(f"{seq.path}: prior AbsRel {per['prior'][-1].get('abs_rel', math.nan):.3f}")
@@ -471,6 +504,14 @@ def video_depth(model: EvalModel, sequences: Iterable, *, align: str = "scale",
         ok = [r for r in rows if "error" not in r]
         out[name] = aggregate(ok) if ok else {"error": "no sequence could be scored"}
         out[name]["failed_sequences"] = len(rows) - len(ok)
+    scored = [r for r in per["prior"] if math.isfinite(r.get("conf_auroc", math.nan))]
+    if scored:
+        out["confidence"] = {
+            "auroc": statistics.fmean(r["conf_auroc"] for r in scored),
+            "auroc_world": statistics.fmean(r["conf_world_auroc"] for r in scored),
+            "sequences": len(scored),
+            "sweep_world": confidence_sweep(torch.cat(conf_pool["world"]),
+                                            torch.cat(conf_pool["error"]))}
     out["camera"] = ({k: statistics.fmean(c[k] for c in cams) for k in cams[0]} | {
         "sequences": len(cams)} if cams else {})
     if det["gt"]:

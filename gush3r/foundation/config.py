@@ -45,6 +45,11 @@ class BodyHeadLayout:
             raise ValueError(f"bad body head layout {self}")
 
 
+#: Human3RConfig fields that set how detections and tracks are decided, not the weights' layout
+INFERENCE_RULES = ("det_threshold", "nms_kernel", "match_threshold", "match_dustbin",
+                   "match_iters")
+
+
 @dataclass(frozen=True)
 class Human3RConfig:
     """Every number that fixes the architecture (and so the state-dict layout).
@@ -128,6 +133,12 @@ class Human3RConfig:
         """Indices into [encoder output, decoder block 1..D] that feed the DPT heads."""
         D = self.dec_depth
         return (0, D * 2 // 4, D * 3 // 4, D)
+
+    def layout(self) -> "Human3RConfig":
+        """This config with the inference rules (``det_threshold``, ``nms_kernel``,
+        ``match_*``) at their defaults: what fixes the architecture alone."""
+        return dataclasses.replace(self, **{f: Human3RConfig.__dataclass_fields__[f].default
+                                            for f in INFERENCE_RULES})
 
     def replace(self, **changes: Any) -> "Human3RConfig":
         return dataclasses.replace(self, **changes)

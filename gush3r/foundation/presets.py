@@ -41,7 +41,11 @@ TINY = Human3RConfig(
     local_mem_size=32, mem_depth=1, ray_enc_depth=1, ray_enc_heads=2, rope_base=100.0,
     enc_rope_fp16=False, dino_dim=64, dino_depth=3, dino_heads=2, mhmr_img_res=112,
     dpt_feature_dim=32, dpt_last_dim=16, dpt_layer_dims=(16, 32, 48, 64),
-    body=BodyHeadLayout("anny", ANNY_NUM_BONES, len(ANNY_PHENOTYPES), 0))
+    body=BodyHeadLayout("anny", ANNY_NUM_BONES, len(ANNY_PHENOTYPES), 0),
+    # at 112 px the 8 x 8 DINOv2 cells are 32 network pixels wide: a 3 x 3 NMS would suppress
+    # any head within one cell of a stronger one (39 % of the training heads), so tiny keeps
+    # every cell above the threshold (docs/models.md); the released presets keep the official 3
+    nms_kernel=1)
 
 PRESETS: dict[str, Human3RConfig] = {
     "672S": _released("dinov2_vits14", 672),
@@ -65,8 +69,11 @@ def preset(name: str) -> Human3RConfig:
 
 
 def preset_name_of(cfg: Human3RConfig) -> str | None:
-    """The name of the preset whose layout ``cfg`` is (None for another layout)."""
-    return next((name for name, c in PRESETS.items() if c == cfg), None)
+    """The name of the preset whose layout ``cfg`` is (None for another layout); the
+    inference rules a file may carry (detection threshold and NMS, track matching) do not
+    count, so an older ``tiny`` file with the 3 x 3 NMS is still ``tiny``."""
+    layout = cfg.layout()
+    return next((name for name, c in PRESETS.items() if c.layout() == layout), None)
 
 
 def image_size_for(cfg: Human3RConfig) -> int:

@@ -28,6 +28,9 @@ class TrainConfig:
         batch_size: samples per step and process (the global batch is this times the
             number of processes).
         lr, weight_decay, betas: AdamW.
+        decay_exclusions: no weight decay on norms, biases and learned tokens
+            (:func:`gush3r.train.trainer.decays`; False: on every parameter, as runs before
+            this option did).
         warmup_steps: linear warm-up from 0; then cosine decay to ``lr * min_lr_ratio``.
         grad_clip: max global gradient norm (0: off).
         seed: seeds data order, initialisation and every random draw.
@@ -43,6 +46,7 @@ class TrainConfig:
     lr: float = 1e-4
     weight_decay: float = 1e-4
     betas: tuple[float, float] = (0.9, 0.999)
+    decay_exclusions: bool = True
     warmup_steps: int = 100
     min_lr_ratio: float = 0.1
     grad_clip: float = 1.0

@@ -15,6 +15,10 @@ Facts from the official code (CUT3R ``src/dust3r/losses.py``: ``ConfLoss``, ``Re
 - **Camera pose** (:func:`pose_loss`): camera-to-world poses relative to the first frame,
   ``|t_hat / s_pr - t / s_gt|_2 + |q_hat - q|_2`` with unit quaternions of non-negative ``w``.
 - **RGB** (:func:`rgb_loss`): mean squared error of the colour head.
+- **Depth edges** (:func:`depth_gradient_loss`, gush3r's, off unless weighted): L1 on the
+  horizontal and vertical differences of log depth between neighbouring valid pixels, at
+  full resolution and 2x and 4x coarser (MiDaS's multi-scale gradient matching, on log depth
+  so that it does not depend on the scale).
 - **Detection** (:func:`focal_score_loss`): CenterNet's modified focal loss on the head-patch
   score map (positives ``-(1 - p)^2 log p``, negatives ``-p^2 log(1 - p)``, divided by the
   number of positives).
@@ -40,6 +44,7 @@ from gush3r.rotation import rotmat_to_quat
 __all__ = [
     "body_losses",
     "conf_regression",
+    "depth_gradient_loss",
     "focal_score_loss",
     "mask_loss",
     "pointmap_losses",
@@ -158,6 +163,48 @@ def pose_loss(pred_c2w: Tensor, gt_c2w: Tensor, scale_pred: Tensor | None = None
     if scale_gt is not None:
         tg = tg / scale_gt.view(-1, 1, 1)
     return (tp - tg).norm(dim=-1).mean() + (qp - qg).norm(dim=-1).mean()
+
+
+def depth_gradient_loss(pred: Tensor, gt: Tensor, valid: Tensor, scales: int = 3,
+                        min_depth: float = 1e-3) -> Tensor:
+    """Mean L1 difference of the neighbouring-pixel differences of log depth, over the pixel
+    pairs valid in both, at ``scales`` resolutions (each 2x coarser, by 2x2 averaging of the
+    valid depths), averaged over the scales that have pairs.
+
+    Args:
+        pred, gt: ``(..., H, W)`` z-depth (metres); pred clamped to ``>= min_depth``.
+        valid: ``(..., H, W)`` bool.
+    """
+    if pred.shape != gt.shape or valid.shape != pred.shape or pred.ndim < 2:
+        raise ValueError(f"depth_gradient_loss: pred {tuple(pred.shape)}, gt "
+                         f"{tuple(gt.shape)}, valid {tuple(valid.shape)} must be one (..., H, "
+                         "W) shape")
+    p = pred.reshape(-1, 1, *pred.shape[-2:])
+    g = gt.reshape(-1, 1, *gt.shape[-2:]).to(p)
+    v = valid.reshape(-1, 1, *valid.shape[-2:]).to(p)
+    terms = []
+    for k in range(scales):
+        if k:
+            w = F.avg_pool2d(v, 2)
+            p = F.avg_pool2d(p * v, 2) / w.clamp(min=1e-6)
+            g = F.avg_pool2d(g * v, 2) / w.clamp(min=1e-6)
+            v = (w > 0.999).to(p)
+        if p.shape[-1] < 2 or p.shape[-2] < 2:
+            break
+        lp, lg = torch.log(p.clamp(min=min_depth)), torch.log(g.clamp(min=min_depth))
+        d = lp - lg
+        total, count = p.new_zeros(()), p.new_zeros(())
+        for dim in (-1, -2):
+            n = d.shape[dim]
+            a, b = d.narrow(dim, 1, n - 1), d.narrow(dim, 0, n - 1)
+            m = v.narrow(dim, 1, n - 1) * v.narrow(dim, 0, n - 1)
+            total = total + ((a - b).abs() * m).sum()
+            count = count + m.sum()
+        if count > 0:
+            terms.append(total / count)
+    if not terms:
+        return pred.sum() * 0.0
+    return torch.stack(terms).mean()
 
 
 def rgb_loss(pred: Tensor, gt: Tensor) -> Tensor:

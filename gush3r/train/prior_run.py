@@ -19,7 +19,7 @@ from gush3r.train.prior_data import ClipSpec, PriorClips, clip_targets, collate_
 from gush3r.train.prior_task import PriorLoss, PriorTask, PriorTaskConfig, depth_abs_rel
 from gush3r.train.trainer import Trainer
 
-__all__ = ["default_config", "export_prior", "train_prior"]
+__all__ = ["default_config", "export_prior", "stream_metrics", "train_prior", "warm_start"]
 
 
 def default_config(steps: int = 1800) -> TrainConfig:
@@ -39,9 +39,37 @@ def _spec(model, task: PriorTaskConfig) -> ClipSpec:
                     mhmr_res=c.mhmr_img_res, dino_patch=c.dino_patch)
 
 
-def _val_fn(task: PriorTask, clips: list[dict]):
-    """Validation: the loss terms and the median-aligned depth AbsRel on fixed clips, and the
-    first clip's depth and colour beside the ground truth as images."""
+def stream_metrics(model, body_model, sequences: list, frames: int) -> dict[str, float]:
+    """The test protocol on validation sequences: the first ``frames`` frames of each
+    streamed through ``model.step`` as inference does (its own detections, threshold and
+    NMS), scored by :func:`gush3r.eval.protocols.video_depth` with the prior alone: depth
+    AbsRel and δ<1.25 (one median scale per sequence, and metric), camera ATE, person
+    recall / precision / MPJPE, and the confidence's AUROC against the depth error."""
+    from gush3r.eval.model import EvalModel
+    from gush3r.eval.protocols import video_depth
+
+    m = EvalModel(model, None, None, body_model, name="validation")
+    out: dict[str, float] = {}
+    for align in ("median", "metric"):
+        r = video_depth(m, sequences, align=align, max_frames=frames, render=False)
+        d = r["prior"]
+        out[f"abs_rel_{align}"] = d.get("abs_rel", math.nan)
+        out[f"delta_{align}"] = d.get("delta_1.25", math.nan)
+        if align == "median":
+            out["ate"] = r["camera"].get("ate", math.nan)
+            people = r.get("people") or {}
+            for k in ("recall", "precision", "mpjpe"):
+                v = people.get(k, math.nan)
+                out[k] = math.nan if v is None else float(v)
+            out["conf_auroc"] = (r.get("confidence") or {}).get("auroc", math.nan)
+    return out
+
+
+def _val_fn(task: PriorTask, clips: list[dict], sequences: list, frames: int):
+    """Validation: the loss terms and the median-aligned depth AbsRel on fixed clips, the test
+    protocol on the first ``frames`` frames of the validation sequences
+    (:func:`stream_metrics`, logged as ``stream_*``), and the first clip's depth and colour
+    beside the ground truth as images."""
 
     def run(module, step: int) -> tuple[dict, dict]:
         sums: dict[str, float] = {}
@@ -58,6 +86,9 @@ def _val_fn(task: PriorTask, clips: list[dict]):
                 rel.append(depth_abs_rel(out["pts_self"][t, ..., 2], clip["pts_self"][t, ..., 2],
                                          clip["valid"][t]))
         sums["depth_abs_rel"] = float(sum(r for r in rel if math.isfinite(r)) / max(len(rel), 1))
+        if frames > 0:
+            sums.update({f"stream_{k}": v for k, v in
+                         stream_metrics(task.model, task.body_model, sequences, frames).items()})
         clip, out = clips[0], outs[0]
         z, zg = out["pts_self"][0, ..., 2], clip["pts_self"][0, ..., 2]
         top = float(zg[clip["valid"][0]].max()) if clip["valid"][0].any() else 1.0
@@ -73,10 +104,37 @@ def _val_fn(task: PriorTask, clips: list[dict]):
     return run
 
 
+def warm_start(model, init: str) -> None:
+    """Load the weights of ``init`` (``"tiny"``: the shipped prior; or a prior file) into
+    ``model`` in place, every tensor strictly (every tensor must fit; settings that change no
+    weight, such as the human branch's input size or the file's NMS, are the model's own)."""
+    from gush3r.foundation import Human3R
+    from gush3r.foundation.human3r import shipped_pretrained
+
+    if init in shipped_pretrained():
+        src = Human3R.from_pretrained(init)
+    elif Path(init).is_file():
+        src = Human3R.from_official(init)
+    else:
+        raise FileNotFoundError(f"--init {init}: neither a shipped prior "
+                                f"({', '.join(shipped_pretrained()) or 'none'}) nor a file")
+    sd = {k: v.float() if v.is_floating_point() else v for k, v in src.state_dict().items()}
+    own = model.state_dict()
+    bad = sorted(set(sd) ^ set(own)) + sorted(k for k in set(sd) & set(own)
+                                              if sd[k].shape != own[k].shape)
+    if bad:
+        diff = sorted(k for k, v in src.cfg.layout().to_dict().items()
+                      if model.cfg.layout().to_dict()[k] != v)
+        raise ValueError(f"--init {init}: its weights do not fit the run's layout (it differs "
+                         f"in {', '.join(diff)}; {len(bad)} tensors, e.g. {bad[0]})")
+    model.load_state_dict(sd, strict=True)
+
+
 def train_prior(out: str | Path, data: str | Path | None, cfg: TrainConfig, *,
                 val: str | Path | None = None, generate: int = 64, resume: bool = False,
                 device: str = "cpu", time_limit_s: float | None = None,
-                stop_at: int | None = None, progress: bool = True, body_model=None) -> Trainer:
+                stop_at: int | None = None, progress: bool = True, body_model=None,
+                init: str | Path | None = None) -> Trainer:
     """Train (or continue training) the prior; returns the :class:`Trainer` after ``fit``.
 
     Args:
@@ -87,6 +145,10 @@ def train_prior(out: str | Path, data: str | Path | None, cfg: TrainConfig, *,
         val: a folder of validation sequences (the first clip of each, at most 4).
         resume: continue from ``out/checkpoint.pt``.
         time_limit_s, stop_at: stop early (a checkpoint is written; resume continues).
+        init: warm start: the weights of ``"tiny"`` (the shipped prior) or of a prior file
+            (``gush3r train export`` or a converted Human3R of the same layout) replace the
+            fresh ones before the first step; the optimiser, the warm-up and the schedule
+            start anew. Recorded in the run's config, so a resume loads the checkpoint instead.
     """
     from gush3r.body import AnnyBody
     from gush3r.foundation import Human3R
@@ -98,6 +160,25 @@ def train_prior(out: str | Path, data: str | Path | None, cfg: TrainConfig, *,
         raise FileNotFoundError(f"--data {data}: no such folder")
     bm = body_model if body_model is not None else AnnyBody()
     model = Human3R.from_preset(task_cfg.preset, body_model=bm, seed=cfg.seed).train()
+    ckpt = Path(out) / "checkpoint.pt"
+    if resume and ckpt.is_file():
+        # the checkpoint holds the weights: the warm start it was made with is only recorded
+        import dataclasses
+
+        from gush3r.train.checkpoint import load_checkpoint
+
+        saved = json.loads(load_checkpoint(ckpt)["config"]).get("task") or {}
+        if init is None and saved.get("init"):
+            init = saved["init"]
+        cfg = dataclasses.replace(cfg, task=dataclasses.replace(task_cfg, init=init))
+        task_cfg, init = cfg.task, None
+    if init is not None:
+        warm_start(model, str(init))
+        if task_cfg.init != str(init):
+            import dataclasses
+
+            cfg = dataclasses.replace(cfg, task=dataclasses.replace(task_cfg, init=str(init)))
+            task_cfg = cfg.task
     # the ray-map branch and the training-time mask tokens take no part in a forward pass
     for name, p in model.named_parameters():
         if name.startswith(("patch_embed_ray_map", "enc_blocks_ray_map", "enc_norm_ray_map",
@@ -113,10 +194,11 @@ def train_prior(out: str | Path, data: str | Path | None, cfg: TrainConfig, *,
         from gush3r.data.open import open_dataset
 
         vclips = []
-        for s in open_dataset(val, "synth")[:4]:
+        vseqs = open_dataset(val, "synth")[:4]
+        for s in vseqs:
             n = min(len(s), task_cfg.clip_max)
             vclips.append(clip_targets(s, list(range(n)), spec, bm))
-        val_fn = _val_fn(task, vclips)
+        val_fn = _val_fn(task, vclips, vseqs, task_cfg.val_frames)
     trainer = Trainer(task, PriorLoss(task), clips, cfg, out, device=device,
                       collate=collate_clips, val_fn=val_fn, resume=resume, progress=progress,
                       find_unused_parameters=True)

@@ -11,7 +11,8 @@ visible person gets a body and the outputs line up with the targets; the score m
 trained by the focal loss, the sub-cell offset by L1.
 
 The loss is ``w_pointmap (self + world) + w_metric (self_metric + world_metric) + w_pose pose
-+ w_rgb rgb + w_score score + w_offset offset + w_mask mask + sum_k w_body_k body_k`` with the
++ w_rgb rgb + w_edges edges + w_score score + w_offset offset + w_mask mask + sum_k w_body_k
+body_k`` with the
 terms of :mod:`~gush3r.train.prior_losses` (confidence-weighted pointmap regression normalised
 by the ground truth's scale and in metres, camera pose in the first camera's frame, colour
 MSE, CenterNet focal detection, mask BCE, and through :class:`~gush3r.body.AnnyBody` the body
@@ -33,6 +34,7 @@ from gush3r.train.config import check_loss_weights
 from gush3r.train.prior_data import clip_length_at
 from gush3r.train.prior_losses import (
     body_losses,
+    depth_gradient_loss,
     focal_score_loss,
     mask_loss,
     pointmap_losses,
@@ -49,23 +51,30 @@ class PriorTaskConfig:
 
     Attributes:
         preset: the layout trained (``tiny``).
+        init: the weights the run started from (``--init``: ``tiny`` or a file), None for
+            fresh ones.
         clip_min, clip_max: the curriculum's clip lengths (frames).
         curriculum_steps: steps over which the clip length rises from min to max.
         max_stride: strides between a clip's frames, drawn per clip in ``1..max_stride``.
         alpha: the confidence regulariser of the pointmap regression (CUT3R: 0.2).
+        val_frames: validation streams this many frames of each validation sequence through
+            the model as inference does (0: only the fixed clips' losses).
         w_*: loss weights (see the module docstring).
     """
 
     preset: str = "tiny"
+    init: str | None = None
     clip_min: int = 4
     clip_max: int = 8
     curriculum_steps: int = 2000
     max_stride: int = 2
     alpha: float = 0.2
+    val_frames: int = 16
     w_pointmap: float = 1.0
     w_metric: float = 0.5
     w_pose: float = 1.0
     w_rgb: float = 1.0
+    w_edges: float = 0.0
     w_score: float = 0.1
     w_offset: float = 0.5
     w_mask: float = 0.5
@@ -83,9 +92,9 @@ class PriorTaskConfig:
         if not 1 <= self.clip_min <= self.clip_max:
             raise ValueError(f"PriorTaskConfig: need 1 <= clip_min ({self.clip_min}) <= "
                              f"clip_max ({self.clip_max})")
-        if self.max_stride < 1 or self.curriculum_steps < 0:
-            raise ValueError("PriorTaskConfig: max_stride must be >= 1 and curriculum_steps "
-                             ">= 0")
+        if self.max_stride < 1 or self.curriculum_steps < 0 or self.val_frames < 0:
+            raise ValueError("PriorTaskConfig: max_stride must be >= 1, curriculum_steps and "
+                             "val_frames >= 0")
         check_loss_weights(self)
 
 
@@ -178,6 +187,9 @@ class PriorTask(nn.Module):
                               pm["scale_gt"], relative=False),
             "rgb": rgb_loss(stack(runs, "rgb"), stack(batch, "img").permute(0, 1, 3, 4, 2)),
             "mask": mask_loss(stack(runs, "mask"), stack(batch, "mask")),
+            "edges": depth_gradient_loss(stack(runs, "pts_self")[..., 2],
+                                         stack(batch, "pts_self")[..., 2],
+                                         stack(batch, "valid")),
         }
         n = self.model.cfg.dino_grid
         score_gt = torch.zeros(len(batch), T, n * n, device=terms["rgb"].device)
@@ -195,7 +207,8 @@ class PriorTask(nn.Module):
         loss = (c.w_pointmap * (terms["self"] + terms["world"])
                 + c.w_metric * (terms["self_metric"] + terms["world_metric"])
                 + c.w_pose * terms["pose"] + c.w_rgb * terms["rgb"]
-                + c.w_score * terms["score"] + c.w_mask * terms["mask"])
+                + c.w_score * terms["score"] + c.w_mask * terms["mask"]
+                + c.w_edges * terms["edges"])
         if people:
             loss = loss + c.w_offset * terms["offset"]
             for name in _BODY_TERMS:

@@ -35,10 +35,39 @@ from gush3r.train.checkpoint import load_checkpoint, rng_state, save_checkpoint,
 from gush3r.train.config import TrainConfig, config_to_dict
 from gush3r.train.distributed import DistInfo, init_distributed
 
-__all__ = ["LossFn", "Trainer", "warmup_cosine"]
+__all__ = ["LossFn", "Trainer", "decays", "param_groups", "warmup_cosine"]
 
 #: ``loss_fn(model, batch) -> (loss, logs)``: a scalar loss and named floats to log
 LossFn = Callable[[nn.Module, Any], tuple[Tensor, dict[str, float]]]
+
+
+#: name parts of learned tokens and embeddings that weight decay leaves alone (CUT3R and
+#: DINOv2 exclude theirs: state and register tokens, class and mask tokens, position
+#: embeddings, the pose memory's initial slots)
+NO_DECAY_PARTS = ("token", "tokens", "pos_embed", "mem")
+
+
+def decays(name: str, param: Tensor) -> bool:
+    """Whether weight decay applies to a parameter: not to norms' scales and biases (one
+    dimension or none) nor to learned tokens and embeddings (:data:`NO_DECAY_PARTS` in a
+    part of the name, e.g. ``register_tokens.weight``, ``pose_token``, ``pose_retriever.mem``);
+    to every other weight."""
+    if param.ndim <= 1:
+        return False
+    parts = name.split(".")
+    return not any(part == key or part.endswith("_" + key) for part in parts
+                   for key in NO_DECAY_PARTS)
+
+
+def param_groups(model: nn.Module, weight_decay: float, exclude: bool = True
+                 ) -> list[dict[str, Any]]:
+    """AdamW parameter groups of ``model``'s trainable parameters: ``[decayed, not decayed]``
+    by :func:`decays` (``exclude=False``: one group, everything decayed)."""
+    named = [(n, p) for n, p in model.named_parameters() if p.requires_grad]
+    if not exclude:
+        return [{"params": [p for _, p in named], "weight_decay": weight_decay}]
+    return [{"params": [p for n, p in named if decays(n, p)], "weight_decay": weight_decay},
+            {"params": [p for n, p in named if not decays(n, p)], "weight_decay": 0.0}]
 
 
 def warmup_cosine(step: int, cfg: TrainConfig) -> float:
@@ -49,6 +78,11 @@ def warmup_cosine(step: int, cfg: TrainConfig) -> float:
     span = max(cfg.steps - cfg.warmup_steps, 1)
     t = min(max(step - cfg.warmup_steps, 0) / span, 1.0)
     return cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * t))
+
+
+#: settings added since the first runs, with the values those runs had (a run made before
+#: one existed resumes only with that value)
+_LEGACY = {"decay_exclusions": False}
 
 
 class _Batches(torch.utils.data.Sampler):
@@ -162,8 +196,9 @@ class Trainer:
         self.net = (nn.parallel.DistributedDataParallel(
             self.model, find_unused_parameters=find_unused_parameters)
             if self.info.distributed else self.model)
-        self.optimizer = torch.optim.AdamW(params, lr=cfg.lr, betas=cfg.betas,
-                                           weight_decay=cfg.weight_decay)
+        self.optimizer = torch.optim.AdamW(
+            param_groups(self.model, cfg.weight_decay, cfg.decay_exclusions), lr=cfg.lr,
+            betas=cfg.betas)
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(
             self.optimizer, lambda s: warmup_cosine(s, cfg))
         self.step, self.epoch, self.batch = 0, 0, 0
@@ -201,8 +236,11 @@ class Trainer:
 
     def _load(self, path: Path) -> None:
         s = load_checkpoint(path, map_location=self.info.device)
-        saved = json.loads(s["config"])
+        saved = {**_LEGACY, **json.loads(s["config"])}
         now = config_to_dict(self.cfg)
+        if isinstance(saved.get("task"), dict) and isinstance(now.get("task"), dict):
+            # task settings added since the run was made take the values asked for now
+            saved["task"] = {**now["task"], **saved["task"]}
         diff = sorted(k for k in set(saved) | set(now)
                       if k not in ("steps", "log_every", "val_every", "checkpoint_every")
                       and saved.get(k) != now.get(k))

@@ -13,6 +13,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -72,6 +73,17 @@ class BodyOutputs:
     transl: Tensor
 
 
+#: people per image the fresh detection classifier's bias assumes (the synthetic data: 1.9)
+HEADS_PER_IMAGE = 2.0
+
+
+def detection_prior_logit(grid: int, heads: float = HEADS_PER_IMAGE) -> float:
+    """``log(pi / (1 - pi))`` for ``pi = heads / grid**2``, the prior probability that one
+    of the ``grid x grid`` DINOv2 cells holds a head (CenterNet's ``-log((1 - pi) / pi)``)."""
+    pi = min(max(heads / float(grid * grid), 1e-6), 0.5)
+    return math.log(pi / (1.0 - pi))
+
+
 class DownstreamHead(nn.Module):
     def __init__(self, cfg: Human3RConfig, rope: RoPE2D) -> None:
         super().__init__()
@@ -87,6 +99,11 @@ class DownstreamHead(nn.Module):
         self.pose_head = _PoseHead(dd)
         p = cfg.dino_patch
         self.mlp_classif = relu_mlp([bd, bd, 1])
+        # CenterNet's prior-probability bias: a fresh classifier starts at the chance that a
+        # cell holds a head (HEADS_PER_IMAGE over the n x n grid) instead of p = 0.5, so the
+        # focal loss is not swamped by the negatives at the start (loaded weights replace it)
+        with torch.no_grad():
+            self.mlp_classif[-1].bias.fill_(detection_prior_logit(cfg.dino_grid))
         self.mlp_offset = relu_mlp([bd, bd, 2])
         self.mlp_msk = RegressionMlp(bd, p * p, ratio=1)
         self.mlp_fuse = RegressionMlp(ed + bd, dd, ratio=4)
