@@ -1,11 +1,11 @@
 """The tiny prior's inference budget against the layout changes [prior-learns] weighs.
 
 Times ``Human3R.step`` at 256x192 (the median over ``--frames`` frames after two warm-up
-frames, random weights, seed 0) for ``tiny`` as shipped, the baseline measured in the same
-run, and for:
+frames, random weights, seed 0) for ``tiny`` as shipped (human branch at 224 px), the
+baseline measured in the same run, and for:
 
-- ``mhmr224``: the human branch at 224 px (16 x 16 DINOv2 cells of 16 network pixels instead of
-  8 x 8 of 32), so that a 3 x 3 NMS would fit the grid;
+- ``mhmr112``: the human branch at 112 px (8 x 8 DINOv2 cells of 32 network pixels), as
+  ``tiny`` was before [prior-learns] moved it to 224 px (16 x 16 cells of 16);
 - ``wide-dpt``: DPT heads twice as wide (feature 64, last 32);
 - ``patch8``: a finer token grid (8-pixel CUT3R patches: 4x the image tokens).
 
@@ -32,7 +32,7 @@ def variants():
     from gush3r.foundation.presets import TINY
 
     return {"tiny": TINY,
-            "mhmr224": replace(TINY, mhmr_img_res=224),
+            "mhmr112": replace(TINY, mhmr_img_res=112),
             "wide-dpt": replace(TINY, dpt_feature_dim=64, dpt_last_dim=32),
             "patch8": replace(TINY, patch_size=8)}
 

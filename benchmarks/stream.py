@@ -133,6 +133,10 @@ def main(argv=None) -> int:
     ap.add_argument("--prior", choices=("oracle", "model"), default="oracle")
     ap.add_argument("--weights", choices=("trained", "random"), default="trained",
                     help="the shipped tiny prior and decoders, or random ones")
+    ap.add_argument("--prior-weights", type=Path, default=None,
+                    help="with --weights trained: this prior file instead of the shipped one "
+                         "(e.g. an earlier prior-tiny.safetensors, for a before/after in one "
+                         "run)")
     ap.add_argument("--voxel", type=float, default=0.02)
     ap.add_argument("--baseline-frames", type=int, default=5)
     ap.add_argument("--threads", type=int, default=None)
@@ -175,14 +179,18 @@ def main(argv=None) -> int:
         print("no shipped decoders in this checkout: random weights")
     conf = 1.5
     if trained:
-        model = Human3R.from_pretrained("tiny", stream, body_model=body)
+        model = (Human3R.from_pretrained("tiny", stream, body_model=body)
+                 if args.prior_weights is None else
+                 Human3R.from_official(args.prior_weights, stream, body_model=body))
         sd, hd, meta = load_decoders(shipped_decoders_path("tiny"))
         conf = meta["reconstructor"].get("conf_threshold", conf)
     else:
         model = Human3R.from_preset("tiny", stream, body_model=body)
         sd = SceneGaussianDecoder(SceneDecoderConfig.for_foundation(model.cfg))
         hd = HumanGaussianDecoder(HumanDecoderConfig.for_foundation(model.cfg))
-    print(f"weights: {'trained (shipped)' if trained else 'random'}; prior: {args.prior}")
+    print(f"weights: {'trained (shipped)' if trained else 'random'}"
+          f"{'' if args.prior_weights is None else f', prior {args.prior_weights}'}; "
+          f"prior: {args.prior}")
     prior = OraclePrior(seq, model, body) if args.prior == "oracle" else model
     out_dir = Path(tmp.name) / "result" if args.save_every else None
     rec = StreamingReconstructor(prior, sd, hd,

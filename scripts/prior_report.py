@@ -114,11 +114,13 @@ def evaluate(weights: Path, test: Path, frames: int | None) -> dict:
 
 
 def detection_sweep(weights: Path, test: Path, frames: int | None, low: float = 0.05,
-                    thresholds=(0.05, 0.1, 0.15, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7)) -> list[dict]:
+                    thresholds=(0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.5, 0.6, 0.7),
+                    nms_kernel: int | None = None) -> list[dict]:
     """Recall / precision against the score threshold: one streaming pass with the model's
     threshold lowered to ``low`` keeping every detection's score, then each threshold keeps
     the detections above it. Approximate for thresholds other than the model's own: the
-    extra detections' human tokens also enter the decoder (and the recurrent state)."""
+    extra detections' human tokens also enter the decoder (and the recurrent state).
+    ``nms_kernel``: another NMS than the file's."""
     from dataclasses import replace
 
     import torch
@@ -129,7 +131,8 @@ def detection_sweep(weights: Path, test: Path, frames: int | None, low: float = 
     from gush3r.eval.protocols import _gt_people_in_camera
 
     m = load_eval_model(str(weights))
-    m.foundation.cfg = replace(m.foundation.cfg, det_threshold=low)
+    m.foundation.cfg = replace(m.foundation.cfg, det_threshold=low,
+                               nms_kernel=nms_kernel or m.foundation.cfg.nms_kernel)
     preds, gts, radii = [], [], []
     for seq in open_dataset(str(test), "synth"):
         state = m.foundation.init_state()
@@ -175,6 +178,8 @@ def main() -> None:
     ap.add_argument("--weights", type=Path, nargs="*", default=[])
     ap.add_argument("--frames", type=int, default=None, help="first N frames per sequence")
     ap.add_argument("--every", type=int, default=200)
+    ap.add_argument("--nms", type=int, nargs="*", default=None,
+                    help="detection sweeps with these NMS kernels (default: the file's)")
     ap.add_argument("--png", type=Path, default=None)
     ap.add_argument("--out", type=Path, required=True, help="output stem (.json, .md)")
     args = ap.parse_args()
@@ -194,12 +199,13 @@ def main() -> None:
                    "", "| keep | threshold | AbsRel kept | AbsRel dropped |", "|---|---|---|---|"]
             md += [f"| {r['keep']:.2f} | {r['threshold']:.4f} | {r['abs_rel_kept']:.3f} | "
                    f"{r['abs_rel_dropped']:.3f} |" for r in conf["sweep_world"]] + [""]
-        sweep = detection_sweep(args.weights[0], args.test, args.frames)
-        res["detection_sweep"] = sweep
-        md += ["## Detection against the score threshold", "",
-               "| threshold | recall | precision | F1 |", "|---|---|---|---|"]
-        md += [f"| {r['threshold']:.2f} | {r['recall']:.3f} | {r['precision']:.3f} | "
-               f"{r['f1']:.3f} |" for r in sweep] + [""]
+        for k in args.nms or [None]:
+            sweep = detection_sweep(args.weights[0], args.test, args.frames, nms_kernel=k)
+            res[f"detection_sweep_nms{k or 'file'}"] = sweep
+            md += [f"## Detection against the score threshold (NMS {k or 'of the file'})", "",
+                   "| threshold | recall | precision | F1 |", "|---|---|---|---|"]
+            md += [f"| {r['threshold']:.2f} | {r['recall']:.3f} | {r['precision']:.3f} | "
+                   f"{r['f1']:.3f} |" for r in sweep] + [""]
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.with_suffix(".json").write_text(json.dumps(res, indent=1, default=float))
     args.out.with_suffix(".md").write_text("\n".join(md))

@@ -428,7 +428,7 @@ def test_forward_frame_runs_with_gradients():
     cfg = preset("tiny")
     net = Human3RNet(cfg)
     img = torch.rand(1, 3, 64, 96) * 2 - 1
-    mh = torch.rand(1, 3, 112, 112) * 2 - 1
+    mh = torch.rand(1, 3, 224, 224) * 2 - 1
     s, mem = net.initial_state(1)
     r = net.forward_frame(img, mh, s, mem, fresh=True)
     loss = r.dense.pts3d_world.square().mean() + r.state_out.square().mean()
@@ -437,7 +437,7 @@ def test_forward_frame_runs_with_gradients():
     assert net.dec_blocks_state[0].mlp.fc1.weight.grad.abs().sum() > 0
     with pytest.raises(ValueError, match="batch 1"):
         net.forward_frame(img.expand(2, -1, -1, -1), mh.expand(2, -1, -1, -1), s, mem, fresh=True)
-    with pytest.raises(ValueError, match="112x112"):
+    with pytest.raises(ValueError, match="224x224"):
         net.forward_frame(img, mh[..., :56, :56], s, mem, fresh=True)
 
 

@@ -21,27 +21,38 @@ from gush3r.train.trainer import decays, param_groups
 
 
 # ------------------------------------------------------------------------------ detection
-def _two_neighbouring_heads(grid: int = 8) -> torch.Tensor:
+def _scores_with_heads(grid: int, cells: list[tuple[int, int]]) -> torch.Tensor:
     g = torch.Generator().manual_seed(3)
     scores = torch.rand(1, 1, grid, grid, generator=g) * 0.1  # background below threshold
-    scores[0, 0, 3, 4] = 0.9
-    scores[0, 0, 3, 5] = 0.7  # the next cell: another person's head
+    for k, (r, c) in enumerate(cells):
+        scores[0, 0, r, c] = 0.9 - 0.2 * k
     return scores
 
 
-def test_two_heads_in_neighbouring_cells_both_survive_tinys_nms():
-    scores = _two_neighbouring_heads()
-    kept = nms(scores, TINY.nms_kernel).permute(0, 2, 3, 1)
-    d = detect(kept, TINY.det_threshold)
-    assert sorted(zip(d.row.tolist(), d.col.tolist(), strict=True)) == [(3, 4), (3, 5)]
-    # the official 3x3 rule (kept for the released presets) suppresses the weaker one
-    assert PRESETS["672S"].nms_kernel == 3
-    d3 = detect(nms(scores, 3).permute(0, 2, 3, 1), 0.3)
-    assert list(zip(d3.row.tolist(), d3.col.tolist(), strict=True)) == [(3, 4)]
+def _kept(scores: torch.Tensor, kernel: int, threshold: float) -> list[tuple[int, int]]:
+    d = detect(nms(scores, kernel).permute(0, 2, 3, 1), threshold)
+    return sorted(zip(d.row.tolist(), d.col.tolist(), strict=True))
+
+
+def test_two_heads_one_old_cell_apart_both_survive_tinys_detection():
+    """Two people's heads 32 network pixels apart: neighbouring cells of the old 8 x 8 grid
+    (112 px), where the 3 x 3 NMS kept one; two cells apart on tiny's 16 x 16 grid (224 px),
+    where both survive it."""
+    assert TINY.dino_grid == 16 and TINY.nms_kernel == 3
+    old = _scores_with_heads(8, [(3, 4), (3, 5)])
+    assert _kept(old, 3, 0.3) == [(3, 4)]
+    assert _kept(old, 1, 0.3) == [(3, 4), (3, 5)]  # without NMS, both (and any duplicate)
+    new = _scores_with_heads(16, [(6, 8), (6, 10)])
+    assert _kept(new, TINY.nms_kernel, TINY.det_threshold) == [(6, 8), (6, 10)]
+    # a duplicate in the cell beside a head is still suppressed
+    dup = _scores_with_heads(16, [(6, 8), (6, 9)])
+    assert _kept(dup, TINY.nms_kernel, TINY.det_threshold) == [(6, 8)]
+    assert PRESETS["672S"].nms_kernel == 3 and PRESETS["672S"].mhmr_img_res == 672
 
 
 def test_layout_ignores_the_inference_rules():
-    older = TINY.replace(nms_kernel=3, det_threshold=0.2, match_threshold=0.5)
+    older = TINY.replace(nms_kernel=3, det_threshold=0.2, match_threshold=0.5,
+                         mhmr_img_res=112)
     assert preset_name_of(older) == "tiny" and older.layout() == TINY.layout()
     assert older.layout().nms_kernel == 3  # the defaults of the fields, not tiny's
     assert preset_name_of(TINY.replace(dec_depth=2)) is None
@@ -53,12 +64,13 @@ def test_fresh_classifier_starts_at_the_head_prior():
 
     assert detection_prior_logit(8) == pytest.approx(math.log((2 / 64) / (1 - 2 / 64)))
     net = Human3R.from_preset("tiny")
+    n = TINY.dino_grid ** 2
     g = torch.Generator().manual_seed(5)
-    tokens = torch.randn(2, 64, TINY.dino_dim, generator=g) * 0.5
+    tokens = torch.randn(2, n, TINY.dino_dim, generator=g) * 0.5
     with torch.no_grad():
         p = net.downstream_head.detect(tokens)
-    pi = HEADS_PER_IMAGE / TINY.dino_grid ** 2
-    assert p.shape == (2, 64, 1)
+    pi = HEADS_PER_IMAGE / n
+    assert p.shape == (2, n, 1)
     # random hidden features move each cell a little around the prior, not around 0.5
     assert abs(float(p.mean()) - pi) < 0.03 and float(p.max()) < 0.3
 

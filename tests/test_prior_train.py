@@ -44,7 +44,7 @@ def test_clip_geometry_matches_the_oracle_prior(seq_a, body):
     from gush3r.stream import OraclePrior
 
     clip = clip_targets(seq_a, [0, 1, 2, 3], SPEC, body)
-    assert clip["img"].shape == (4, 3, 96, 128) and clip["img_mhmr"].shape == (4, 3, 112, 112)
+    assert clip["img"].shape == (4, 3, 96, 128) and clip["img_mhmr"].shape == (4, 3, 224, 224)
     fm = Human3R.from_preset("tiny", body_model=body)
     oracle = OraclePrior(seq_a, fm, body)
     state = oracle.init_state()
@@ -71,8 +71,8 @@ def test_resized_clip_depth_comes_from_the_nearest_source_pixel(seq_dir, body):
     uv = pts[:, :2] / pts[:, 2:] * torch.stack([K0[0, 0], K0[1, 1]]) + K0[:2, 2]
     col, row = uv[:, 0].floor().long(), uv[:, 1].floor().long()
     assert torch.allclose(fr.depth[row, col].double(), pts[:, 2], rtol=1e-5)
-    # the mask in the human branch's square covers as much, scaled by the fit (128 -> 112)
-    inst = (fr.instance_mask > 0).float().sum() * (128 / 160) ** 2 * (112 / 128) ** 2
+    # the mask in the human branch's square covers as much, scaled by the fit (128 -> 224)
+    inst = (fr.instance_mask > 0).float().sum() * (128 / 160) ** 2 * (224 / 128) ** 2
     assert abs(float(clip["mask"][0].sum()) - float(inst)) < 0.15 * float(inst) + 20
 
 
@@ -107,7 +107,7 @@ def test_people_targets_are_the_heads_cells_and_camera_frame_bodies(seq_a, body)
         K = clip["K"][t]
         uv = people["head"][:, :2] / people["head"][:, 2:] * torch.stack([K[0, 0], K[1, 1]]) \
             + K[:2, 2]
-        back = (people["cell"].flip(-1) + 0.5 + people["offset"]) * 14 * (128 / 112) \
+        back = (people["cell"].flip(-1) + 0.5 + people["offset"]) * 14 * (128 / 224) \
             - torch.tensor([0.0, 16.0])  # 128x96 sits 16 px below the square's top
         assert torch.allclose(back, uv, atol=1e-3)
     assert total >= 4  # two people, four frames: most of them seen
@@ -130,7 +130,8 @@ def test_body_branch_on_given_detections(seq_a, body):
     assert torch.equal(free.dense.pts3d_self, same.dense.pts3d_self)
     assert torch.equal(free.detections.score, same.detections.score)
     assert forced.n_humans == 3 and forced.body.rotmat.shape[:2] == (1, 3)
-    raw = forced.det_scores_raw[0, :, 0].reshape(8, 8)
+    n = net.cfg.dino_grid
+    raw = forced.det_scores_raw[0, :, 0].reshape(n, n)
     assert torch.equal(forced.detections.score, raw[cell[:, 0], cell[:, 1]])
 
 

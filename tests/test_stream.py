@@ -364,7 +364,9 @@ def test_reconstructor_with_an_smplx_body_head(tmp_path):
     path = tmp_path / "SMPLX_NEUTRAL.npz"
     write_synthetic_smplx(path, seed=0)
     body = SMPLXBody(path)
-    cfg = preset("tiny").replace(body=BodyHeadLayout("smplx", 53, 10, 10))
+    # random weights score every cell near the head prior: keep the few local maxima of any
+    cfg = preset("tiny").replace(body=BodyHeadLayout("smplx", 53, 10, 10), det_threshold=0.0,
+                                 nms_kernel=7)
     torch.manual_seed(1)
     model = Human3R(cfg, StreamConfig(image_size=128), body_model=body).eval()
     rec = StreamingReconstructor(
@@ -404,14 +406,18 @@ def test_past_frames_are_posed_on_their_own_bodies(tiny, synth_seq):
 
 
 def test_body_model_given_only_to_the_reconstructor(tiny, synth_seq):
+    from gush3r.foundation import Human3R
     from gush3r.stream import StreamingReconstructor
 
     seq, body = synth_seq
+    # random weights score every cell near the head prior: keep the few local maxima of any
+    model = Human3R(tiny.cfg.replace(det_threshold=0.0, nms_kernel=7), tiny.stream)
+    model.load_state_dict(tiny.state_dict())
     torch.manual_seed(0)
     rec = StreamingReconstructor(
-        tiny, SceneGaussianDecoder(SceneDecoderConfig.for_foundation(tiny.cfg)),
+        model, SceneGaussianDecoder(SceneDecoderConfig.for_foundation(tiny.cfg)),
         HumanGaussianDecoder(HumanDecoderConfig.for_foundation(tiny.cfg)), body_model=body)
-    assert tiny.body_model is None
+    assert model.body_model is None
     for i in range(3):
         r = rec.step(seq.read_rgb(i))
         if r.humans:

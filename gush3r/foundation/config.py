@@ -48,6 +48,9 @@ class BodyHeadLayout:
 #: Human3RConfig fields that set how detections and tracks are decided, not the weights' layout
 INFERENCE_RULES = ("det_threshold", "nms_kernel", "match_threshold", "match_dustbin",
                    "match_iters")
+#: the fields that change no weight's shape (the inference rules and the human branch's input
+#: size)
+WEIGHTLESS = (*INFERENCE_RULES, "mhmr_img_res")
 
 
 @dataclass(frozen=True)
@@ -135,10 +138,12 @@ class Human3RConfig:
         return (0, D * 2 // 4, D * 3 // 4, D)
 
     def layout(self) -> "Human3RConfig":
-        """This config with the inference rules (``det_threshold``, ``nms_kernel``,
-        ``match_*``) at their defaults: what fixes the architecture alone."""
+        """This config with the settings that change no weight at their defaults: the
+        inference rules (``det_threshold``, ``nms_kernel``, ``match_*``) and the human
+        branch's input size ``mhmr_img_res`` (the DINOv2 position embeddings are interpolated
+        to any grid). Two configs with one layout load each other's weights."""
         return dataclasses.replace(self, **{f: Human3RConfig.__dataclass_fields__[f].default
-                                            for f in INFERENCE_RULES})
+                                            for f in WEIGHTLESS})
 
     def replace(self, **changes: Any) -> "Human3RConfig":
         return dataclasses.replace(self, **changes)

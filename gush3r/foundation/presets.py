@@ -15,7 +15,7 @@ preset    DINOv2           MHMR size
 ========  ===============  =========
 
 ``tiny``: ours, small enough to train and run on two CPU cores (about 3 M parameters; 256 px
-network images, 112 px human-branch input), with an Anny body head (104 bones, 6 phenotypes)
+network images, 224 px human-branch input), with an Anny body head (104 bones, 6 phenotypes)
 because our synthetic training data has Anny bodies. It uses plain float32 RoPE.
 """
 
@@ -39,13 +39,16 @@ TINY = Human3RConfig(
     patch_size=16, img_size=(224, 224), enc_dim=128, enc_depth=4, enc_heads=2,
     dec_dim=96, dec_depth=4, dec_heads=3, state_dec_heads=3, state_size=64,
     local_mem_size=32, mem_depth=1, ray_enc_depth=1, ray_enc_heads=2, rope_base=100.0,
-    enc_rope_fp16=False, dino_dim=64, dino_depth=3, dino_heads=2, mhmr_img_res=112,
+    enc_rope_fp16=False, dino_dim=64, dino_depth=3, dino_heads=2,
+    # the human branch at 224 px: 16 x 16 DINOv2 cells of 16 network pixels (at 112 px a head
+    # was 3-6 pixels of the branch's input and a cell 32 network pixels, so the 3 x 3 NMS
+    # suppressed any head within one cell, 32 px, of another); the prior then takes 61 ms a
+    # frame instead of 50 (benchmarks/prior_variants.py). The 3 x 3 NMS and the 0.3 threshold
+    # scored the best F1 on 12 validation sequences (against no NMS, thresholds 0.05-0.7)
+    mhmr_img_res=224,
     dpt_feature_dim=32, dpt_last_dim=16, dpt_layer_dims=(16, 32, 48, 64),
     body=BodyHeadLayout("anny", ANNY_NUM_BONES, len(ANNY_PHENOTYPES), 0),
-    # at 112 px the 8 x 8 DINOv2 cells are 32 network pixels wide: a 3 x 3 NMS would suppress
-    # any head within one cell of a stronger one (39 % of the training heads), so tiny keeps
-    # every cell above the threshold (docs/models.md); the released presets keep the official 3
-    nms_kernel=1)
+    nms_kernel=3)
 
 PRESETS: dict[str, Human3RConfig] = {
     "672S": _released("dinov2_vits14", 672),
@@ -69,11 +72,23 @@ def preset(name: str) -> Human3RConfig:
 
 
 def preset_name_of(cfg: Human3RConfig) -> str | None:
-    """The name of the preset whose layout ``cfg`` is (None for another layout); the
-    inference rules a file may carry (detection threshold and NMS, track matching) do not
-    count, so an older ``tiny`` file with the 3 x 3 NMS is still ``tiny``."""
-    layout = cfg.layout()
-    return next((name for name, c in PRESETS.items() if c.layout() == layout), None)
+    """The name of the preset whose layout ``cfg`` is (None for another layout); what changes
+    no weight (the inference rules a file carries, the human branch's input size) does not
+    count, so the older ``tiny`` file (112 px, 3 x 3 NMS) is still ``tiny``."""
+    from gush3r.foundation.config import INFERENCE_RULES
+
+    def rules_reset(c: Human3RConfig) -> Human3RConfig:
+        return c.replace(**{f: Human3RConfig.__dataclass_fields__[f].default
+                            for f in INFERENCE_RULES})
+
+    exact = rules_reset(cfg)
+    name = next((n for n, c in PRESETS.items() if rules_reset(c) == exact), None)
+    if name is not None:
+        return name
+    # a preset's weights at another human-branch size (672L and 896L differ only there, so
+    # this names one only when exactly one fits)
+    fits = [n for n, c in PRESETS.items() if c.layout() == cfg.layout()]
+    return fits[0] if len(fits) == 1 else None
 
 
 def image_size_for(cfg: Human3RConfig) -> int:

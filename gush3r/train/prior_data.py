@@ -59,7 +59,7 @@ class ClipSpec:
     max_stride: int = 2
     start_every: int = 2
     image_size: int = 256
-    mhmr_res: int = 112
+    mhmr_res: int = 224
     dino_patch: int = 14
     min_person_pixels: int = 40
 

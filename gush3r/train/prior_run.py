@@ -23,10 +23,11 @@ __all__ = ["default_config", "export_prior", "stream_metrics", "train_prior", "w
 
 
 def default_config(steps: int = 1800) -> TrainConfig:
-    """The settings the shipped ``tiny`` prior was trained with (docs/models.md)."""
+    """The settings the shipped ``tiny`` prior was trained with (docs/models.md; its
+    warm-started run also set ``task.clip_min=6``: no curriculum from trained weights)."""
     return TrainConfig(steps=steps, batch_size=2, lr=3e-4, weight_decay=0.05,
                        warmup_steps=100, min_lr_ratio=0.05, grad_clip=1.0, log_every=10,
-                       val_every=300, checkpoint_every=100, task=PriorTaskConfig(
+                       val_every=200, checkpoint_every=100, task=PriorTaskConfig(
                            clip_min=4, clip_max=6, curriculum_steps=steps // 2))
 
 

@@ -75,17 +75,20 @@ class PriorTaskConfig:
     w_pose: float = 1.0
     w_rgb: float = 1.0
     w_edges: float = 0.0
-    w_score: float = 0.1
+    # detection weighs as much as the four camera-frame position terms together, which
+    # measure one thing (where the person is) four ways; chosen by validation recall and
+    # precision against w_score 1 with those terms at 1 or 0.25 (docs/models.md)
+    w_score: float = 2.0
     w_offset: float = 0.5
     w_mask: float = 0.5
     w_rotation: float = 0.5
     w_shape: float = 1.0
-    w_translation: float = 1.0
-    w_head: float = 1.0
+    w_translation: float = 0.25
+    w_head: float = 0.25
     w_joints: float = 2.0
     w_vertices: float = 2.0
-    w_joints_cam: float = 1.0
-    w_vertices_cam: float = 1.0
+    w_joints_cam: float = 0.25
+    w_vertices_cam: float = 0.25
     w_joints_2d: float = 0.01
 
     def __post_init__(self) -> None:
