@@ -142,8 +142,12 @@ class Human3RConfig:
         inference rules (``det_threshold``, ``nms_kernel``, ``match_*``) and the human
         branch's input size ``mhmr_img_res`` (the DINOv2 position embeddings are interpolated
         to any grid). Two configs with one layout load each other's weights."""
+        return self.with_defaults(WEIGHTLESS)
+
+    def with_defaults(self, fields: tuple[str, ...]) -> "Human3RConfig":
+        """This config with ``fields`` at their dataclass defaults."""
         return dataclasses.replace(self, **{f: Human3RConfig.__dataclass_fields__[f].default
-                                            for f in WEIGHTLESS})
+                                            for f in fields})
 
     def replace(self, **changes: Any) -> "Human3RConfig":
         return dataclasses.replace(self, **changes)

@@ -77,12 +77,9 @@ def preset_name_of(cfg: Human3RConfig) -> str | None:
     count, so the older ``tiny`` file (112 px, 3 x 3 NMS) is still ``tiny``."""
     from gush3r.foundation.config import INFERENCE_RULES
 
-    def rules_reset(c: Human3RConfig) -> Human3RConfig:
-        return c.replace(**{f: Human3RConfig.__dataclass_fields__[f].default
-                            for f in INFERENCE_RULES})
-
-    exact = rules_reset(cfg)
-    name = next((n for n, c in PRESETS.items() if rules_reset(c) == exact), None)
+    exact = cfg.with_defaults(INFERENCE_RULES)
+    name = next((n for n, c in PRESETS.items() if c.with_defaults(INFERENCE_RULES) == exact),
+                None)
     if name is not None:
         return name
     # a preset's weights at another human-branch size (672L and 896L differ only there, so

@@ -190,10 +190,11 @@ class PriorTask(nn.Module):
                               pm["scale_gt"], relative=False),
             "rgb": rgb_loss(stack(runs, "rgb"), stack(batch, "img").permute(0, 1, 3, 4, 2)),
             "mask": mask_loss(stack(runs, "mask"), stack(batch, "mask")),
-            "edges": depth_gradient_loss(stack(runs, "pts_self")[..., 2],
-                                         stack(batch, "pts_self")[..., 2],
-                                         stack(batch, "valid")),
         }
+        if c.w_edges:  # off by default: no pass over the depth maps when unweighted
+            terms["edges"] = depth_gradient_loss(stack(runs, "pts_self")[..., 2],
+                                                 stack(batch, "pts_self")[..., 2],
+                                                 stack(batch, "valid"))
         n = self.model.cfg.dino_grid
         score_gt = torch.zeros(len(batch), T, n * n, device=terms["rgb"].device)
         for b, clip in enumerate(batch):
@@ -210,8 +211,9 @@ class PriorTask(nn.Module):
         loss = (c.w_pointmap * (terms["self"] + terms["world"])
                 + c.w_metric * (terms["self_metric"] + terms["world_metric"])
                 + c.w_pose * terms["pose"] + c.w_rgb * terms["rgb"]
-                + c.w_score * terms["score"] + c.w_mask * terms["mask"]
-                + c.w_edges * terms["edges"])
+                + c.w_score * terms["score"] + c.w_mask * terms["mask"])
+        if c.w_edges:
+            loss = loss + c.w_edges * terms["edges"]
         if people:
             loss = loss + c.w_offset * terms["offset"]
             for name in _BODY_TERMS:
