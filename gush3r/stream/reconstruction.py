@@ -55,8 +55,16 @@ from gush3r.camera import Camera
 from gush3r.gaussians import Gaussians
 from gush3r.io.atomic import atomic_write_bytes
 from gush3r.io.jsonfile import read_json
+from gush3r.io.outputs import (
+    describe_entries,
+    foreign_entries,
+    os_cause,
+    output_lock,
+    owned_files,
+    read_ledger,
+)
 from gush3r.io.ply import save_ply
-from gush3r.io.state import save_state
+from gush3r.io.state import save_state, state_files
 from gush3r.render import rasterize
 from gush3r.stream.scene_map import SceneMap, SceneMapConfig
 
@@ -168,20 +176,75 @@ def recover(folder: str | os.PathLike) -> None:
         shutil.rmtree(old)
 
 
-def check_writable(folder: str | os.PathLike) -> Path:
-    """``folder`` if a reconstruction may be written there (absent, empty, or a previous
-    result); otherwise an error naming what is in the way."""
+def result_files(folder: str | os.PathLike, manifest: dict | None = None) -> set[str]:
+    """The files of the reconstruction saved in ``folder`` (relative paths): those its
+    manifest lists, or, for a manifest written before it listed them, those its chunks,
+    tracks, posed PLYs and states name. Nothing else in the folder is the reconstruction's."""
+    out = Path(folder)
+    m = manifest if manifest is not None else read_ledger(out / "manifest.json")
+    if not isinstance(m, dict) or m.get("format") != MANIFEST_FORMAT:
+        return set()
+    if isinstance(m.get("files"), list):
+        return {str(f) for f in m["files"]} | {"manifest.json"}
+    files = {"manifest.json", "scene.ply", "scene_map.safetensors"}
+    files |= {str(c[2]) for c in m.get("chunks") or [] if isinstance(c, list) and len(c) == 3}
+    for v in (m.get("tracks") or {}).values():
+        if isinstance(v, dict):
+            files |= {str(v.get("ply")), str(v.get("exact"))}
+    if m.get("posed_ply") and (out / "humans" / "posed").is_dir():
+        files |= {f"humans/posed/{p.name}" for p in (out / "humans" / "posed").iterdir()
+                  if _POSED_NAME.fullmatch(p.name)}
+    for name in m.get("state") or []:
+        files |= {f"state/{p.name}" for p in state_files(Path("state") / str(name))}
+    return files - {"None"}
+
+
+_POSED_NAME = re.compile(r"frame_\d{6}_track_\d+\.ply")
+
+
+def describe_result(folder: Path) -> str:
+    """``"a gush3r reconstruction (24 frames, complete, of INPUT)"``, from its manifest."""
+    m = read_ledger(folder / "manifest.json") or {}
+    src = (m.get("meta") or {}).get("input")
+    state = "complete" if m.get("complete", True) else "incomplete"
+    return (f"a gush3r reconstruction ({m.get('frames')} frames, {state}"
+            + (f", of {src}" if src else "") + ")")
+
+
+def check_writable(folder: str | os.PathLike, *, overwrite: bool = False,
+                   own: bool = False) -> Path:
+    """``folder`` (resolved) if a reconstruction may be saved there, else an error naming what
+    is in the way; nothing is touched.
+
+    A new folder or an empty one may always be written; a previous result only with
+    ``overwrite`` (or ``own``: it is this writer's own, e.g. the folder a stream saves into
+    every few frames), and only if everything in it is gush3r's (:func:`gush3r.io.outputs.
+    owned_files`: the reconstruction's files and those the ledgers beside it list, such as
+    ``summary.json``'s); anything else, or a folder that is not a result, is refused.
+    """
     out = _resolved(folder)
     if out.exists() and not out.is_dir():
         raise FileExistsError(f"{out} is an existing file, not a reconstruction folder: "
                               "choose another output")
-    if out.is_dir() and any(out.iterdir()) and not _is_result(out):
-        names = sorted(p.name for p in out.iterdir())
-        shown = ", ".join(names[:4]) + (", ..." if len(names) > 4 else "")
-        raise FileExistsError(f"{out} holds files that are not a gush3r reconstruction "
-                              f"({shown}); nothing was written: choose an empty or new folder")
     if not out.parent.is_dir():
         raise FileNotFoundError(f"cannot write {out}: folder {out.parent} does not exist")
+    if not out.is_dir() or not any(out.iterdir()):
+        return out
+    if not _is_result(out):
+        names = sorted(p.name for p in out.iterdir())
+        raise FileExistsError(f"{out} holds files that are not a gush3r reconstruction "
+                              f"({describe_entries(names)}); nothing was written: choose an "
+                              "empty or new folder")
+    if not (overwrite or own):
+        raise FileExistsError(f"{out} holds {describe_result(out)}: give --overwrite "
+                              "(overwrite=True) to replace it, or --resume to continue it; "
+                              "nothing was written")
+    foreign = foreign_entries(out, owned_files(out, result_files(out) | {PARTIAL_MARK}))
+    if foreign:
+        raise FileExistsError(f"{out} holds {describe_result(out)} and also files gush3r did "
+                              f"not write ({describe_entries(foreign)}): replacing the result "
+                              "would delete them; move them out or choose another folder; "
+                              "nothing was written")
     return out
 
 
@@ -403,8 +466,9 @@ class Reconstruction:
     # -- files ----------------------------------------------------------------------------------
     def save(self, folder: str | os.PathLike, *, posed_ply: bool = False,
              complete: bool = True, state: dict[str, Any] | None = None,
-             bind: bool | None = None) -> Path:
-        """Write the reconstruction to ``folder`` (see the module docstring).
+             bind: bool | None = None, overwrite: bool = False) -> Path:
+        """Write the reconstruction to ``folder`` (see the module docstring), holding its
+        one-writer lock (:func:`gush3r.io.outputs.output_lock`) while it does.
 
         Args:
             posed_ply: also write every frame's posed people as PLY files.
@@ -415,11 +479,25 @@ class Reconstruction:
             bind: after saving, serve saved frames and retired tracks from ``folder`` and
                 drop them from memory (default: when this result is not bound yet, or is
                 bound to ``folder``).
+            overwrite: replace another result saved in ``folder`` (without it, that is an
+                error; the folder this result is bound to is always replaced).
+
+        Raises:
+            FileExistsError: ``folder`` holds another result (without ``overwrite``), or
+                files gush3r did not write, or is not a result; nothing is touched.
+            OutputLocked: another process is writing ``folder``.
+            OSError: the disk refused (full, read-only, ...): the message names the cause;
+                ``folder`` is as it was before the call.
         """
         out = _resolved(folder)
+        with output_lock(out, "Reconstruction.save"):
+            return self._save(out, posed_ply, complete, state, bind, overwrite)
+
+    def _save(self, out: Path, posed_ply: bool, complete: bool, state: dict[str, Any] | None,
+              bind: bool | None, overwrite: bool) -> Path:
         recover(out)
-        check_writable(out)
         same = self.folder is not None and self.folder == out
+        check_writable(out, overwrite=overwrite, own=same)
         binds = (self.folder is None or same) if bind is None else bind
         tmp, old = _partial(out), _old(out)
         if old.exists() and not _is_result(old):
@@ -430,16 +508,16 @@ class Reconstruction:
                 raise FileExistsError(f"{tmp} is in the way and is not a gush3r partial save: "
                                       "move it away")
             shutil.rmtree(tmp)
-        tmp.mkdir()
-        (tmp / PARTIAL_MARK).write_text("an unfinished gush3r save\n")
-        for sub in ("frames", "humans", "state"):
-            (tmp / sub).mkdir()
-        kept_state: list[str] = []
-        if state is None and same:
-            for f in sorted((out / "state").glob("*")):
-                _link_or_copy(f, tmp / "state" / f.name)
-            kept_state = sorted({f.name.split(".")[0] for f in (tmp / "state").iterdir()})
         try:
+            tmp.mkdir()
+            (tmp / PARTIAL_MARK).write_text("an unfinished gush3r save\n")
+            for sub in ("frames", "humans", "state"):
+                (tmp / sub).mkdir()
+            if state is None and same:
+                for f in sorted((out / "state").glob("*")):
+                    _link_or_copy(f, tmp / "state" / f.name)
+            kept_state = sorted({f.name.split(".")[0] for f in (tmp / "state").iterdir()}) \
+                if state is None and same else []
             chunks = self._write_frames(tmp)
             self._write_scene(tmp)
             tracks = self._write_tracks(tmp)
@@ -447,6 +525,8 @@ class Reconstruction:
                 self._write_posed(tmp)
             for name, obj in (state or {}).items():
                 save_state(tmp / "state" / name, obj)
+            files = sorted(p.relative_to(tmp).as_posix() for p in tmp.rglob("*")
+                           if p.is_file() and p.name != PARTIAL_MARK) + ["manifest.json"]
             manifest = {
                 "format": MANIFEST_FORMAT, "version": MANIFEST_VERSION, "frames": len(self),
                 "complete": bool(complete), "sh_degree": self.sh_degree,
@@ -459,11 +539,16 @@ class Reconstruction:
                                        "degrees about x, (x, y, z) -> (x, -y, -z)",
                 "config": self.config,
                 "meta": self.meta,
+                "files": sorted(set(files)),
             }
             manifest["gush3r"] = __version__
             atomic_write_bytes(tmp / "manifest.json", [json.dumps(manifest, indent=1).encode()])
-        except BaseException:
+        except BaseException as exc:
             shutil.rmtree(tmp, ignore_errors=True)
+            if isinstance(exc, OSError) and not isinstance(exc, FileExistsError):
+                kept = "it is as it was" if out.exists() else "nothing was written"
+                raise OSError(exc.errno, f"cannot save the reconstruction in {out}: "
+                                         f"{os_cause(exc)} ({kept})") from None
             raise
         if old.exists():  # ours (checked above): a stale copy
             shutil.rmtree(old)

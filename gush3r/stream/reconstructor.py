@@ -36,6 +36,7 @@ from gush3r.decoders.human import HumanGaussianDecoder
 from gush3r.decoders.scene import PixelGaussians, SceneGaussianDecoder
 from gush3r.foundation.prior import Prior, PriorFrame
 from gush3r.gaussians import Gaussians
+from gush3r.io.outputs import HeldLock
 from gush3r.io.state import load_state, state_files
 from gush3r.precision import autocast, check_precision
 from gush3r.stream.reconstruction import (
@@ -197,12 +198,19 @@ class StreamingReconstructor:
         posed_ply: also write posed people per frame at the complete save (the end of
             :meth:`run`, or :meth:`save` with ``complete=True``); the periodic saves of a
             running stream skip them, since each would re-pose every frame so far.
+        overwrite: ``out`` may hold a previous result, replaced at the first save (without
+            it, that is an error now).
+
+    With ``out``, the reconstructor holds ``out``'s one-writer lock
+    (:func:`gush3r.io.outputs.output_lock`) from its construction until :meth:`close` (or
+    the end of a ``with`` block, or garbage collection): another process writing there fails
+    at once, naming this one.
     """
 
     def __init__(self, prior: Prior, scene_decoder: SceneGaussianDecoder,
                  human_decoder: HumanGaussianDecoder, config: ReconstructorConfig | None = None,
                  body_model=None, *, out: str | os.PathLike | None = None, save_every: int = 0,
-                 posed_ply: bool = False) -> None:
+                 posed_ply: bool = False, overwrite: bool = False) -> None:
         if scene_decoder.cfg.sh_degree != human_decoder.cfg.sh_degree:
             raise ValueError(f"scene and human decoders must share an SH degree, got "
                              f"{scene_decoder.cfg.sh_degree} and {human_decoder.cfg.sh_degree}")
@@ -218,9 +226,28 @@ class StreamingReconstructor:
         self.out = None if out is None else Path(out)
         self.save_every = int(save_every)
         self.posed_ply = posed_ply
+        self.overwrite = bool(overwrite)
+        self._lock: HeldLock | None = None
         if self.out is not None:
-            check_writable(self.out)  # fail now, not after the first frames
+            self._lock = HeldLock(self.out, "StreamingReconstructor")
+            try:
+                check_writable(self.out, overwrite=overwrite)  # now, not after some frames
+            except BaseException:
+                self.close()
+                raise
         self.reset()
+
+    def close(self) -> None:
+        """Let other processes write ``out`` (the lock is released; nothing else changes)."""
+        if self._lock is not None:
+            self._lock.release()
+            self._lock = None
+
+    def __enter__(self) -> StreamingReconstructor:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
     @classmethod
     def from_pretrained(cls, name: str = "tiny", *, device: str | torch.device = "cpu",
@@ -454,8 +481,9 @@ class StreamingReconstructor:
             state["prior"] = self._prior_state
         bind = self.out is not None and target.resolve() == self.out.resolve()
         path = self.reconstruction.save(target, posed_ply=self.posed_ply and complete,
-                                        complete=complete,
-                                        state=state, bind=bind or self.out is None)
+                                        complete=complete, state=state,
+                                        bind=bind or self.out is None,
+                                        overwrite=bind and self.overwrite)
         if self.reconstruction.folder is not None and \
                 self.reconstruction.folder.resolve() == path.resolve():
             self.reconstruction.retire(self.config.retire_after)
@@ -478,6 +506,7 @@ class StreamingReconstructor:
         self = cls(prior, scene_decoder, human_decoder, config, body_model,
                    save_every=save_every, posed_ply=posed_ply)
         self.out = out
+        self._lock = HeldLock(out, "StreamingReconstructor.resume")
         self.reconstruction = rec
         self._resume_skip = len(rec)
         missing = [n for n in ("tracker", "prior")
