@@ -1,10 +1,17 @@
 """Pictures of a reconstruction: renders from the input cameras beside the input, a novel
 camera orbit through the sequence (people moving), and labelled side-by-side panels.
+
+The videos are written either at the network image's size (the input panel is then the
+network's crop) or, given how the network image was cut from a source frame (``crop``) and a
+video size (:func:`video_size`), at that size over the whole source frame: the Gaussians are
+rendered at that size with the network camera re-expressed for the source frame
+(:func:`source_camera`), never upscaled from a small render.
 """
 
 from __future__ import annotations
 
 import math
+import operator
 from collections.abc import Callable, Iterable
 from pathlib import Path
 
@@ -13,12 +20,122 @@ import torch
 from torch import Tensor
 
 from gush3r.camera import Camera
+from gush3r.data.transforms import resize_image
 from gush3r.io.image import depth_to_image
 from gush3r.io.video import VideoWriter
 from gush3r.stream import Reconstruction
 
-__all__ = ["label_panels", "orbit_camera_at", "orbit_cameras", "render_frame", "scene_depth",
-           "write_orbit_video", "write_render_input_video"]
+__all__ = ["DEFAULT_VIDEO_SIZE", "MAX_VIDEO_SIZE", "MIN_VIDEO_SIZE", "check_video_size",
+           "label_panels", "orbit_camera_at", "orbit_cameras", "render_frame", "scene_depth",
+           "source_camera", "video_size", "write_orbit_video", "write_render_input_video"]
+
+#: the default ``--video-size``: 1080p (a 1920x1080 box for a landscape source)
+DEFAULT_VIDEO_SIZE = 1080
+#: the largest ``--video-size`` accepted (8K)
+MAX_VIDEO_SIZE = 4320
+#: the smallest ``--video-size`` accepted
+MIN_VIDEO_SIZE = 16
+#: the box's long side over its short side (16:9, so that 1080 means 1920x1080)
+_BOX_ASPECT = 16 / 9
+
+
+def video_size(width: int, height: int, limit: int = DEFAULT_VIDEO_SIZE) -> tuple[int, int]:
+    """The size ``(W, H)`` of the videos of a ``width x height`` source at ``--video-size
+    limit``: the source's aspect ratio, scaled down (never up) to fit a ``16/9 limit x limit``
+    box (landscape and square sources: 1080 gives at most 1920x1080) or ``limit x 16/9 limit``
+    (portrait: at most 1080x1920), each side then rounded down to an even number (H.264 in
+    4:2:0 needs even sizes), at least 2.
+
+    So the short side is at most ``limit`` and the long side at most ``16/9 limit`` (a
+    2.39:1 film at 1080 becomes 1920x802, not 2580x1080). A 3840x2160 source gives
+    1920x1080, 2160x3840 gives 1080x1920, 640x480 stays 640x480 and 641x481 becomes 640x480.
+
+    Raises:
+        ValueError: ``limit`` is not an integer from 16 to 4320 (named ``--video-size``), or
+            the source size is not positive.
+    """
+    limit = check_video_size(limit)
+    w, h = (_positive(v, name) for v, name in ((width, "width"), (height, "height")))
+    short, long = min(w, h), max(w, h)
+    s = min(1.0, limit / short, limit * _BOX_ASPECT / long)
+    return _even(w * s), _even(h * s)
+
+
+def check_video_size(limit: int) -> int:
+    """``limit`` as an int if it is a valid ``--video-size`` (an integer from 16 to 4320);
+    otherwise a ValueError that names the option."""
+    try:
+        if isinstance(limit, bool):
+            raise TypeError
+        limit = operator.index(limit)
+    except TypeError:
+        raise ValueError(f"--video-size must be an integer (the short side of the videos, "
+                         f"e.g. 1080), got {limit!r}") from None
+    if not MIN_VIDEO_SIZE <= limit <= MAX_VIDEO_SIZE:
+        raise ValueError(f"--video-size must be from {MIN_VIDEO_SIZE} to {MAX_VIDEO_SIZE} (the "
+                         f"short side of the videos, e.g. 1080), got {limit}")
+    return limit
+
+
+def _positive(value: int, name: str) -> int:
+    try:
+        v = operator.index(value)
+    except TypeError:
+        raise ValueError(f"video_size: the source {name} must be an integer, got "
+                         f"{value!r}") from None
+    if v < 1:
+        raise ValueError(f"video_size: the source {name} must be positive, got {v}")
+    return v
+
+
+def _even(x: float) -> int:
+    """``x`` rounded down to an even integer (a hair of float error forgiven), at least 2."""
+    return max(2, 2 * math.floor(x / 2 + 1e-9))
+
+
+def _crop_fields(crop: dict) -> tuple[tuple[int, int], tuple[int, int], tuple[float, float]]:
+    try:
+        (W0, H0), (Wr, Hr), (x0, y0) = (crop[k] for k in ("source_size", "resized_size",
+                                                           "crop_box"))
+    except (KeyError, TypeError, ValueError):
+        raise ValueError("crop must be {'source_size': [W, H], 'resized_size': [W, H], "
+                         f"'crop_box': [left, top]}}, got {crop!r}") from None
+    if min(W0, H0, Wr, Hr) <= 0:
+        raise ValueError(f"crop: sizes must be positive, got {crop!r}")
+    return (int(W0), int(H0)), (int(Wr), int(Hr)), (float(x0), float(y0))
+
+
+def source_camera(camera: Camera, crop: dict, size: tuple[int, int]) -> Camera:
+    """The network image's ``camera`` re-expressed for the whole source frame resized to
+    ``size = (W, H)``: same ``c2w``, ``K`` mapped through the crop and the resize.
+
+    Args:
+        camera: the network image's camera, ``K (3, 3)`` or ``(C, 3, 3)``, ``c2w (4, 4)`` or
+            ``(C, 4, 4)`` (what ``Reconstruction.camera(t)`` gives).
+        crop: how the network image was made from a source frame: ``source_size [W0, H0]``
+            resized to ``resized_size [Wr, Hr]``, then cropped with its top-left corner at
+            ``crop_box [left, top]`` (as in ``cameras.json``'s ``network_crop``).
+        size: ``(W, H)`` of the output image (the whole source frame, resized;
+            :func:`video_size`).
+
+    Returns:
+        A :class:`Camera` of ``size`` with the dtype and device of ``camera``. With pixel
+        centres at +0.5 a network pixel coordinate ``u`` (continuous) is ``u + left`` in the
+        resized frame, ``(u + left) W0 / Wr`` in the source (``K_source`` of
+        :func:`gush3r.app.exports.source_intrinsics`) and ``(u + left) W / Wr`` in the
+        output; likewise ``v`` with ``top`` and the heights.
+    """
+    (W0, H0), (Wr, Hr), (x0, y0) = _crop_fields(crop)
+    W, H = (int(v) for v in size)
+    if W < 1 or H < 1:
+        raise ValueError(f"source_camera: size must be positive, got {size!r}")
+    f64 = torch.float64
+    uncrop = torch.tensor([[1.0, 0.0, x0], [0.0, 1.0, y0], [0.0, 0.0, 1.0]], dtype=f64)
+    to_source = torch.diag(torch.tensor([W0 / Wr, H0 / Hr, 1.0], dtype=f64))
+    to_size = torch.diag(torch.tensor([W / W0, H / H0, 1.0], dtype=f64))
+    A = (to_size @ to_source @ uncrop).to(camera.K.device)
+    K = (A @ camera.K.to(f64)).to(camera.K.dtype)
+    return Camera(K, camera.c2w, W, H)
 
 
 def render_frame(rec: Reconstruction, camera: Camera, t: int,
@@ -34,7 +151,8 @@ def render_frame(rec: Reconstruction, camera: Camera, t: int,
 
 def label_panels(images: list[Tensor], labels: list[str]) -> np.ndarray:
     """``(H, W, 3)`` images in [0, 1] side by side, each with its label in the top left:
-    ``(H, sum W, 3)`` uint8."""
+    ``(H, sum W, 3)`` uint8. The label grows with the height (one step per 360 rows) so it
+    stays readable at 1080p."""
     from PIL import Image, ImageDraw
 
     from gush3r.io.image import to_uint8
@@ -44,12 +162,32 @@ def label_panels(images: list[Tensor], labels: list[str]) -> np.ndarray:
     row = np.concatenate([to_uint8(im) for im in images], axis=1)
     pil = Image.fromarray(row)
     draw = ImageDraw.Draw(pil)
+    font = _label_font(row.shape[0] // 360)
     x = 0
     for im, text in zip(images, labels, strict=True):
-        draw.rectangle([x + 2, 2, x + 8 + 6 * len(text), 14], fill=(0, 0, 0))
-        draw.text((x + 5, 3), text, fill=(255, 255, 255))
+        if font is None:
+            draw.rectangle([x + 2, 2, x + 8 + 6 * len(text), 14], fill=(0, 0, 0))
+            draw.text((x + 5, 3), text, fill=(255, 255, 255))
+        else:
+            m = max(2, font.size // 4)
+            left, top, right, bottom = draw.textbbox((x + 2 * m, m), text, font=font)
+            draw.rectangle([x + m, m, right + m, bottom + m // 2], fill=(0, 0, 0))
+            draw.text((x + 2 * m, m), text, fill=(255, 255, 255), font=font)
         x += int(im.shape[1])
     return np.asarray(pil)
+
+
+def _label_font(scale: int):
+    """PIL's default font at ``11 scale`` points, or None for the plain bitmap font (scale
+    below 2, or a Pillow without FreeType or before 10.1)."""
+    if scale < 2:
+        return None
+    from PIL import ImageFont
+
+    try:
+        return ImageFont.load_default(size=11 * scale)
+    except (TypeError, AttributeError, OSError, ImportError):
+        return None
 
 
 def scene_depth(rec: Reconstruction) -> float:
@@ -101,15 +239,59 @@ def orbit_cameras(rec: Reconstruction, num: int, amplitude_deg: float = 25.0
     return out
 
 
-def write_render_input_video(rec: Reconstruction, inputs: Iterable[Tensor], path: Path,
-                             fps: float, progress: Callable[[int], None] | None = None) -> int:
-    """``path``: per frame the input (``(H, W, 3)`` in [0, 1], the network's crop) beside the
-    reconstruction rendered from that frame's camera. Returns the number of frames."""
+def _check_video_args(crop: dict | None, size: tuple[int, int] | None, who: str) -> None:
+    if (crop is None) != (size is None):
+        raise ValueError(f"{who}: give both crop and size (source-size video) or neither "
+                         "(network-size video)")
+    if crop is not None:
+        _crop_fields(crop)
+
+
+def _source_image(image, t: int, crop: dict, size: tuple[int, int]) -> Tensor:
+    """Source frame ``t`` (``(H0, W0, 3)`` float in [0, 1] or uint8, or a ``VideoFrame``)
+    resized (bilinear, antialiased) to ``size``: ``(H, W, 3)`` float32."""
+    rgb = getattr(image, "rgb", image)
+    rgb = torch.as_tensor(rgb).detach().cpu()
+    if rgb.dtype == torch.uint8:
+        rgb = rgb.float().div_(255.0)
+    (W0, H0), _, _ = _crop_fields(crop)
+    if rgb.ndim != 3 or rgb.shape[2] != 3 or (rgb.shape[1], rgb.shape[0]) != (W0, H0):
+        raise ValueError(f"render_input video: source frame {t} has shape {tuple(rgb.shape)}, "
+                         f"the crop says the source is {W0}x{H0}: expected ({H0}, {W0}, 3)")
+    W, H = size
+    out = resize_image(rgb.float().permute(2, 0, 1), int(W), int(H))
+    return out.clamp_(0.0, 1.0).permute(1, 2, 0)
+
+
+def write_render_input_video(rec: Reconstruction, inputs: Iterable, path: Path,
+                             fps: float, progress: Callable[[int], None] | None = None, *,
+                             crop: dict | None = None, size: tuple[int, int] | None = None
+                             ) -> int:
+    """``path``: per frame the input beside the reconstruction rendered from that frame's
+    camera; ``(H, 2 W, 3)`` frames. Returns the number of frames (at most ``len(rec)``).
+
+    Args:
+        inputs: per frame ``t`` an image ``(h, w, 3)`` float in [0, 1]: without ``crop``
+            the network's crop (``h, w`` the network image's size, which the video has);
+            with ``crop`` and ``size`` the source frame ``(H0, W0, 3)`` (float in [0, 1],
+            uint8, or a ``gush3r.data.video.VideoFrame``), resized to ``size``.
+        progress: called with ``t`` after each frame.
+        crop: how the network image was cut from a source frame (see
+            :func:`source_camera`); give it with ``size``.
+        size: ``(W, H)`` of each panel (:func:`video_size`); the render is made at that
+            size with :func:`source_camera`, so the video is ``2 W x H`` (3840x1080 at
+            1080p landscape, 2160x1920 portrait).
+    """
+    _check_video_args(crop, size, "write_render_input_video")
     with VideoWriter(path, fps) as video:
         for t, image in enumerate(inputs):
             if t >= len(rec):
                 break
-            rgb, _ = render_frame(rec, rec.camera(t), t)
+            cam = rec.camera(t)
+            if crop is not None:
+                image = _source_image(image, t, crop, size)
+                cam = source_camera(cam, crop, size)
+            rgb, _ = render_frame(rec, cam, t)
             video.write(label_panels([image, rgb], ["input", "reconstruction"]))
             if progress is not None:
                 progress(t)
@@ -118,11 +300,17 @@ def write_render_input_video(rec: Reconstruction, inputs: Iterable[Tensor], path
 
 
 def write_orbit_video(rec: Reconstruction, path: Path, fps: float, num: int,
-                      progress: Callable[[int], None] | None = None) -> int:
-    """``path``: the orbit of :func:`orbit_cameras` (colour beside depth). Returns the number
-    of frames."""
+                      progress: Callable[[int], None] | None = None, *,
+                      crop: dict | None = None, size: tuple[int, int] | None = None) -> int:
+    """``path``: the orbit of :func:`orbit_cameras`, colour beside depth: ``(H, 2 W, 3)``
+    frames at the network image's size, or with ``crop`` and ``size`` rendered at ``size =
+    (W, H)`` with the source frame's camera model (:func:`source_camera`; the whole source
+    field of view). Calls ``progress(i)`` after view ``i``; returns the number of frames."""
+    _check_video_args(crop, size, "write_orbit_video")
     with VideoWriter(path, fps) as video:
         for i, (t, cam) in enumerate(orbit_cameras(rec, num)):
+            if crop is not None:
+                cam = source_camera(cam, crop, size)
             rgb, depth = render_frame(rec, cam, t)
             video.write(label_panels([rgb, depth], [f"novel view, frame {t}", "depth"]))
             if progress is not None:
