@@ -125,7 +125,9 @@ def test_reconstruct_a_glob_then_replace_it(demo_frames, tmp_path):
     tr = read_json(out / "transforms.json")
     assert len(tr["frames"]) == 2 and "file_path" not in tr["frames"][0]
     assert not (out / "images").exists()
-    assert main(args[:5] + ["1"] + args[6:]) == 0  # a previous result is replaced
+    assert main(args[:5] + ["1"] + args[6:]) == 2  # a previous result: not silently
+    assert read_json(out / "summary.json")["frames"] == 2
+    assert main(args[:5] + ["1"] + args[6:] + ["--overwrite"]) == 0  # replaced when asked
     assert read_json(out / "summary.json")["frames"] == 1
 
 
@@ -180,7 +182,10 @@ def test_convert_between_ply_splat_and_frames(demo_dir, tmp_path, capsys):
     frames = tmp_path / "frames"
     assert main(["convert", str(rec_dir), str(frames), "--frames", "1:6:2"]) == 0
     names = sorted(p.name for p in frames.iterdir())
-    assert names == ["frame_000001.ply", "frame_000003.ply", "frame_000005.ply"]
+    assert names == ["frame_000001.ply", "frame_000003.ply", "frame_000005.ply", "frames.json"]
+    ledger = read_json(frames / "frames.json")
+    assert ledger["complete"] and ledger["frames"] == [1, 3, 5]
+    assert sorted(ledger["files"]) == names
     rec = Reconstruction.load(rec_dir)
     for t in (1, 3, 5):
         people = sum(g.num for g in rec.humans_at(t).values())
@@ -189,8 +194,12 @@ def test_convert_between_ply_splat_and_frames(demo_dir, tmp_path, capsys):
     assert main(["convert", str(rec_dir), str(people_only), "--frames", "2", "--no-scene"]) == 0
     assert _inria_count(people_only / "frame_000002.ply") == \
         sum(g.num for g in rec.humans_at(2).values())
-    assert main(["convert", str(rec_dir), str(frames), "--frames", "5:9"]) == 2
-    assert "0 <= A < B <= 6" in capsys.readouterr().err
+    assert main(["convert", str(rec_dir), str(frames), "--frames", "7:9"]) == 2
+    assert "A inside 0..5" in capsys.readouterr().err
+    from gush3r.app.convert import parse_frame_range
+
+    assert parse_frame_range("5:9", 6) == range(5, 6)  # a stop past the end: as a slice
+    assert parse_frame_range("0:100:10", 24) == range(0, 24, 10)
 
 
 def test_video_writer_is_atomic_and_pads_odd_sizes(tmp_path):

@@ -39,3 +39,32 @@ def test_readme_python_block_runs(index, readme_folder, monkeypatch):
         pytest.importorskip("anny")
     monkeypatch.chdir(readme_folder)
     exec(compile(code, f"README.md python block {index + 1}", "exec"), {"__name__": "readme"})
+
+
+def bash_commands() -> list[str]:
+    """Every command line of the README's bash blocks (continuations joined, comments cut)."""
+    lines = []
+    for block in re.findall(r"```bash\n(.*?)```", README.read_text(encoding="utf-8"),
+                            flags=re.S):
+        for line in block.replace("\\\n", " ").splitlines():
+            line = line.split("  #")[0].strip()
+            if line:
+                lines.append(line)
+    return lines
+
+
+def test_the_readme_commands_on_a_result_run_on_the_demos_own(demo_dir, tmp_path,
+                                                              monkeypatch):
+    """The README's commands that read a result (`gush3r convert recon_out ...`) work on the
+    result of `gush3r demo` (24 frames by default, 6 here), as written."""
+    import shlex
+    import shutil
+
+    from gush3r.cli import main
+
+    on_result = [c for c in bash_commands() if c.startswith("gush3r convert recon_out")]
+    assert on_result, "the README shows no command on a result"
+    shutil.copytree(demo_dir / "reconstruction", tmp_path / "recon_out")
+    monkeypatch.chdir(tmp_path)
+    for command in on_result:
+        assert main(shlex.split(command)[1:]) == 0, command

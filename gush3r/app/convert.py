@@ -21,11 +21,13 @@ def is_pickle_file(path: str | os.PathLike) -> bool:
                                               and 2 <= head[1] <= 5)
 
 
-def convert_gaussians(src: str | os.PathLike, dst: str | os.PathLike) -> tuple[Path, int]:
+def convert_gaussians(src: str | os.PathLike, dst: str | os.PathLike, *,
+                      overwrite: bool = False) -> tuple[Path, int]:
     """``src`` (``.ply`` or ``.splat``) written as ``dst`` (the other one, or the same kind
     re-written); returns ``(dst, number of Gaussians)``. ``.splat`` keeps colour at SH
     degree 0 and 8-bit colour and opacity (its layout), so PLY -> splat -> PLY loses the
-    view-dependent colour."""
+    view-dependent colour. An existing ``dst`` is replaced only with ``overwrite``."""
+    from gush3r.io.outputs import check_new_file
     from gush3r.io.ply import load_ply, load_splat, save_ply, save_splat
 
     src, dst = Path(src), Path(dst)
@@ -35,6 +37,7 @@ def convert_gaussians(src: str | os.PathLike, dst: str | os.PathLike) -> tuple[P
         raise ValueError(f"{src}: give a .ply or .splat file")
     if dst.suffix.lower() not in writers:
         raise ValueError(f"{dst}: the output must end in .ply or .splat")
+    check_new_file(dst, overwrite=overwrite)
     g: Gaussians = readers[src.suffix.lower()](src)
     return writers[dst.suffix.lower()](dst, g), g.num
 
@@ -57,34 +60,83 @@ def parse_frame_range(text: str | None, num_frames: int) -> range:
     if len(nums) > 3:
         raise ValueError(f"--frames {text!r}: give A:B, A:B:K or A")
     a = nums[0] or 0
-    b = num_frames if nums[1] is None else nums[1]
+    b = num_frames if nums[1] is None else min(nums[1], num_frames)  # as Python slices
     k = nums[2] if len(nums) == 3 and nums[2] is not None else 1
-    if k < 1 or not 0 <= a < b <= num_frames:
-        raise ValueError(f"--frames {text}: need 0 <= A < B <= {num_frames} and K >= 1")
+    if k < 1 or not 0 <= a < b:
+        raise ValueError(f"--frames {text}: need 0 <= A < B and K >= 1, with A inside "
+                         f"0..{num_frames - 1} (B is cut to {num_frames})")
     return range(a, b, k)
 
 
+FRAMES_FORMAT = "gush3r-frames"
+
+
 def export_frames(folder: str | os.PathLike, dst: str | os.PathLike,
-                  frames: range | None = None, *, scene: bool = True,
+                  frames: range | None = None, *, scene: bool = True, overwrite: bool = False,
                   progress: bool = False) -> list[Path]:
     """Each frame of the reconstruction in ``folder`` as ``dst/frame_NNNNNN.ply``: the scene
     (unless ``scene=False``) and the people seen in that frame, posed, in the world frame.
-    ``dst`` must be new or empty (or hold only such files)."""
+
+    ``dst`` must be new or empty, or hold a previous export (its ledger ``frames.json``
+    lists what it wrote) and ``overwrite`` be given: then only that export's files are
+    removed first, and anything else inside makes it refuse, naming it. The folder's
+    one-writer lock is held throughout; ``frames.json`` lists the files before they are
+    written and says ``complete`` at the end."""
+    from gush3r.io.outputs import output_lock
+
+    dst = Path(dst)
+    with output_lock(dst, "gush3r convert"):
+        return _export_frames(Path(folder), dst, frames, scene, overwrite, progress)
+
+
+def _check_frames_folder(dst: Path, overwrite: bool) -> None:
+    from gush3r.io.outputs import (
+        describe_entries,
+        foreign_entries,
+        owned_files,
+        read_ledger,
+        remove_owned,
+    )
+
+    if dst.exists() and not dst.is_dir():
+        raise FileExistsError(f"{dst} is an existing file: give a folder for the frames")
+    if not dst.is_dir() or not any(dst.iterdir()):
+        return
+    ledger = read_ledger(dst / "frames.json")
+    if ledger is None or ledger.get("format") != FRAMES_FORMAT:
+        names = sorted(p.name for p in dst.iterdir())
+        raise FileExistsError(f"{dst} holds other files ({describe_entries(names, 3)}); give "
+                              "a new or empty folder")
+    if not overwrite:
+        raise FileExistsError(f"{dst} holds the frames of an earlier export (of "
+                              f"{ledger.get('source')}): give --overwrite to replace them, or "
+                              "another folder")
+    owned = owned_files(dst)
+    foreign = foreign_entries(dst, owned)
+    if foreign:
+        raise FileExistsError(f"{dst} holds an earlier export and also files gush3r did not "
+                              f"write ({describe_entries(foreign, 3)}): move them out or give "
+                              "another folder")
+    remove_owned(dst, owned)
+
+
+def _export_frames(folder: Path, dst: Path, frames: range | None, scene: bool,
+                   overwrite: bool, progress: bool) -> list[Path]:
+    from gush3r.io.jsonfile import write_json
+    from gush3r.io.outputs import check_can_write
     from gush3r.io.ply import save_ply
     from gush3r.stream import Reconstruction
 
     rec = Reconstruction.load(folder)
     frames = range(len(rec)) if frames is None else frames
-    dst = Path(dst)
-    if dst.exists() and not dst.is_dir():
-        raise FileExistsError(f"{dst} is an existing file: give a folder for the frames")
-    if dst.is_dir():
-        foreign = [p.name for p in dst.iterdir() if not (p.name.startswith("frame_")
-                                                        and p.suffix == ".ply")]
-        if foreign:
-            raise FileExistsError(f"{dst} holds other files ({', '.join(sorted(foreign)[:3])}"
-                                  "); give a new or empty folder")
+    _check_frames_folder(dst, overwrite)
+    check_can_write(dst, what="the frames")
     dst.mkdir(parents=True, exist_ok=True)
+    names = [f"frame_{t:06d}.ply" for t in frames]
+    ledger = {"format": FRAMES_FORMAT, "source": str(Path(folder).resolve()),
+              "frames": list(frames), "scene": scene, "complete": False,
+              "files": ["frames.json", *names]}
+    write_json(dst / "frames.json", ledger)
     it = frames
     if progress:
         from tqdm import tqdm
@@ -97,4 +149,5 @@ def export_frames(folder: str | os.PathLike, dst: str | os.PathLike,
             people = [p.detach().to("cpu") for p in rec.humans_at(t).values()]
             g = Gaussians.cat(people) if people else Gaussians.empty(rec.sh_degree)
         written.append(save_ply(dst / f"frame_{t:06d}.ply", g.detach().to("cpu")))
+    write_json(dst / "frames.json", {**ledger, "complete": True})
     return written

@@ -13,6 +13,7 @@ the input camera, a novel view and its depth. Everything is written into one fol
 
 from __future__ import annotations
 
+import re
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -47,36 +48,91 @@ class DemoSettings:
 
 #: what a demo folder holds (an interrupted demo holds some of it, demo.json first)
 DEMO_FILES = {"input", "reconstruction", "demo.png", "demo.json"}
+#: the files of a generated sequence, inside ``input/seq_NNNNNNN/``
+_SEQUENCE_FILE = re.compile(r"(rgb|depth|masks)/[^/]+\.(png|npz|json)|meta\.json|cameras\.npz|"
+                            r"bodies\.npz|[^/]+\.json")
 
 
-def _check_demo_folder(out: Path) -> None:
+def demo_files(out: Path) -> set[str]:
+    """What of ``out`` the demo wrote (relative paths): ``demo.json``, ``demo.png``, the
+    generated sequence's files under ``input/`` (in folders whose ``meta.json`` is a gush3r
+    sequence) and the reconstruction's (:func:`gush3r.io.outputs.owned_files`)."""
+    from gush3r.io.outputs import owned_files, read_ledger
+    from gush3r.stream.reconstruction import PARTIAL_MARK, result_files
+
+    owned = {"demo.json", "demo.png"}
+    for seq in sorted((out / "input").glob("seq_*")):
+        if (read_ledger(seq / "meta.json") or {}).get("format") != "gush3r-sequence":
+            continue
+        for p in seq.rglob("*"):
+            rel = p.relative_to(seq).as_posix()
+            if p.is_file() and _SEQUENCE_FILE.fullmatch(rel):
+                owned.add(f"input/{seq.name}/{rel}")
+    rec = out / "reconstruction"
+    owned |= {f"reconstruction/{f}"
+              for f in owned_files(rec, result_files(rec) | {PARTIAL_MARK})}
+    return owned
+
+
+def _check_demo_folder(out: Path, overwrite: bool) -> None:
+    """Refuse an ``out`` the demo may not write (nothing is touched); with ``overwrite``,
+    remove a previous demo's files (only those, :func:`demo_files`)."""
+    from gush3r.io.outputs import describe_entries, foreign_entries, remove_owned
+
     if out.exists() and not out.is_dir():
         raise FileExistsError(f"{out} is an existing file: choose another --out folder")
-    if out.is_dir():
-        names = {p.name for p in out.iterdir()}
-        if names and ("demo.json" not in names or names - DEMO_FILES):
-            shown = ", ".join(sorted(names - DEMO_FILES or names)[:4])
-            raise FileExistsError(f"{out} holds files that are not a gush3r demo ({shown}); "
-                                  "nothing was written: choose an empty or new --out folder")
+    if not out.is_dir() or not any(out.iterdir()):
+        return
+    names = {p.name for p in out.iterdir()}
+    if "demo.json" not in names:
+        shown = describe_entries(sorted(names))
+        raise FileExistsError(f"{out} holds files that are not a gush3r demo ({shown}); "
+                              "nothing was written: choose an empty or new --out folder")
+    if not overwrite:
+        raise FileExistsError(f"{out} holds a previous gush3r demo: give --overwrite to "
+                              "replace it, or another --out; nothing was written")
+    owned = demo_files(out)
+    foreign = foreign_entries(out, owned)
+    if foreign:
+        raise FileExistsError(f"{out} holds a previous gush3r demo and also files gush3r did "
+                              f"not write ({describe_entries(foreign)}): replacing the demo "
+                              "would delete them; move them out or choose another --out; "
+                              "nothing was written")
+    remove_owned(out, owned)
 
 
 def run_demo(out: str | Path = "demo_out", settings: DemoSettings | None = None, *,
-             model: ReconstructSettings | None = None, progress: bool = True,
-             log=print) -> dict:
+             model: ReconstructSettings | None = None, overwrite: bool = False,
+             progress: bool = True, log=print) -> dict:
     """Generate, reconstruct and picture a sequence (see the module docstring); returns what
-    ``demo.json`` holds (the settings, the timings and the reconstruction's summary)."""
+    ``demo.json`` holds (the settings, the timings and the reconstruction's summary).
+
+    ``out`` must be new or empty, or hold a previous demo and ``overwrite`` be given (then
+    only that demo's files are removed: anything else inside makes it refuse, naming it).
+    The folder's one-writer lock is held throughout (:mod:`gush3r.io.outputs`)."""
+    from gush3r.io.outputs import output_lock
+
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with output_lock(out, "gush3r demo"):
+        return _run_demo(out, settings, model, overwrite, progress, log)
+
+
+def _run_demo(out: Path, settings: DemoSettings | None, model: ReconstructSettings | None,
+              overwrite: bool, progress: bool, log) -> dict:
     from gush3r.app.videos import label_panels, orbit_camera_at, render_frame, scene_depth
     from gush3r.data.synth import generate_sequences
     from gush3r.io.image import load_image, save_image
+    from gush3r.io.outputs import check_can_write
     from gush3r.io.video import VideoWriter  # noqa: F401 - fail early without an encoder
     from gush3r.stream import Reconstruction
 
     settings = settings or DemoSettings()
-    out = Path(out)
-    _check_demo_folder(out)
+    _check_demo_folder(out, overwrite)
+    check_can_write(out, 30_000 * settings.frames + int(2e8), what="the demo")
     out.mkdir(parents=True, exist_ok=True)
     write_json(out / "demo.json", {"format": DEMO_FORMAT, "status": "running",
-                                   "settings": settings.__dict__})
+                                   "settings": settings.__dict__, "files": ["demo.json"]})
     t0 = time.perf_counter()
     log(f"gush3r demo: generating a {settings.frames}-frame sequence with "
         f"{settings.people} people ({settings.width}x{settings.height})")
@@ -109,6 +165,7 @@ def run_demo(out: str | Path = "demo_out", settings: DemoSettings | None = None,
               "seconds": {"synth": synth_s, "reconstruct": rec_s,
                           "total": time.perf_counter() - t0},
               "picture": str(picture), "reconstruction": summary}
+    result["files"] = sorted(demo_files(out))
     write_json(out / "demo.json", result)
     log(f"gush3r demo: done in {result['seconds']['total']:.0f} s (synthetic data "
         f"{synth_s:.0f} s, reconstruction {rec_s:.0f} s) -> {picture}")

@@ -46,6 +46,7 @@ def main(argv: list[str] | None = None) -> int:
     command = typer.main.get_command(app)
     tidy_metavars(command)
     LastRun.code = None
+    LastRun.debug = False
     try:
         command.main(args=argv, prog_name="gush3r", standalone_mode=True)
     except SystemExit:

@@ -1,11 +1,14 @@
 """What every ``gush3r`` command shares: the Typer app, the error handling (one line naming the
-problem, exit code 2; 130 when interrupted), the option parsers and choices."""
+problem, exit code 2; 130 when interrupted; any other error one line too, exit code 1, its
+traceback in a log file the line names, or on the terminal with ``--debug``), the option
+parsers and choices."""
 
 from __future__ import annotations
 
 import functools
 import sys
 from enum import Enum
+from pathlib import Path
 from typing import Annotated
 
 import torch
@@ -63,9 +66,43 @@ def parse_people(text: str) -> tuple[int, int]:
 
 
 class LastRun:
-    """The exit code of the command that ran in the current :func:`main` call."""
+    """The exit code of the command that ran in the current :func:`main` call, and whether
+    ``--debug`` was given."""
 
     code: int | None = None
+    debug: bool = False
+
+
+def write_traceback(label: str, exc: BaseException) -> Path | None:
+    """The traceback of ``exc`` in a new log file under ``~/.cache/gush3r/logs`` (or
+    ``$GUSH3R_CACHE_DIR/logs``); its path, or None when it cannot be written."""
+    import os
+    import time
+    import traceback
+
+    from gush3r.cache import cache_root
+
+    try:
+        folder = cache_root() / "logs"
+        folder.mkdir(parents=True, exist_ok=True)
+        stamp = time.strftime("%Y%m%d-%H%M%S")
+        path = folder / f"{label.replace(' ', '-')}-{stamp}-{os.getpid()}.log"
+        text = "".join(traceback.format_exception(type(exc), exc, exc.__traceback__))
+        path.write_text(f"gush3r {label} {' '.join(sys.argv[1:])}\n\n{text}", encoding="utf-8")
+        return path
+    except OSError:
+        return None
+
+
+def unexpected_error(label: str, exc: BaseException) -> str:
+    """The one line for an error no check foresaw (the traceback goes to a log file)."""
+    where = write_traceback(label, exc)
+    kind = "out of memory" if isinstance(exc, MemoryError) else type(exc).__name__
+    detail = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+    log = (f"the traceback is in {where}" if where is not None
+           else "the traceback could not be written to a log file")
+    return (f"gush3r {label}: unexpected error: {kind}" + (f": {detail}" if detail else "")
+            + f" ({log}; run with --debug to see it here; please report it)")
 
 
 def cli_command(name: str, help: str, parent: typer.Typer | None = None, group: str = ""):
@@ -84,6 +121,13 @@ def cli_command(name: str, help: str, parent: typer.Typer | None = None, group: 
             except KeyboardInterrupt:
                 print(f"gush3r {label}: interrupted", file=sys.stderr)
                 code = 130
+            except (typer.Exit, typer.Abort, SystemExit):
+                raise
+            except Exception as exc:  # noqa: BLE001 - one line, the traceback in a log
+                if LastRun.debug:
+                    raise
+                print(unexpected_error(label, exc), file=sys.stderr)
+                code = 1
             LastRun.code = code
             if code:
                 raise typer.Exit(code)
@@ -128,7 +172,11 @@ def _root(
         "--threads", metavar="N", help="CPU threads (torch.set_num_threads)")] = None,
     version: Annotated[bool, typer.Option(
         "--version", callback=_version, is_eager=True, help="print the version and exit")] = False,
+    debug: Annotated[bool, typer.Option(
+        "--debug", help="show the traceback of an unexpected error (instead of a log file)")]
+        = False,
 ) -> None:
+    LastRun.debug = debug
     if threads:
         torch.set_num_threads(threads)
 

@@ -13,14 +13,16 @@ import typer
 from gush3r.cli._base import cli_command
 
 
-def _checkpoint(src: Path, dst: Path, preset: str | None) -> None:
+def _checkpoint(src: Path, dst: Path, preset: str | None, overwrite: bool) -> None:
     import warnings
 
     from gush3r.app.convert import is_pickle_file
     from gush3r.foundation.checkpoint import CheckpointError, convert_official
+    from gush3r.io.outputs import check_new_file
 
     if dst.suffix != ".safetensors":
         raise ValueError(f"output {dst} must end in .safetensors")
+    check_new_file(dst, overwrite=overwrite)
     if is_pickle_file(src):
         print(f"gush3r convert: {src} runs Python pickle to read; convert only files you "
               "trust", file=sys.stderr)
@@ -57,6 +59,9 @@ def convert(
     scene: Annotated[bool, typer.Option(
         help="reconstructions: include the scene in every frame's PLY (--no-scene: people "
              "only)")] = True,
+    overwrite: Annotated[bool, typer.Option(
+        help="replace an existing output file, or an earlier export of frames in DST (only "
+             "its own files)")] = False,
 ) -> int:
     s = Path(src)
     if dst is not None and out is not None:
@@ -73,7 +78,7 @@ def convert(
                              f"{s} DST")
         n = int(read_manifest(s.resolve())["frames"])
         written = export_frames(s, target, parse_frame_range(frames, n), scene=scene,
-                                progress=True)
+                                overwrite=overwrite, progress=True)
         print(f"gush3r convert: {s} -> {len(written)} PLY files in {target}")
         return 0
     suffix = s.suffix.lower()
@@ -82,8 +87,9 @@ def convert(
 
         if target is None:
             target = str(s.with_suffix(".splat" if suffix == ".ply" else ".ply"))
-        path, n = convert_gaussians(s, target)
+        path, n = convert_gaussians(s, target, overwrite=overwrite)
         print(f"gush3r convert: {s} -> {path} ({n} Gaussians)")
         return 0
-    _checkpoint(s, Path(target) if target else s.with_suffix(".safetensors"), preset)
+    _checkpoint(s, Path(target) if target else s.with_suffix(".safetensors"), preset,
+                overwrite)
     return 0

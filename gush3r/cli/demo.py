@@ -21,11 +21,13 @@ def demo(
                                         help="people in the sequence (1..8)")] = 2,
     seed: Annotated[int, typer.Option(min=0, metavar="N",
                                       help="which test-split sequence (>= 0)")] = 0,
+    overwrite: Annotated[bool, typer.Option(
+        help="replace a previous demo in --out (only the demo's own files)")] = False,
     progress: Annotated[bool, typer.Option(help="show progress bars")] = True,
 ) -> int:
     from gush3r.app import DemoSettings, run_demo
 
     w, h = parse_size(size)
     run_demo(out, DemoSettings(frames=frames, width=w, height=h, people=people, seed=seed),
-             progress=progress)
+             overwrite=overwrite, progress=progress)
     return 0

@@ -97,7 +97,27 @@ def evaluate(
     seed: Annotated[int, typer.Option(help="seed of any random initialisation")] = 0,
     precision: Annotated[Precision, typer.Option(
         help="fp32, or bf16 (bfloat16 autocast in the prior and decoders)")] = Precision.fp32,
+    overwrite: Annotated[bool, typer.Option(
+        help="replace an existing --out JSON (and its .md)")] = False,
 ) -> int:
+    from gush3r.io.outputs import check_new_file, output_lock
+
+    out_path = Path(out)
+    if out_path.is_dir():
+        raise ValueError(f"--out {out_path} is a folder; give a .json file name")
+    if not out_path.parent.is_dir():
+        raise FileNotFoundError(f"--out {out_path}: folder {out_path.parent} does not exist")
+    for p in (out_path, out_path.with_suffix(".md")):
+        check_new_file(p, overwrite=overwrite)
+    with output_lock(out_path, "gush3r eval"):
+        return _run_eval(out_path, data, fmt, protocol, prior, views, span, windows, body,
+                         align, max_frames, render, model, random_weights, decoders, limit,
+                         body_model, smplx, image_size, device, seed, precision)
+
+
+def _run_eval(out_path: Path, data, fmt, protocol, prior, views, span, windows, body, align,
+              max_frames, render, model, random_weights, decoders, limit, body_model, smplx,
+              image_size, device, seed, precision) -> int:
     import json
 
     from tqdm import tqdm
@@ -110,11 +130,6 @@ def evaluate(
     from gush3r.io.atomic import atomic_write_bytes
 
     proto = Protocol(protocol).value
-    out_path = Path(out)
-    if out_path.is_dir():
-        raise ValueError(f"--out {out_path} is a folder; give a .json file name")
-    if not out_path.parent.is_dir():
-        raise FileNotFoundError(f"--out {out_path}: folder {out_path.parent} does not exist")
     seqs = open_dataset(data, DataFormat(fmt).value)
     if limit:
         seqs = seqs[:limit]

@@ -28,19 +28,19 @@ def _sequence_info(path: Path) -> None:
 
 
 def _reconstruction_info(path: Path) -> None:
+    from gush3r.app.reconstruct import result_state, summary_line
     from gush3r.stream.reconstruction import reconstruction_info
 
     r = reconstruction_info(path)
-    state = "complete" if r["complete"] else "incomplete (an interrupted or running stream)"
+    state, summary = result_state(path)
     print(f"{path}: gush3r reconstruction, {r['frames']} frames, {state}")
     print(f"  {r['scene_gaussians']} scene Gaussians, {r['tracks']} tracks (body model "
           f"{r['body_model'] or 'none'}), SH degree {r['sh_degree']}, "
           f"{r['bytes'] / 1e6:.1f} MB on disk" + (", posed PLYs" if r["posed_ply"] else ""))
-    if (path / "summary.json").is_file():
-        from gush3r.app.reconstruct import summary_line
-        from gush3r.io.jsonfile import read_json
-
-        print(f"  gush3r reconstruct: {summary_line(read_json(path / 'summary.json'))}")
+    if summary is not None:
+        print(f"  gush3r reconstruct: {summary_line(summary)}")
+        for w in summary.get("warnings") or []:
+            print(f"  warning: {w}")
 
 
 @cli_command("info", help="describe a 3DGS PLY file, a sequence folder or a reconstruction")

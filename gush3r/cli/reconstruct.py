@@ -18,7 +18,8 @@ def reconstruct(
         metavar="INPUT", help="video file, image folder, image or quoted glob (with --resume: "
                               "optional)")] = None,
     out: Annotated[str, typer.Option(
-        help="the result folder: new, empty, or a previous result (replaced)")] = "recon_out",
+        help="the result folder: new or empty (a previous result: with --overwrite or "
+             "--resume)")] = "recon_out",
     model: Annotated[str, typer.Option(
         help="tiny (shipped, trained on synthetic data), a preset (672S, 672B, 672L, 896L: "
              "random weights) or a Human3R checkpoint (.pth / .safetensors)")] = "tiny",
@@ -51,10 +52,17 @@ def reconstruct(
     orbit_frames: Annotated[int, typer.Option(
         min=0, metavar="N", help="frames of orbit.mp4 (0: as many as reconstructed, at "
                                  "least 24)")] = 0,
+    video_size: Annotated[int, typer.Option(
+        min=16, max=4320, metavar="PX",
+        help="the videos' short side at most (the source's size up to this, never "
+             "upscaled; rendered at that size)")] = 1080,
+    overwrite: Annotated[bool, typer.Option(
+        help="replace the previous result in --out (only gush3r's files; it stays whole "
+             "until the first save)")] = False,
     resume: Annotated[bool, typer.Option(
         help="continue the interrupted run in --out from its last saved frame, with its "
-             "recorded settings (--device, --precision, --videos, --images, --posed-ply "
-             "and --orbit-frames may change)")] = False,
+             "recorded settings (--device, --precision, --videos, --images, --posed-ply, "
+             "--orbit-frames and --video-size may change)")] = False,
     progress: Annotated[bool, typer.Option(help="show a progress bar")] = True,
 ) -> int:
     from dataclasses import asdict
@@ -66,8 +74,12 @@ def reconstruct(
         model=model, decoders=decoders, body=BodyModelName(body).value, smplx=smplx,
         device=Device(device).value, size=size, every=every, max_frames=max_frames,
         posed_ply=posed_ply, save_every=save_every, images=images, videos=videos,
-        orbit_frames=orbit_frames, precision=Precision(precision).value)
+        orbit_frames=orbit_frames, precision=Precision(precision).value,
+        video_size=video_size)
     if resume:
+        if overwrite:
+            raise ValueError("give --resume (continue the run in --out) or --overwrite "
+                             "(replace it), not both")
         # the options given on the command line (those that differ from the defaults)
         defaults = asdict(ReconstructSettings())
         changed = {k: v for k, v in asdict(given).items() if v != defaults[k]}
@@ -75,5 +87,5 @@ def reconstruct(
         return 0
     if source is None:
         raise ValueError("give the INPUT video, image folder or glob")
-    run(source, out, given, progress=progress)
+    run(source, out, given, overwrite=overwrite, progress=progress)
     return 0

@@ -35,6 +35,9 @@ _TrainVal = Annotated[str | None, typer.Option(help="a folder of validation sequ
 _TrainGenerate = Annotated[int, typer.Option(
     min=1, help="without --data: sequences to generate on the fly")]
 _TrainResume = Annotated[bool, typer.Option(help="continue OUT/checkpoint.pt")]
+_TrainOverwrite = Annotated[bool, typer.Option(
+    help="start anew in an OUT that holds a run (its checkpoint, config, log and images are "
+         "removed; OUT/synth is kept)")]
 _TrainHours = Annotated[float | None, typer.Option(
     min=0.0, help="stop after this many hours at a checkpoint (resume to go on)")]
 _TrainStopAt = Annotated[int | None, typer.Option(
@@ -54,6 +57,7 @@ def train_prior_cmd(
     val: _TrainVal = None,
     generate: _TrainGenerate = 64,
     resume: _TrainResume = False,
+    overwrite: _TrainOverwrite = False,
     hours: _TrainHours = None,
     stop_at: _TrainStopAt = None,
     set_: Annotated[list[str] | None, typer.Option(
@@ -75,7 +79,7 @@ def train_prior_cmd(
     cfg = apply_overrides(cfg, list(set_ or []))
     t0 = time.perf_counter()
     trainer = train_prior(out, data, cfg, val=val, generate=generate, resume=resume,
-                          device=Device(device).value,
+                          overwrite=overwrite, device=Device(device).value,
                           time_limit_s=None if hours is None else hours * 3600.0,
                           stop_at=stop_at, progress=progress, init=init)
     _report_run("prior", trainer, out, t0)
@@ -85,7 +89,7 @@ def train_prior_cmd(
 def _train_decoder_cmd(decoder: str, out: str, data: str | None, prior: str, steps: int,
                        val: str | None, generate: int, resume: bool, hours: float | None,
                        stop_at: int | None, set_: list[str] | None, device: str,
-                       progress: bool, init: str | None) -> int:
+                       progress: bool, init: str | None, overwrite: bool = False) -> int:
     from dataclasses import replace
 
     from gush3r.train.config import apply_overrides
@@ -97,7 +101,8 @@ def _train_decoder_cmd(decoder: str, out: str, data: str | None, prior: str, ste
         cfg = replace(cfg, task=replace(cfg.task, decoder=decoder))
     t0 = time.perf_counter()
     trainer = train_decoder(out, data, cfg, val=val, generate=generate, resume=resume,
-                            device=device, stop_at=stop_at, progress=progress, init=init,
+                            overwrite=overwrite, device=device, stop_at=stop_at,
+                            progress=progress, init=init,
                             time_limit_s=None if hours is None else hours * 3600.0)
     _report_run(decoder, trainer, out, t0)
     return 0
@@ -116,6 +121,7 @@ def _decoder_command(decoder: str, what: str):
         val: _TrainVal = None,
         generate: _TrainGenerate = 64,
         resume: _TrainResume = False,
+        overwrite: _TrainOverwrite = False,
         hours: _TrainHours = None,
         stop_at: _TrainStopAt = None,
         set_: Annotated[list[str] | None, typer.Option(
@@ -127,7 +133,8 @@ def _decoder_command(decoder: str, what: str):
         progress: _TrainProgress = True,
     ) -> int:
         return _train_decoder_cmd(decoder, out, data, prior, steps, val, generate, resume,
-                                  hours, stop_at, set_, Device(device).value, progress, init)
+                                  hours, stop_at, set_, Device(device).value, progress, init,
+                                  overwrite)
 
     cmd.__doc__ = what
     return cmd
@@ -153,7 +160,9 @@ def train_export_cmd(
     base: Annotated[str | None, typer.Option(
         help="decoders: the file the untrained decoder comes from (default: the shipped "
              "tiny decoders)")] = None,
+    overwrite: Annotated[bool, typer.Option(help="replace an existing OUT file")] = False,
 ) -> int:
+    from gush3r.io.outputs import check_new_file
     from gush3r.train.checkpoint import load_checkpoint
 
     if len(paths) < 2:
@@ -161,6 +170,7 @@ def train_export_cmd(
     *runs, out = paths
     if not out.endswith(".safetensors"):
         raise ValueError(f"{out}: the output must end in .safetensors")
+    check_new_file(out, overwrite=overwrite)
     kinds = []
     for r in runs:
         ck = Path(r) / "checkpoint.pt" if Path(r).is_dir() else Path(r)

@@ -133,6 +133,7 @@ def warm_start(model, init: str) -> None:
 
 def train_prior(out: str | Path, data: str | Path | None, cfg: TrainConfig, *,
                 val: str | Path | None = None, generate: int = 64, resume: bool = False,
+                overwrite: bool = False,
                 device: str = "cpu", time_limit_s: float | None = None,
                 stop_at: int | None = None, progress: bool = True, body_model=None,
                 init: str | Path | None = None) -> Trainer:
@@ -145,12 +146,30 @@ def train_prior(out: str | Path, data: str | Path | None, cfg: TrainConfig, *,
         cfg: the run's settings, with a :class:`PriorTaskConfig` as ``task``.
         val: a folder of validation sequences (the first clip of each, at most 4).
         resume: continue from ``out/checkpoint.pt``.
+        overwrite: start anew in a folder holding a previous run (its run files are removed;
+            without this or ``resume`` that is an error, before any data is generated).
         time_limit_s, stop_at: stop early (a checkpoint is written; resume continues).
         init: warm start: the weights of ``"tiny"`` (the shipped prior) or of a prior file
             (``gush3r train export`` or a converted Human3R of the same layout) replace the
             fresh ones before the first step; the optimiser, the warm-up and the schedule
             start anew. Recorded in the run's config, so a resume loads the checkpoint instead.
     """
+    from gush3r.io.outputs import output_lock
+    from gush3r.train.trainer import check_run_folder
+
+    with output_lock(out, "gush3r train"):  # the trainer's own lock is the same (re-entrant)
+        check_run_folder(out, resume=resume, overwrite=overwrite)
+        return _train_prior(out, data, cfg, val=val, generate=generate, resume=resume,
+                            device=device, time_limit_s=time_limit_s, stop_at=stop_at,
+                            progress=progress, init=init, body_model=body_model)
+
+
+def _train_prior(out: str | Path, data: str | Path | None, cfg: TrainConfig, *,
+                val: str | Path | None = None, generate: int = 64, resume: bool = False,
+                device: str = "cpu", time_limit_s: float | None = None,
+                stop_at: int | None = None, progress: bool = True, body_model=None,
+                init: str | Path | None = None) -> Trainer:
+
     from gush3r.body import AnnyBody
     from gush3r.foundation import Human3R
 

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import time
 from collections.abc import Callable, Iterator
 from contextlib import nullcontext
@@ -105,6 +106,52 @@ class _Batches(torch.utils.data.Sampler):
             yield chunk[self.rank * self.per:(self.rank + 1) * self.per]
 
 
+_RUN_FILE = re.compile(r"checkpoint\.pt|config\.json|log\.jsonl|images/[^/]+/step_\d{7}\.png|"
+                       r"tensorboard/events\.out\.tfevents\.[^/]+")
+
+
+def run_files(out: Path) -> set[str]:
+    """The files of a training run in ``out`` that the trainer wrote (relative paths): its
+    checkpoint, config, log, validation images and TensorBoard events; the generated data
+    cache ``synth/`` is not among them (a new run with the same settings reuses it)."""
+    if not out.is_dir():
+        return set()
+    return {p.relative_to(out).as_posix() for p in out.rglob("*")
+            if p.is_file() and _RUN_FILE.fullmatch(p.relative_to(out).as_posix())}
+
+
+def check_run_folder(out: str | Path, *, resume: bool, overwrite: bool) -> None:
+    """Whether a run may start in ``out``: a new or empty folder (or one holding only the
+    generated data cache ``synth/``); a previous run only with ``resume`` (continue it) or
+    ``overwrite`` (its run files are removed now: nothing else); anything else is refused,
+    naming it."""
+    from gush3r.io.outputs import describe_entries, remove_owned
+
+    out = Path(out)
+    if resume and overwrite:
+        raise ValueError("give --resume (continue the run in --out) or --overwrite (start it "
+                         "anew), not both")
+    if out.exists() and not out.is_dir():
+        raise FileExistsError(f"--out {out} is a file: give a folder for the run")
+    if not out.is_dir():
+        return
+    names = sorted(p.name for p in out.iterdir())
+    is_run = (out / "config.json").is_file() or (out / "checkpoint.pt").is_file()
+    if not is_run:
+        other = [n for n in names if n != "synth"]
+        if other:
+            raise FileExistsError(f"--out {out} holds files that are not a training run "
+                                  f"({describe_entries(other)}): give a new or empty folder")
+        return
+    if resume:
+        return
+    if not overwrite:
+        raise FileExistsError(f"--out {out} holds a training run: give --resume to continue "
+                              "it, or --overwrite to start it anew (its checkpoint, config, "
+                              "log and images are removed), or another --out")
+    remove_owned(out, run_files(out))
+
+
 class _Log:
     """JSON lines (always) and TensorBoard (when installed), on the main process only."""
 
@@ -163,6 +210,8 @@ class Trainer:
         val_fn: ``(model, step) -> (scalars, images)`` run every ``cfg.val_every`` steps on the
             main process.
         resume: continue from ``out/checkpoint.pt`` when it exists.
+        overwrite: start anew in a folder holding a previous run (without it or ``resume``,
+            that is an error: :func:`check_run_folder`).
         progress: show a tqdm bar (main process).
         find_unused_parameters: let DDP handle parameters a step does not use (a task whose
             graph changes from batch to batch, e.g. no person in a clip).
@@ -176,10 +225,16 @@ class Trainer:
                  out: str | Path, *, device: str = "cpu", collate: Callable | None = None,
                  val_fn: Callable[[nn.Module, int], tuple[dict, dict]] | None = None,
                  resume: bool = False, progress: bool = True,
-                 find_unused_parameters: bool = False) -> None:
+                 find_unused_parameters: bool = False, overwrite: bool = False) -> None:
         self.cfg = cfg
         self.out = Path(out)
         self.info = init_distributed(device)
+        self._lock = None
+        if self.info.is_main:
+            from gush3r.io.outputs import HeldLock
+
+            self._lock = HeldLock(self.out, "gush3r train")
+            check_run_folder(self.out, resume=resume, overwrite=overwrite)
         self.loss_fn = loss_fn
         self.dataset = dataset
         self.collate = collate or default_collate
