@@ -90,13 +90,7 @@ def export_frames(folder: str | os.PathLike, dst: str | os.PathLike,
 
 
 def _check_frames_folder(dst: Path, overwrite: bool) -> None:
-    from gush3r.io.outputs import (
-        describe_entries,
-        foreign_entries,
-        owned_files,
-        read_ledger,
-        remove_owned,
-    )
+    from gush3r.io.outputs import describe_entries, owned_files, read_ledger, replace_owned
 
     if dst.exists() and not dst.is_dir():
         raise FileExistsError(f"{dst} is an existing file: give a folder for the frames")
@@ -111,13 +105,7 @@ def _check_frames_folder(dst: Path, overwrite: bool) -> None:
         raise FileExistsError(f"{dst} holds the frames of an earlier export (of "
                               f"{ledger.get('source')}): give --overwrite to replace them, or "
                               "another folder")
-    owned = owned_files(dst)
-    foreign = foreign_entries(dst, owned)
-    if foreign:
-        raise FileExistsError(f"{dst} holds an earlier export and also files gush3r did not "
-                              f"write ({describe_entries(foreign, 3)}): move them out or give "
-                              "another folder")
-    remove_owned(dst, owned)
+    replace_owned(dst, owned_files(dst), what="an earlier export of frames")
 
 
 def _export_frames(folder: Path, dst: Path, frames: range | None, scene: bool,

@@ -77,7 +77,7 @@ def demo_files(out: Path) -> set[str]:
 def _check_demo_folder(out: Path, overwrite: bool) -> None:
     """Refuse an ``out`` the demo may not write (nothing is touched); with ``overwrite``,
     remove a previous demo's files (only those, :func:`demo_files`)."""
-    from gush3r.io.outputs import describe_entries, foreign_entries, remove_owned
+    from gush3r.io.outputs import describe_entries, replace_owned
 
     if out.exists() and not out.is_dir():
         raise FileExistsError(f"{out} is an existing file: choose another --out folder")
@@ -91,14 +91,7 @@ def _check_demo_folder(out: Path, overwrite: bool) -> None:
     if not overwrite:
         raise FileExistsError(f"{out} holds a previous gush3r demo: give --overwrite to "
                               "replace it, or another --out; nothing was written")
-    owned = demo_files(out)
-    foreign = foreign_entries(out, owned)
-    if foreign:
-        raise FileExistsError(f"{out} holds a previous gush3r demo and also files gush3r did "
-                              f"not write ({describe_entries(foreign)}): replacing the demo "
-                              "would delete them; move them out or choose another --out; "
-                              "nothing was written")
-    remove_owned(out, owned)
+    replace_owned(out, demo_files(out), what="a previous gush3r demo")
 
 
 def run_demo(out: str | Path = "demo_out", settings: DemoSettings | None = None, *,

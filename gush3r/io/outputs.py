@@ -38,7 +38,8 @@ from pathlib import Path
 
 __all__ = ["HeldLock", "LEDGER_PREFIX", "OutputLocked", "check_can_write", "check_new_file",
            "describe_entries", "foreign_entries", "is_inside", "lock_path", "os_cause",
-           "output_lock", "owned_files", "read_ledger", "remove_owned", "transient_name"]
+           "output_lock", "owned_files", "read_ledger", "remove_owned", "replace_owned",
+           "transient_name"]
 
 #: the ``format`` of every ledger starts with this
 LEDGER_PREFIX = "gush3r-"
@@ -217,6 +218,18 @@ def describe_entries(names: list[str], limit: int = 4) -> str:
     """``"a, b, c, d and 3 more"``."""
     shown = ", ".join(names[:limit])
     return shown + (f" and {len(names) - limit} more" if len(names) > limit else "")
+
+
+def replace_owned(folder: str | os.PathLike, owned: set[str], *, what: str) -> int:
+    """Make way for a new output in ``folder``, which holds ``what`` (e.g. "a previous gush3r
+    demo"): refuse, naming them, if anything in it is not in ``owned``; else remove the
+    owned files (:func:`remove_owned`) and return how many went."""
+    foreign = foreign_entries(folder, owned)
+    if foreign:
+        raise FileExistsError(f"{folder} holds {what} and also files gush3r did not write "
+                              f"({describe_entries(foreign)}): replacing it would delete them; "
+                              "move them out or choose another folder; nothing was written")
+    return remove_owned(folder, owned)
 
 
 def remove_owned(folder: str | os.PathLike, owned: set[str]) -> int:

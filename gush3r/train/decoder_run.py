@@ -20,7 +20,7 @@ from gush3r.train.config import TrainConfig
 from gush3r.train.decoder_data import DecoderClips, DecoderClipSpec
 from gush3r.train.decoder_task import DecoderTask, DecoderTaskConfig, task_model
 from gush3r.train.prior_data import collate_clips
-from gush3r.train.trainer import Trainer
+from gush3r.train.trainer import Trainer, in_run_folder
 
 __all__ = ["default_config", "export_decoders", "train_decoder", "validation_fn"]
 
@@ -65,9 +65,9 @@ def validation_fn(task: DecoderTask, samples: list[dict]):
     return run
 
 
+@in_run_folder
 def train_decoder(out: str | Path, data: str | Path | None, cfg: TrainConfig, *,
                   val: str | Path | None = None, generate: int = 64, resume: bool = False,
-                  overwrite: bool = False,
                   device: str = "cpu", time_limit_s: float | None = None,
                   stop_at: int | None = None, progress: bool = True, body_model=None,
                   init: str | Path | None = None) -> Trainer:
@@ -86,22 +86,6 @@ def train_decoder(out: str | Path, data: str | Path | None, cfg: TrainConfig, *,
         time_limit_s, stop_at: stop early (a checkpoint is written; resume continues).
         init: start from the decoders of a decoders file (fine-tuning).
     """
-    from gush3r.io.outputs import output_lock
-    from gush3r.train.trainer import check_run_folder
-
-    with output_lock(out, "gush3r train"):  # the trainer's own lock is the same (re-entrant)
-        check_run_folder(out, resume=resume, overwrite=overwrite)
-        return _train_decoder(out, data, cfg, val=val, generate=generate, resume=resume,
-                              device=device, time_limit_s=time_limit_s, stop_at=stop_at,
-                              progress=progress, init=init, body_model=body_model)
-
-
-def _train_decoder(out: str | Path, data: str | Path | None, cfg: TrainConfig, *,
-                  val: str | Path | None = None, generate: int = 64, resume: bool = False,
-                  device: str = "cpu", time_limit_s: float | None = None,
-                  stop_at: int | None = None, progress: bool = True, body_model=None,
-                  init: str | Path | None = None) -> Trainer:
-
     task_cfg = cfg.task
     if not isinstance(task_cfg, DecoderTaskConfig):
         raise ValueError("TrainConfig.task must be a DecoderTaskConfig for the decoders")

@@ -17,7 +17,7 @@ import torch
 from gush3r.train.config import TrainConfig
 from gush3r.train.prior_data import ClipSpec, PriorClips, clip_targets, collate_clips
 from gush3r.train.prior_task import PriorLoss, PriorTask, PriorTaskConfig, depth_abs_rel
-from gush3r.train.trainer import Trainer
+from gush3r.train.trainer import Trainer, in_run_folder
 
 __all__ = ["default_config", "export_prior", "stream_metrics", "train_prior", "warm_start"]
 
@@ -131,9 +131,9 @@ def warm_start(model, init: str) -> None:
     model.load_state_dict(sd, strict=True)
 
 
+@in_run_folder
 def train_prior(out: str | Path, data: str | Path | None, cfg: TrainConfig, *,
                 val: str | Path | None = None, generate: int = 64, resume: bool = False,
-                overwrite: bool = False,
                 device: str = "cpu", time_limit_s: float | None = None,
                 stop_at: int | None = None, progress: bool = True, body_model=None,
                 init: str | Path | None = None) -> Trainer:
@@ -154,22 +154,6 @@ def train_prior(out: str | Path, data: str | Path | None, cfg: TrainConfig, *,
             fresh ones before the first step; the optimiser, the warm-up and the schedule
             start anew. Recorded in the run's config, so a resume loads the checkpoint instead.
     """
-    from gush3r.io.outputs import output_lock
-    from gush3r.train.trainer import check_run_folder
-
-    with output_lock(out, "gush3r train"):  # the trainer's own lock is the same (re-entrant)
-        check_run_folder(out, resume=resume, overwrite=overwrite)
-        return _train_prior(out, data, cfg, val=val, generate=generate, resume=resume,
-                            device=device, time_limit_s=time_limit_s, stop_at=stop_at,
-                            progress=progress, init=init, body_model=body_model)
-
-
-def _train_prior(out: str | Path, data: str | Path | None, cfg: TrainConfig, *,
-                val: str | Path | None = None, generate: int = 64, resume: bool = False,
-                device: str = "cpu", time_limit_s: float | None = None,
-                stop_at: int | None = None, progress: bool = True, body_model=None,
-                init: str | Path | None = None) -> Trainer:
-
     from gush3r.body import AnnyBody
     from gush3r.foundation import Human3R
 

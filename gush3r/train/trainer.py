@@ -152,6 +152,24 @@ def check_run_folder(out: str | Path, *, resume: bool, overwrite: bool) -> None:
     remove_owned(out, run_files(out))
 
 
+def in_run_folder(train: Callable) -> Callable:
+    """``train(out, ..., resume=...)`` run holding ``out``'s one-writer lock, after
+    :func:`check_run_folder` (so a refused folder is refused before any data is generated);
+    the wrapper takes ``overwrite`` too. The trainer's own lock is the same one
+    (re-entrant)."""
+    import functools
+
+    @functools.wraps(train)
+    def run(out, *args, resume: bool = False, overwrite: bool = False, **kwargs):
+        from gush3r.io.outputs import output_lock
+
+        with output_lock(out, "gush3r train"):
+            check_run_folder(out, resume=resume, overwrite=overwrite)
+            return train(out, *args, resume=resume, **kwargs)
+
+    return run
+
+
 class _Log:
     """JSON lines (always) and TensorBoard (when installed), on the main process only."""
 
