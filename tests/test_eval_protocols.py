@@ -295,8 +295,12 @@ def test_gush3r_eval_writes_json_and_table(synth, tmp_path, capsys):
     md = out.with_suffix(".md").read_text()
     assert "Human-Scene PSNR" in md and "+ GT prior" in md
     assert "Held-out views" in capsys.readouterr().out
-    code = main(["eval", "depth", "--data", str(root), "--prior", "oracle", "--image-size",
-                 "96", "--max-frames", "3", "--align", "metric", "--out", str(out)])
+    depth = ["eval", "depth", "--data", str(root), "--prior", "oracle", "--image-size", "96",
+             "--max-frames", "3", "--align", "metric", "--out", str(out)]
+    assert main(depth) == 2  # res.json exists: not replaced silently
+    assert "--overwrite" in capsys.readouterr().err
+    assert json.loads(out.read_text())["protocol"] == "nvs"
+    code = main([*depth, "--overwrite"])
     assert code == 0 and "AbsRel" in out.with_suffix(".md").read_text()
 
 

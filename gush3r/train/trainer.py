@@ -156,13 +156,17 @@ def in_run_folder(train: Callable) -> Callable:
     """``train(out, ..., resume=...)`` run holding ``out``'s one-writer lock, after
     :func:`check_run_folder` (so a refused folder is refused before any data is generated);
     the wrapper takes ``overwrite`` too. The trainer's own lock is the same one
-    (re-entrant)."""
+    (re-entrant). Under ``torchrun`` only rank 0 (``$RANK``) checks and locks: the other
+    processes write nothing there."""
     import functools
+    import os
 
     @functools.wraps(train)
     def run(out, *args, resume: bool = False, overwrite: bool = False, **kwargs):
         from gush3r.io.outputs import output_lock
 
+        if int(os.environ.get("RANK", "0") or 0) != 0:
+            return train(out, *args, resume=resume, **kwargs)
         with output_lock(out, "gush3r train"):
             check_run_folder(out, resume=resume, overwrite=overwrite)
             return train(out, *args, resume=resume, **kwargs)
