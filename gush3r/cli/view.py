@@ -2,11 +2,16 @@
 
 from __future__ import annotations
 
+import time
 from typing import Annotated
 
 import typer
 
 from gush3r.cli._base import cli_command
+
+# gush3r.viewer.server.SCREENSHOT_MAX_GAUSSIANS (not imported: it would load the viewer, and the
+# stream below it, for every command; a test holds the two equal)
+SCREENSHOT_MAX_GAUSSIANS = 250_000
 
 
 @cli_command("view", help="look at a reconstruction in the browser: scene and people as "
@@ -28,22 +33,50 @@ def view(
     screenshot: Annotated[str | None, typer.Option(
         metavar="PNG", help="no server left running: open the viewer in a headless Chromium, "
                             "write a screenshot to PNG and exit")] = None,
+    screenshot_max_gaussians: Annotated[int, typer.Option(
+        min=0, metavar="N", help="with --screenshot: thin the scene to its N most opaque "
+                                 "Gaussians too (headless Chromium draws them on the CPU: "
+                                 "about 1.5 CPU-minutes per million; 0: no further limit)")]
+        = SCREENSHOT_MAX_GAUSSIANS,
+    timeout: Annotated[float, typer.Option(
+        min=1.0, metavar="S", help="with --screenshot: give up after S seconds")] = 180.0,
 ) -> int:
     from gush3r.viewer import ReconstructionViewer, ViewerSettings
 
     viewer = ReconstructionViewer(folder, ViewerSettings(
-        host=host, port=port, max_scene_gaussians=max_gaussians, screenshots=screenshots))
-    viewer.start()
-    if screenshot is not None:
-        from gush3r.viewer.browser import screenshot_page
-
-        try:
-            path = screenshot_page(viewer.url, screenshot)
-        finally:
-            viewer.stop()
-        print(f"gush3r view: {folder} -> {path}")
+        host=host, port=port, max_scene_gaussians=max_gaussians,
+        screenshot_max_gaussians=screenshot_max_gaussians, screenshots=screenshots))
+    if screenshot is None:
+        viewer.start()
+        print(f"gush3r view: {folder} ({viewer.num_frames} frames) at {viewer.url} "
+              "(Ctrl-C to stop)")
+        viewer.serve_forever()
         return 0
-    print(f"gush3r view: {folder} ({viewer.num_frames} frames) at {viewer.url} "
-          "(Ctrl-C to stop)")
-    viewer.serve_forever()
+
+    total, shown = viewer.scene_total, viewer.scene_shown(screenshot=True)
+    # the options whose limit the screenshot is at
+    limits = {"--max-gaussians": max_gaussians,
+              "--screenshot-max-gaussians": screenshot_max_gaussians}
+    options = " and ".join(name for name, n in limits.items() if n and n == shown)
+    if shown < total:
+        print(f"gush3r view: the screenshot shows the {shown} most opaque of {total} scene "
+              f"Gaussians (headless Chromium draws them on the CPU; {options} N changes it, "
+              "0: no limit)")
+    fewer = (f"fewer Gaussians ({options or '--screenshot-max-gaussians'} N; {shown} of "
+             f"{total} now) or " if shown else "")
+    hint = f"give it {fewer}more time (--timeout S)"
+    t0 = time.monotonic()
+
+    def step(name: str) -> None:
+        if name == "waiting for the scene to be drawn":
+            name += f" ({shown} Gaussians, on the CPU)"
+        print(f"gush3r view: [{time.monotonic() - t0:5.1f} s] {name}", flush=True)
+
+    viewer.start(screenshot=True)
+    try:
+        path = viewer.screenshot_in_browser(screenshot, timeout_s=timeout, progress=step,
+                                            hint=hint)
+    finally:
+        viewer.stop()
+    print(f"gush3r view: {folder} -> {path} ({time.monotonic() - t0:.0f} s)")
     return 0

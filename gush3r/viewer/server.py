@@ -24,7 +24,45 @@ from gush3r.gaussians import Gaussians
 from gush3r.sh import SH_C0
 from gush3r.stream import Reconstruction
 
-__all__ = ["ReconstructionViewer", "ViewerSettings", "splat_arrays"]
+__all__ = ["SCREENSHOT_MAX_GAUSSIANS", "ReconstructionViewer", "ViewerSettings", "scene_limit",
+           "splat_arrays"]
+
+#: scene Gaussians a headless screenshot (``gush3r view --screenshot``) gives the browser by
+#: default. Headless Chromium draws WebGL on the CPU (SwiftShader): a screenshot costs about
+#: 10 CPU-seconds (the page) and 75-95 more per million Gaussians (the one frame drawn),
+#: measured on 2 AMD EPYC cores (benchmarks/viewer_screenshot.py). While another job held those
+#: cores, a real result's screenshot took 40 s at 250k Gaussians (112 s at 791k): a quarter of
+#: the default timeout (180 s).
+SCREENSHOT_MAX_GAUSSIANS = 250_000
+
+#: hides viser's "Software WebGL rendering detected" notice (a Mantine notification with that
+#: id, shown whenever the browser renders in software, as headless Chromium does) for a
+#: screenshot, now and if it comes later; evaluates to ``{hidden, visible}``: the notices it
+#: hid, and those still visible (0)
+HIDE_SOFTWARE_WEBGL_NOTICE = """(() => {
+  const text = 'Software WebGL rendering detected';
+  if (!document.getElementById('gush3r-hide-notices')) {
+    const style = document.createElement('style');
+    style.id = 'gush3r-hide-notices';
+    style.textContent = '#webgl-software-rendering { display: none !important; }';
+    document.head.appendChild(style);
+  }
+  let hidden = 0;
+  for (const el of document.querySelectorAll('.mantine-Notification-root')) {
+    if (el.id === 'webgl-software-rendering' || (el.textContent || '').includes(text)) {
+      el.style.setProperty('display', 'none', 'important');
+      hidden += 1;
+    }
+  }
+  const visible = [...document.querySelectorAll('body *')].filter(
+    (el) => el.children.length === 0 && (el.textContent || '').includes(text) &&
+            el.getClientRects().length > 0).length;
+  return {hidden, visible};
+})()"""
+
+#: true once the viewer's page is up: its canvas and its control panel
+VIEWER_PAGE_READY = ("document.querySelectorAll('canvas').length > 0 && "
+                     "document.body.innerText.includes('follow the input camera')")
 
 
 @dataclass
@@ -34,6 +72,9 @@ class ViewerSettings:
             to reach it from elsewhere).
         max_scene_gaussians: the scene is thinned to this many (the most opaque) for the
             browser; 0 keeps all.
+        screenshot_max_gaussians: for a headless screenshot
+            (:meth:`ReconstructionViewer.screenshot_in_browser`), the scene is thinned to this
+            many too (0: no further limit); see :func:`scene_limit`.
         max_cameras: frusta drawn at most (evenly spaced over the frames).
         fps: the play button's frame rate.
         screenshots: a folder the screenshot button also writes into (None: download only).
@@ -42,6 +83,7 @@ class ViewerSettings:
     host: str = "127.0.0.1"
     port: int = 8080
     max_scene_gaussians: int = 1_000_000
+    screenshot_max_gaussians: int = SCREENSHOT_MAX_GAUSSIANS
     max_cameras: int = 100
     fps: float = 10.0
     screenshots: str | None = None
@@ -51,6 +93,9 @@ class ViewerSettings:
             raise ValueError(f"--port must be in 0..65535, got {self.port}")
         if self.max_scene_gaussians < 0:
             raise ValueError(f"--max-gaussians must be >= 0, got {self.max_scene_gaussians}")
+        if self.screenshot_max_gaussians < 0:
+            raise ValueError("--screenshot-max-gaussians must be >= 0, got "
+                             f"{self.screenshot_max_gaussians}")
         if not self.fps > 0:
             raise ValueError(f"--fps must be positive, got {self.fps}")
 
@@ -65,6 +110,23 @@ def splat_arrays(g: Gaussians, limit: int = 0) -> dict[str, np.ndarray]:
     rgb = (SH_C0 * g.sh[:, 0] + 0.5).clamp(0.0, 1.0)
     return {"centers": g.means.numpy(), "covariances": g.covariances().numpy(),
             "rgbs": rgb.numpy(), "opacities": g.opacities[:, None].numpy()}
+
+
+def scene_limit(total: int, max_gaussians: int, screenshot_max_gaussians: int | None = None
+                ) -> int:
+    """How many of ``total`` scene Gaussians the browser is given: at most ``max_gaussians``
+    (0: no limit) and, for a headless screenshot (``screenshot_max_gaussians`` not None), at
+    most ``screenshot_max_gaussians`` too (0: no limit). The lower limit wins, so an explicit
+    ``--max-gaussians`` below the screenshot's limit is kept."""
+    for name, value in (("the number of Gaussians", total), ("--max-gaussians", max_gaussians),
+                        ("--screenshot-max-gaussians", screenshot_max_gaussians or 0)):
+        if value < 0:
+            raise ValueError(f"{name} must be >= 0, got {value}")
+    n = total
+    for cap in (max_gaussians, screenshot_max_gaussians):
+        if cap:
+            n = min(n, cap)
+    return n
 
 
 def _wxyz(R: np.ndarray) -> np.ndarray:
@@ -97,12 +159,33 @@ class ReconstructionViewer:
         self._playing = False
         self._stop = threading.Event()
         self._player: threading.Thread | None = None
+        self._scene_all: Gaussians | None = None  # the whole scene, until start() thins it
+        self._scene_total: int | None = None
+        self.screenshot_mode = False
 
     # -- set-up -----------------------------------------------------------------------------------
-    def start(self):
-        """Start serving (returns at once); returns the viser server."""
+    @property
+    def scene_total(self) -> int:
+        """The number of scene Gaussians in the reconstruction (before any thinning)."""
+        if self._scene_total is None:
+            self._scene_all = self.rec.scene_gaussians()
+            self._scene_total = self._scene_all.num
+        return self._scene_total
+
+    def scene_shown(self, screenshot: bool = False) -> int:
+        """How many scene Gaussians the browser is given (:func:`scene_limit` of the settings;
+        ``screenshot``: for a headless screenshot)."""
+        s = self.settings
+        return scene_limit(self.scene_total, s.max_scene_gaussians,
+                           s.screenshot_max_gaussians if screenshot else None)
+
+    def start(self, screenshot: bool = False):
+        """Start serving (returns at once); returns the viser server. ``screenshot``: for a
+        headless screenshot (:meth:`screenshot_in_browser`), the scene thinned to
+        ``settings.screenshot_max_gaussians`` too."""
         import viser
 
+        self.screenshot_mode = bool(screenshot)
         s = self.settings
         self.server = viser.ViserServer(host=s.host, port=s.port, verbose=False)
         self.server.gui.configure_theme(dark_mode=False, control_width="medium")
@@ -137,10 +220,11 @@ class ReconstructionViewer:
         return float(2 * math.atan(cam.height / (2 * float(cam.K[1, 1]))))
 
     def _add_scene(self) -> None:
-        g = self.rec.scene_gaussians()
+        self.scene_count = self.scene_shown(self.screenshot_mode)
+        g = self._scene_all if self._scene_all is not None else self.rec.scene_gaussians()
+        self._scene_all, self._scene_total = None, g.num  # the whole scene: held until now
         self.scene_handle = self.server.scene.add_gaussian_splats(
-            "/scene", **splat_arrays(g, self.settings.max_scene_gaussians))
-        self.scene_count = min(g.num, self.settings.max_scene_gaussians or g.num)
+            "/scene", **splat_arrays(g, self.scene_count))
 
     def _add_cameras(self) -> None:
         T = self.num_frames
@@ -283,6 +367,35 @@ class ReconstructionViewer:
             folder.mkdir(parents=True, exist_ok=True)
             atomic_write_bytes(folder / name, [data])
         return data
+
+    def screenshot_in_browser(self, path: str | Path, *, width: int = 1024, height: int = 768,
+                              timeout_s: float = 180.0, settle_s: float = 0.5,
+                              chromium: str | None = None, progress=None, hint: str = "",
+                              report: dict | None = None) -> Path:
+        """Open the viewer's page in a headless Chromium, wait until it drew the scene, hide
+        viser's software-WebGL notice and write a ``width`` x ``height`` PNG of the page to
+        ``path``; returns the path.
+
+        "Drawn" means the software GPU drew a frame with the page's Gaussians, sorted and
+        faded in; the page then draws no more, so the capture waits on no new frame (see
+        :func:`~gush3r.viewer.browser.webgl_probe`). See
+        :func:`gush3r.viewer.browser.screenshot_page` for ``timeout_s``, ``progress``,
+        ``hint`` and ``report`` (its ``"before_capture"``: what
+        :data:`HIDE_SOFTWARE_WEBGL_NOTICE` found).
+        Start the viewer with ``start(screenshot=True)`` to thin the scene for the software
+        renderer first.
+        """
+        from gush3r.viewer.browser import WEBGL_DRAWN, screenshot_page, webgl_probe
+
+        url = self.url  # (the viewer is started)
+        # the people's Gaussians are drawn with the scene's, in one draw of them all
+        splats = self.scene_count > 0
+        return screenshot_page(url, path, width=width, height=height,
+                               ready=VIEWER_PAGE_READY, drawn=WEBGL_DRAWN if splats else None,
+                               settle_s=settle_s, timeout_s=timeout_s,
+                               init_script=webgl_probe(self.scene_count) if splats else None,
+                               before_capture=HIDE_SOFTWARE_WEBGL_NOTICE, chromium=chromium,
+                               progress=progress, hint=hint, report=report)
 
     # -- the end ----------------------------------------------------------------------------------
     def serve_forever(self) -> None:
