@@ -49,8 +49,7 @@ class DemoSettings:
 #: what a demo folder holds (an interrupted demo holds some of it, demo.json first)
 DEMO_FILES = {"input", "reconstruction", "demo.png", "demo.json"}
 #: the files of a generated sequence, inside ``input/seq_NNNNNNN/``
-_SEQUENCE_FILE = re.compile(r"(rgb|depth|masks)/[^/]+\.(png|npz|json)|meta\.json|cameras\.npz|"
-                            r"bodies\.npz|[^/]+\.json")
+_SEQUENCE_FILE = re.compile(r"(rgb|depth|masks)/\d{6}\.png|meta\.json|cameras\.npz|bodies\.npz")
 
 
 def demo_files(out: Path) -> set[str]:

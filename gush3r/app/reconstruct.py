@@ -229,8 +229,7 @@ def _check_resumable(out: Path, source: str | None) -> tuple[str, ReconstructSet
         if v is not None and os.path.isabs(v) and not Path(v).is_file():
             raise FileNotFoundError(f"--resume: the --{key} file {v} that {out} was made with "
                                     "is missing: the run cannot go on without it")
-    if not _input_paths(meta["input"]) or not any(p.exists()
-                                                  for p in _input_paths(meta["input"])):
+    if not any(p.exists() for p in _input_paths(meta["input"])):
         raise FileNotFoundError(f"--resume: the input {meta['input']} of {out} is gone: the "
                                 "run cannot go on without it")
     return meta["input"], settings, meta
@@ -404,11 +403,12 @@ def _stream(stream, source, out: Path, frames: FrameSource, settings: Reconstruc
             notes: list[str], meta: dict, load_s: float, timer, t_start: float, *,
             resume: bool, replacing: bool, progress: bool, log) -> dict:
     from gush3r.data.video import TruncatedVideoWarning
+    from gush3r.stream.reconstruction import read_manifest
 
     rec = stream.reconstruction
     if resume and rec.complete:
-        summary = _read_summary(out)
-        if summary.get("complete") and summary.get("frames") == len(rec):
+        summary = _own_summary(out, read_manifest(out))
+        if summary is not None and summary.get("complete"):
             log(f"{out} is complete ({len(rec)} frames): nothing to resume")
             return summary
         log(f"{out}: the stream is complete ({len(rec)} frames); writing its outputs")
@@ -481,6 +481,18 @@ def _stream(stream, source, out: Path, frames: FrameSource, settings: Reconstruc
         raise error
     return _write_outputs(stream, out, frames, settings, notes, timing, complete=True,
                           t_start=t_start, error=None, log=log, progress=progress)
+
+
+def _own_summary(out: Path, manifest: dict) -> dict | None:
+    """``out``'s summary.json if it belongs to the reconstruction whose ``manifest`` is given
+    (the same input and number of frames), else None (absent, unreadable, or another run's:
+    our writers never leave one, a copy may)."""
+    summary = _read_summary(out) or None
+    meta = manifest.get("meta") or {}
+    if summary is not None and (summary.get("frames") != manifest.get("frames") or
+                                (summary.get("input") or {}).get("path") != meta.get("input")):
+        return None
+    return summary
 
 
 def _read_summary(out: Path) -> dict:
@@ -594,16 +606,16 @@ def _write_outputs(stream, out: Path, frames: FrameSource, settings: Reconstruct
             "files": files,
         }
 
-    write_json(out / "summary.json", summary(False, "the outputs are being written"
-                                             if complete else str(error)
-                                             or type(error).__name__, 0.0))
+    failed = None if complete else str(error) or type(error).__name__
+    write_json(out / "summary.json", summary(False, failed or "the outputs are being written",
+                                             0.0))
     write_json(out / "cameras.json", cameras_json(rec, every=settings.every, fps=frames.fps,
                                                   crop=crop))
     write_json(out / "transforms.json", transforms_json(rec))
     written += ["summary.json", "cameras.json", "transforms.json"]
     written += [str(p.relative_to(out)) for p in write_body_tracks(rec, out)]
     if not complete:
-        result = summary(False, str(error) or type(error).__name__, 0.0)
+        result = summary(False, failed, 0.0)
         write_json(out / "summary.json", result)
         return result
     small: list = []  # the network images' thumbnails, for the plausibility check
@@ -673,10 +685,7 @@ def result_state(out: Path) -> tuple[str, dict | None]:
 
     m = read_manifest(out)
     meta = m.get("meta") or {}
-    summary = _read_summary(out) or None
-    if summary is not None and (summary.get("frames") != m.get("frames") or
-                                (summary.get("input") or {}).get("path") != meta.get("input")):
-        summary = None  # not this reconstruction's (our writers never leave one; a copy may)
+    summary = _own_summary(out, m)
     resume = f"`gush3r reconstruct --resume --out {out}`"
     if not m.get("complete", True):
         return (f"incomplete (an interrupted or running stream; {resume} continues it)",

@@ -100,24 +100,6 @@ def evaluate(
     overwrite: Annotated[bool, typer.Option(
         help="replace an existing --out JSON (and its .md)")] = False,
 ) -> int:
-    from gush3r.io.outputs import check_new_file, output_lock
-
-    out_path = Path(out)
-    if out_path.is_dir():
-        raise ValueError(f"--out {out_path} is a folder; give a .json file name")
-    if not out_path.parent.is_dir():
-        raise FileNotFoundError(f"--out {out_path}: folder {out_path.parent} does not exist")
-    for p in (out_path, out_path.with_suffix(".md")):
-        check_new_file(p, overwrite=overwrite)
-    with output_lock(out_path, "gush3r eval"):
-        return _run_eval(out_path, data, fmt, protocol, prior, views, span, windows, body,
-                         align, max_frames, render, model, random_weights, decoders, limit,
-                         body_model, smplx, image_size, device, seed, precision)
-
-
-def _run_eval(out_path: Path, data, fmt, protocol, prior, views, span, windows, body, align,
-              max_frames, render, model, random_weights, decoders, limit, body_model, smplx,
-              image_size, device, seed, precision) -> int:
     import json
 
     from tqdm import tqdm
@@ -128,45 +110,54 @@ def _run_eval(out_path: Path, data, fmt, protocol, prior, views, span, windows, 
     from gush3r.eval.protocols import NVSConfig, nvs, speed, video_depth
     from gush3r.eval.report import table
     from gush3r.io.atomic import atomic_write_bytes
+    from gush3r.io.outputs import check_new_file, output_lock
 
-    proto = Protocol(protocol).value
-    seqs = open_dataset(data, DataFormat(fmt).value)
-    if limit:
-        seqs = seqs[:limit]
-    if not seqs:
-        raise ValueError(f"--data {data}: no {DataFormat(fmt).value} sequences found")
-    which = PriorRows(prior).value
-    oracles = {"model": [False], "oracle": [True], "both": [False, True]}[which]
-    cfg = NVSConfig(views=views, span=span, max_windows=windows or None,
-                    body=BodySource(body).value) if proto == "nvs" else None
-    rows = []
-    t0 = time.perf_counter()
-    for oracle in oracles:
-        m = load_eval_model(model, oracle=oracle, body=BodyModelName(body_model).value,
-                            smplx=smplx, device=Device(device).value, seed=seed,
-                            image_size=image_size, pretrained=not random_weights,
-                            precision=Precision(precision).value,
-                            decoders=decoders)
-        bar = tqdm(seqs, desc=f"{proto}: {m.name}", unit="seq")
-        if proto == "nvs":
-            rows.append(nvs(m, bar, cfg, progress=bar.write))
-        elif proto == "depth":
-            rows.append(video_depth(m, bar, align=DepthAlign(align).value,
-                                    max_frames=max_frames, progress=bar.write, render=render))
-        else:
-            rows.append(speed(m, seqs[0], frames=max_frames))
-        bar.close()
-    report = table(proto, rows)
-    result = {"protocol": proto, "data": str(data), "format": DataFormat(fmt).value,
-              "sequences": [str(s.path) for s in seqs], "versions": {
-                  "gush3r": __version__, "torch": torch.__version__},
-              "threads": torch.get_num_threads(), "seconds": time.perf_counter() - t0,
-              "rows": rows}
-    atomic_write_bytes(out_path, [json.dumps(result, indent=1, default=float).encode()])
-    md = atomic_write_bytes(out_path.with_suffix(".md"), [report.encode()])
-    print(report)
-    print(f"gush3r eval: {len(seqs)} sequences, {len(rows)} rows in "
-          f"{result['seconds']:.1f} s -> {out_path}, {md}")
-    return 0
+    out_path = Path(out)
+    if out_path.is_dir():
+        raise ValueError(f"--out {out_path} is a folder; give a .json file name")
+    if not out_path.parent.is_dir():
+        raise FileNotFoundError(f"--out {out_path}: folder {out_path.parent} does not exist")
+    for p in (out_path, out_path.with_suffix(".md")):
+        check_new_file(p, overwrite=overwrite)
+    with output_lock(out_path, "gush3r eval"):
+        proto = Protocol(protocol).value
+        seqs = open_dataset(data, DataFormat(fmt).value)
+        if limit:
+            seqs = seqs[:limit]
+        if not seqs:
+            raise ValueError(f"--data {data}: no {DataFormat(fmt).value} sequences found")
+        which = PriorRows(prior).value
+        oracles = {"model": [False], "oracle": [True], "both": [False, True]}[which]
+        cfg = NVSConfig(views=views, span=span, max_windows=windows or None,
+                        body=BodySource(body).value) if proto == "nvs" else None
+        rows = []
+        t0 = time.perf_counter()
+        for oracle in oracles:
+            m = load_eval_model(model, oracle=oracle, body=BodyModelName(body_model).value,
+                                smplx=smplx, device=Device(device).value, seed=seed,
+                                image_size=image_size, pretrained=not random_weights,
+                                precision=Precision(precision).value,
+                                decoders=decoders)
+            bar = tqdm(seqs, desc=f"{proto}: {m.name}", unit="seq")
+            if proto == "nvs":
+                rows.append(nvs(m, bar, cfg, progress=bar.write))
+            elif proto == "depth":
+                rows.append(video_depth(m, bar, align=DepthAlign(align).value,
+                                        max_frames=max_frames, progress=bar.write, render=render))
+            else:
+                rows.append(speed(m, seqs[0], frames=max_frames))
+            bar.close()
+        report = table(proto, rows)
+        result = {"protocol": proto, "data": str(data), "format": DataFormat(fmt).value,
+                  "sequences": [str(s.path) for s in seqs], "versions": {
+                      "gush3r": __version__, "torch": torch.__version__},
+                  "threads": torch.get_num_threads(), "seconds": time.perf_counter() - t0,
+                  "rows": rows}
+        atomic_write_bytes(out_path, [json.dumps(result, indent=1, default=float).encode()])
+        md = atomic_write_bytes(out_path.with_suffix(".md"), [report.encode()])
+        print(report)
+        print(f"gush3r eval: {len(seqs)} sequences, {len(rows)} rows in "
+              f"{result['seconds']:.1f} s -> {out_path}, {md}")
+        return 0
 
 

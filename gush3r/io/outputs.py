@@ -202,8 +202,7 @@ def foreign_entries(folder: str | os.PathLike, owned: set[str]) -> list[str]:
     folder = Path(folder)
     if not folder.is_dir():
         return []
-    owned_dirs = {Path(n).parent.as_posix() for n in owned}
-    owned_dirs |= {p.as_posix() for n in owned for p in Path(n).parents}
+    owned_dirs = {p.as_posix() for n in owned for p in Path(n).parents}
     out = []
     for rel, _, empty_dir in _walk(folder):
         if "/" not in rel and transient_name(rel):

@@ -202,9 +202,9 @@ def result_files(folder: str | os.PathLike, manifest: dict | None = None) -> set
 _POSED_NAME = re.compile(r"frame_\d{6}_track_\d+\.ply")
 
 
-def describe_result(folder: Path) -> str:
+def describe_result(manifest: dict) -> str:
     """``"a gush3r reconstruction (24 frames, complete, of INPUT)"``, from its manifest."""
-    m = read_ledger(folder / "manifest.json") or {}
+    m = manifest
     src = (m.get("meta") or {}).get("input")
     state = "complete" if m.get("complete", True) else "incomplete"
     return (f"a gush3r reconstruction ({m.get('frames')} frames, {state}"
@@ -230,18 +230,19 @@ def check_writable(folder: str | os.PathLike, *, overwrite: bool = False,
         raise FileNotFoundError(f"cannot write {out}: folder {out.parent} does not exist")
     if not out.is_dir() or not any(out.iterdir()):
         return out
-    if not _is_result(out):
+    m = read_ledger(out / "manifest.json")
+    if m is None or m.get("format") != MANIFEST_FORMAT:
         names = sorted(p.name for p in out.iterdir())
         raise FileExistsError(f"{out} holds files that are not a gush3r reconstruction "
                               f"({describe_entries(names)}); nothing was written: choose an "
                               "empty or new folder")
     if not (overwrite or own):
-        raise FileExistsError(f"{out} holds {describe_result(out)}: give --overwrite "
+        raise FileExistsError(f"{out} holds {describe_result(m)}: give --overwrite "
                               "(overwrite=True) to replace it, or --resume to continue it; "
                               "nothing was written")
-    foreign = foreign_entries(out, owned_files(out, result_files(out) | {PARTIAL_MARK}))
+    foreign = foreign_entries(out, owned_files(out, result_files(out, m) | {PARTIAL_MARK}))
     if foreign:
-        raise FileExistsError(f"{out} holds {describe_result(out)} and also files gush3r did "
+        raise FileExistsError(f"{out} holds {describe_result(m)} and also files gush3r did "
                               f"not write ({describe_entries(foreign)}): replacing the result "
                               "would delete them; move them out or choose another folder; "
                               "nothing was written")
@@ -525,8 +526,8 @@ class Reconstruction:
                 self._write_posed(tmp)
             for name, obj in (state or {}).items():
                 save_state(tmp / "state" / name, obj)
-            files = sorted(p.relative_to(tmp).as_posix() for p in tmp.rglob("*")
-                           if p.is_file() and p.name != PARTIAL_MARK) + ["manifest.json"]
+            files = sorted([p.relative_to(tmp).as_posix() for p in tmp.rglob("*")
+                            if p.is_file() and p.name != PARTIAL_MARK] + ["manifest.json"])
             manifest = {
                 "format": MANIFEST_FORMAT, "version": MANIFEST_VERSION, "frames": len(self),
                 "complete": bool(complete), "sh_degree": self.sh_degree,
@@ -539,7 +540,7 @@ class Reconstruction:
                                        "degrees about x, (x, y, z) -> (x, -y, -z)",
                 "config": self.config,
                 "meta": self.meta,
-                "files": sorted(set(files)),
+                "files": files,
             }
             manifest["gush3r"] = __version__
             atomic_write_bytes(tmp / "manifest.json", [json.dumps(manifest, indent=1).encode()])
