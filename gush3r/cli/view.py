@@ -36,7 +36,7 @@ def view(
     screenshot_max_gaussians: Annotated[int, typer.Option(
         min=0, metavar="N", help="with --screenshot: thin the scene to its N most opaque "
                                  "Gaussians too (headless Chromium draws them on the CPU: "
-                                 "about 1.5 CPU-minutes per million; 0: no further limit)")]
+                                 "about 40 CPU-seconds per million; 0: no further limit)")]
         = SCREENSHOT_MAX_GAUSSIANS,
     timeout: Annotated[float, typer.Option(
         min=1.0, metavar="S", help="with --screenshot: give up after S seconds")] = 180.0,

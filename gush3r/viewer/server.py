@@ -28,11 +28,10 @@ __all__ = ["SCREENSHOT_MAX_GAUSSIANS", "ReconstructionViewer", "ViewerSettings",
            "splat_arrays"]
 
 #: scene Gaussians a headless screenshot (``gush3r view --screenshot``) gives the browser by
-#: default. Headless Chromium draws WebGL on the CPU (SwiftShader): a screenshot costs about
-#: 10 CPU-seconds (the page) and 75-95 more per million Gaussians (the one frame drawn),
-#: measured on 2 AMD EPYC cores (benchmarks/viewer_screenshot.py). While another job held those
-#: cores, a real result's screenshot took 40 s at 250k Gaussians (112 s at 791k): a quarter of
-#: the default timeout (180 s).
+#: default. Headless Chromium draws WebGL on the CPU (SwiftShader): on 2 quiet AMD EPYC cores a
+#: real result's screenshot took 14 s (17 Chromium CPU-seconds) at 250k Gaussians and 29 s (41)
+#: at all 791k (benchmarks/viewer_screenshot.py); while another job held those cores, 40 s and
+#: 112-160 s: the default keeps a busy machine within a quarter of the timeout (180 s).
 SCREENSHOT_MAX_GAUSSIANS = 250_000
 
 #: hides viser's "Software WebGL rendering detected" notice (a Mantine notification with that
