@@ -213,7 +213,7 @@ def main(argv=None) -> int:
         per_frame.append(dict(st.times))
         memory.append((i + 1, current_rss_mb(), rec.reconstruction.nbytes() / 2**20))
         if i < args.baseline_frames:
-            keep = rec._scene_keep(r.prior, r.camera)
+            keep = rec.decoder.scene_keep(r.prior, r.camera)
             pix = sd(r.prior)
             merged.append((pix.select(keep).detach(), r.prior.conf_world[0][keep]))
         if i + 1 in marks:

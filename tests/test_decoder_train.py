@@ -19,9 +19,9 @@ from gush3r.decoders import (
     SceneGaussianDecoder,
 )
 from gush3r.decoders.weights import load_decoders, save_decoders, shipped_decoders_path
-from gush3r.eval.model import EvalModel
 from gush3r.foundation import Human3R, StreamConfig
 from gush3r.stream import ReconstructorConfig
+from gush3r.stream.model import Gush3rModel
 from gush3r.train.decoder_data import DecoderClips, DecoderClipSpec
 from gush3r.train.decoder_losses import (
     composite,
@@ -46,13 +46,13 @@ def seq_dir(tmp_path_factory, body):
     return root
 
 
-def _model(body, oracle: bool, image_size: int = 64, margin: int = 2, **hcfg) -> EvalModel:
+def _model(body, oracle: bool, image_size: int = 64, margin: int = 2, **hcfg) -> Gush3rModel:
     torch.manual_seed(0)
     fm = Human3R.from_pretrained("tiny", StreamConfig(image_size=image_size), body_model=body)
     fm = fm.float().eval().requires_grad_(False)
     sd = SceneGaussianDecoder(SceneDecoderConfig.for_foundation(fm.cfg))
     hd = HumanGaussianDecoder(HumanDecoderConfig.for_foundation(fm.cfg, **hcfg))
-    return EvalModel(fm, sd, hd, body, oracle=oracle,
+    return Gush3rModel(fm, sd, hd, body, oracle=oracle,
                      config=ReconstructorConfig(conf_threshold=1.0, human_vertex_margin=margin))
 
 
@@ -156,7 +156,7 @@ def test_scene_task_trains_the_scene_decoder_only(seq_dir, body):
     assert set(logs) >= {"mse", "lpips", "depth", "reg", "psnr_input", "psnr_heldout"}
     loss.backward()
     assert all(p.grad is None for p in task.human_decoder.parameters())
-    assert all(p.grad is None for p in em.foundation.parameters())
+    assert all(p.grad is None for p in em.prior.parameters())
     grads = [p.grad for p in task.scene_decoder.parameters()]
     assert all(g is not None for g in grads) and sum(float(g.abs().sum()) for g in grads) > 0
     assert "foundation" not in "".join(task.state_dict())  # checkpoints hold decoders only

@@ -217,9 +217,9 @@ def synth(tmp_path_factory):
 def test_video_depth_scores_a_meaningful_confidence(synth, monkeypatch):
     """An oracle whose depth is wrong on a random third of the pixels, which it marks with a
     low confidence: the AUROC is 1, and keeping the confident two thirds drops the error."""
-    from gush3r.eval.model import EvalModel, load_eval_model
     from gush3r.eval.protocols import video_depth
     from gush3r.stream import OraclePrior
+    from gush3r.stream.model import Gush3rModel, load_model
 
     class NoisyOracle(OraclePrior):
         def step(self, index, state):
@@ -231,9 +231,9 @@ def test_video_depth_scores_a_meaningful_confidence(synth, monkeypatch):
             pf.conf_self, pf.conf_world = conf, conf.clone()
             return pf, state
 
-    m = load_eval_model("tiny", oracle=True, image_size=128)
-    monkeypatch.setattr(EvalModel, "prior",
-                        lambda self, s: NoisyOracle(s, self.foundation, self.body_model))
+    m = load_model(oracle=True, image_size=128)
+    monkeypatch.setattr(Gush3rModel, "prior_for",
+                        lambda self, s: NoisyOracle(s, self.prior, self.body_model))
     r = video_depth(m, [synth], align="metric", render=False)  # no scale: errors 0 or 0.5
     c = r["confidence"]
     assert c["auroc"] == pytest.approx(1.0) and c["auroc_world"] == pytest.approx(1.0)
@@ -265,14 +265,14 @@ def test_warm_start_loads_the_shipped_prior_exactly(body):
 
 def test_stream_metrics_score_the_inference_path(synth, body):
     """The validation's streaming scores are the test protocol's on the same frames."""
-    from gush3r.eval.model import EvalModel
     from gush3r.eval.protocols import video_depth
     from gush3r.foundation import Human3R
+    from gush3r.stream.model import Gush3rModel
     from gush3r.train.prior_run import stream_metrics
 
     net = Human3R.from_pretrained("tiny", body_model=body).eval()
     got = stream_metrics(net, body, [synth], frames=3)
-    ref = video_depth(EvalModel(net, None, None, body), [synth], align="median", max_frames=3,
+    ref = video_depth(Gush3rModel(net, None, None, body), [synth], align="median", max_frames=3,
                       render=False)
     assert got["abs_rel_median"] == pytest.approx(ref["prior"]["abs_rel"])
     assert got["ate"] == pytest.approx(ref["camera"]["ate"])
@@ -283,7 +283,7 @@ def test_stream_metrics_score_the_inference_path(synth, body):
     assert set(got) >= {"abs_rel_metric", "delta_median", "delta_metric", "precision",
                         "mpjpe"}
     with pytest.raises(ValueError, match="no decoders"):
-        EvalModel(net, None, None, body).reconstructor(net)
+        Gush3rModel(net, None, None, body).reconstructor(net)
 
 
 def test_train_prior_warm_start_is_recorded_and_resumes(tmp_path, synth):

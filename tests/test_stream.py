@@ -292,7 +292,7 @@ def test_reconstructor_end_to_end(tiny, synth_seq, tmp_path):
         # human Gaussian means are the skinned (posed) vertices
         torch.testing.assert_close(g.means, r.prior.humans.vertices[k], atol=2e-4, rtol=0)
     # pixels on people were not merged into the scene
-    keep = rec._scene_keep(r.prior, r.camera)
+    keep = rec.decoder.scene_keep(r.prior, r.camera)
     assert not (keep & (r.prior.human_mask[0] > 0.5)).any()
     assert r.new_scene_gaussians == int(keep.sum())
     out = rec.render(r.camera)
@@ -436,5 +436,5 @@ def test_far_points_are_dropped_not_fatal(tiny):
         ReconstructorConfig(voxel_size=1e-6, conf_threshold=1.0))
     prior, _ = tiny.step(_frame(4))
     prior.pts_world[0, 0, 0] = torch.tensor([1e6, 0.0, 0.0])
-    keep = rec._scene_keep(prior, None)
+    keep = rec.decoder.scene_keep(prior, None)
     assert not keep[0, 0] and keep.sum() > 0

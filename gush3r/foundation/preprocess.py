@@ -19,6 +19,62 @@ import torch.nn.functional as F
 from PIL import Image
 from torch import Tensor
 
+from gush3r.data.transforms import crop_intrinsics, resize_nearest, scale_intrinsics
+
+__all__ = ["NetworkCrop", "PreparedFrame", "mhmr_mask_to_image", "pad_to_square", "prepare_frame"]
+
+
+@dataclass(frozen=True)
+class NetworkCrop:
+    """How a ``source_size`` frame became the network image: resized to ``resized_size``
+    then cropped at ``crop_box`` to ``size`` (sizes ``(height, width)``, ``crop_box``
+    ``(left, top)`` in the resized image). The one description of that mapping: the prepared
+    frame's (:attr:`PreparedFrame.crop`), the oracle prior's, ``cameras.json``'s
+    ``network_crop`` (:meth:`to_json`)."""
+
+    source_size: tuple[int, int]
+    resized_size: tuple[int, int]
+    crop_box: tuple[int, int]
+    size: tuple[int, int]
+
+    @classmethod
+    def centred(cls, source_size: tuple[int, int], size: tuple[int, int]) -> NetworkCrop:
+        """The centred crop of a ``source_size`` frame to ``size``, without resizing."""
+        (H0, W0), (H, W) = source_size, size
+        return cls((H0, W0), (H0, W0), ((W0 - W) // 2, (H0 - H) // 2), (H, W))
+
+    def apply(self, values: Tensor) -> Tensor:
+        """``(H0, W0)`` map (depth, mask) -> ``(H, W)`` in the network's pixels, nearest
+        pixel centre (no depth value or instance id is invented)."""
+        if values.ndim != 2 or tuple(values.shape) != tuple(self.source_size):
+            raise ValueError(f"NetworkCrop.apply: map of {tuple(values.shape)}, expected "
+                             f"{tuple(self.source_size)}")
+        Hr, Wr = self.resized_size
+        v = resize_nearest(values, Wr, Hr)
+        x0, y0 = self.crop_box
+        H, W = self.size
+        return v[y0:y0 + H, x0:x0 + W]
+
+    def map_pixels(self, uv: Tensor) -> Tensor:
+        """``(N, 2)`` pixel positions ``(x, y)`` in the source frame -> the network image's
+        (pixel centres at +0.5 in both)."""
+        H0, W0 = self.source_size
+        Hr, Wr = self.resized_size
+        scale = uv.new_tensor([Wr / W0, Hr / H0])
+        return uv * scale - uv.new_tensor(self.crop_box, dtype=uv.dtype)
+
+    def intrinsics(self, K: Tensor) -> Tensor:
+        """``(..., 3, 3)`` intrinsics of the source frame -> the network image's."""
+        (H0, W0), (Hr, Wr), (x0, y0) = self.source_size, self.resized_size, self.crop_box
+        return crop_intrinsics(scale_intrinsics(K, Wr / W0, Hr / H0), x0, y0)
+
+    def to_json(self) -> dict:
+        """``{"source_size": [W0, H0], "resized_size": [Wr, Hr], "crop_box": [left, top]}``
+        (widths first, as ``cameras.json`` and :mod:`gush3r.app.videos` read it)."""
+        (H0, W0), (Hr, Wr) = self.source_size, self.resized_size
+        return {"source_size": [W0, H0], "resized_size": [Wr, Hr],
+                "crop_box": list(self.crop_box)}
+
 
 @dataclass
 class PreparedFrame:
@@ -48,6 +104,11 @@ class PreparedFrame:
     def rgb01(self) -> Tensor:
         """``(1, 3, H, W)`` in [0, 1]."""
         return self.img * 0.5 + 0.5
+
+    @property
+    def crop(self) -> NetworkCrop:
+        """How the frame became the network image."""
+        return NetworkCrop(self.source_size, self.resized_size, self.crop_box, self.size)
 
 
 def _to_pil(frame) -> Image.Image:

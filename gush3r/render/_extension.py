@@ -76,6 +76,9 @@ def build_flags() -> list[str]:
 
 def _build_name(flags: list[str]) -> str:
     h = hashlib.sha256()
+    # the sources' folder too: torch's build files name their paths, so two checkouts with
+    # the same sources sharing one build folder would rebuild it each time the other loads
+    h.update(str(_SRC_DIR.resolve()).encode())
     for name in (*_SOURCES, *_HEADERS):
         h.update((_SRC_DIR / name).read_bytes())
     h.update(" ".join(flags).encode())

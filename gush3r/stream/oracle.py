@@ -25,8 +25,7 @@ from torch import Tensor
 
 from gush3r.body.base import BodyParams
 from gush3r.data.sequence import Sequence
-from gush3r.data.transforms import crop_intrinsics
-from gush3r.foundation.preprocess import PreparedFrame, pad_to_square
+from gush3r.foundation.preprocess import NetworkCrop, PreparedFrame, pad_to_square
 from gush3r.foundation.prior import HumanPriors, PriorFrame
 
 
@@ -77,15 +76,15 @@ class OraclePrior:
         return self.foundation.body_params(rotations, shape, expression, transl,
                                            body_model=body_model or self.body_model)
 
-    def network_crop(self, height: int, width: int) -> tuple[int, int, int, int]:
-        """``(x0, y0, W, H)``: the centred crop of a ``width x height`` frame to multiples of
-        the patch size that the network image is."""
+    def network_crop(self, height: int, width: int) -> NetworkCrop:
+        """The network image of a ``width x height`` frame: its centred crop to multiples of
+        the patch size (no resize)."""
         p = self.foundation.cfg.patch_size
         H, W = height // p * p, width // p * p
         if H == 0 or W == 0:
             raise ValueError(f"{self.sequence.path}: frames of {width}x{height} are smaller "
                              f"than the patch size {p}")
-        return (width - W) // 2, (height - H) // 2, W, H
+        return NetworkCrop.centred((height, width), (H, W))
 
     def step(self, index: int | None, state: OracleState) -> tuple[PriorFrame, OracleState]:
         """The prior of frame ``index`` (None: the next one). Frames come in increasing
@@ -100,20 +99,21 @@ class OraclePrior:
         fr = self.sequence.frame(i)
         p = self.foundation.cfg.patch_size
         H0, W0 = fr.rgb.shape[:2]
-        x0, y0, W, H = self.network_crop(H0, W0)
+        crop = self.network_crop(H0, W0)
+        (x0, y0), (H, W) = crop.crop_box, crop.size
         rgb = fr.rgb[y0:y0 + H, x0:x0 + W].float()
         depth = fr.depth[y0:y0 + H, x0:x0 + W].float()
         valid = fr.depth_valid[y0:y0 + H, x0:x0 + W]
         mask = fr.instance_mask[y0:y0 + H, x0:x0 + W]
-        K = crop_intrinsics(fr.K.double(), x0, y0)
+        K = crop.intrinsics(fr.K.double())
         world_from_seq = (state.world_from_seq if state.world_from_seq is not None
                           else torch.linalg.inv(fr.c2w.double()))
         c2w = world_from_seq @ fr.c2w.double()
 
         img = (rgb.permute(2, 0, 1)[None] - 0.5) / 0.5
         mhmr, box = pad_to_square(img, self.foundation.cfg.mhmr_img_res)
-        prep = PreparedFrame(img=img, img_mhmr=mhmr, source_size=(H0, W0), resized_size=(H0, W0),
-                             crop_box=(x0, y0), mhmr_box=box)
+        prep = PreparedFrame(img=img, img_mhmr=mhmr, source_size=crop.source_size,
+                             resized_size=crop.resized_size, crop_box=crop.crop_box, mhmr_box=box)
         fprior, fstate = self.foundation.step(prep, state.foundation_state)
 
         dev = fprior.image_tokens.device

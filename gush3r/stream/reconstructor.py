@@ -1,14 +1,17 @@
-"""The streaming reconstructor: a video in, a dynamic 3DGS scene out, one frame at a time.
+"""The streaming reconstructor: a video in, a dynamic 3DGS scene out, one frame at a time. It
+holds the state of a stream only (the prior's state, the tracker, the reconstruction, its
+folder); the per-frame decode is :class:`~gush3r.stream.decode.FrameDecoder`'s.
 
 Per frame, :meth:`StreamingReconstructor.step`:
 
 1. the prior (the foundation model, or an :class:`~gush3r.stream.oracle.OraclePrior`) gives a
    :class:`~gush3r.foundation.PriorFrame`;
 2. the tracker gives each detected person a track id and its memory token;
-3. :meth:`~StreamingReconstructor.decode_frame`, a pure and differentiable function of the
-   prior frame and the memory tokens (what training calls): the Scene Gaussian Decoder's
-   per-pixel Gaussians, the mask of the pixels kept for the scene (confident, not on people),
-   and each person's canonical Gaussians and new memory token from the Human Gaussian Decoder;
+3. :attr:`~StreamingReconstructor.decoder`, the :class:`~gush3r.stream.decode.FrameDecoder`:
+   a pure and differentiable function of the prior frame and the memory tokens (what training
+   holds): the frame's camera, the Scene Gaussian Decoder's per-pixel Gaussians, the mask of
+   the pixels kept for the scene (confident, not on people), and each person's canonical
+   Gaussians and new memory token from the Human Gaussian Decoder;
 4. :meth:`~StreamingReconstructor.accumulate` (no gradients): the kept Gaussians are merged
    into the voxel map, canonical Gaussians and memory tokens stored per track, the frame's
    camera and body parameters recorded in the :class:`~gush3r.stream.Reconstruction`.
@@ -30,97 +33,27 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-from gush3r.body.base import BodyParams
+from gush3r.body.base import BodyModel, BodyParams
 from gush3r.camera import Camera
 from gush3r.decoders.human import HumanGaussianDecoder
-from gush3r.decoders.scene import PixelGaussians, SceneGaussianDecoder
+from gush3r.decoders.scene import SceneGaussianDecoder
 from gush3r.foundation.prior import Prior, PriorFrame
 from gush3r.gaussians import Gaussians
 from gush3r.io.outputs import HeldLock
 from gush3r.io.state import load_state, state_files
-from gush3r.precision import autocast, check_precision
+from gush3r.stream.config import ReconstructorConfig, reconstructor_config_from_dict
+from gush3r.stream.decode import DecodedFrame, FrameDecoder
 from gush3r.stream.reconstruction import (
     FrameHuman,
     Reconstruction,
     check_writable,
     pose_track,
 )
-from gush3r.stream.tracking import Observation, Tracker, TrackerConfig
+from gush3r.stream.tracking import Observation, Tracker
 
-__all__ = ["DecodedFrame", "FrameResult", "ReconstructorConfig", "StreamingReconstructor",
-           "reconstructor_config_from_dict"]
-
-#: voxel coordinates the keys can address (2^20), less a margin
-MAX_COORD_VOXELS = float(2 ** 20 - 2)
-
-
-@dataclass(frozen=True)
-class ReconstructorConfig:
-    """Attributes:
-        conf_threshold: drop scene pixels whose prior world confidence is below this (>= 1
-            for Human3R).
-        human_mask_threshold: drop scene pixels whose human-mask probability is above this.
-        human_vertex_margin: also drop pixels within this many pixels of a projected body
-            vertex (0: off).
-        voxel_size: metres.
-        tracker: identity matching settings.
-        retire_after: with an output folder, a track unseen for this many frames has its
-            canonical Gaussians dropped from memory at the next save (read back from the
-            folder when needed; a re-identified person gets new ones from the decoder).
-        precision: the decoders' compute, ``"fp32"`` or ``"bf16"`` (autocast; the Gaussians
-            come out float32 either way, :mod:`gush3r.precision`).
-    """
-
-    conf_threshold: float = 1.5
-    human_mask_threshold: float = 0.5
-    human_vertex_margin: int = 2
-    voxel_size: float = 0.02
-    tracker: TrackerConfig = field(default_factory=TrackerConfig)
-    retire_after: int = 30
-    precision: str = "fp32"
-
-    def __post_init__(self) -> None:
-        check_precision(self.precision)
-        if self.retire_after < 0:
-            raise ValueError(f"retire_after must be >= 0, got {self.retire_after}")
-
-
-@dataclass
-class DecodedFrame:
-    """What :meth:`StreamingReconstructor.decode_frame` returns (differentiable with respect
-    to the decoders' parameters).
-
-    Attributes:
-        pixels: per-pixel scene Gaussians ``(H, W)``, world frame (None when the scene was
-            not decoded).
-        keep: ``(H, W)`` bool, the pixels that go to the scene (None likewise).
-        humans: the K people's canonical Gaussians (detection order), body-model frame.
-        memory: ``(K, D)`` their new memory tokens.
-        body: their camera-frame body parameters (batch K; None when K = 0).
-        camera: the frame's camera (intrinsics and pose from the prior).
-    """
-
-    pixels: PixelGaussians | None
-    keep: Tensor | None
-    humans: list[Gaussians]
-    memory: Tensor
-    body: BodyParams | None
-    camera: Camera
-
-    def scene(self) -> Gaussians:
-        """The kept pixels' Gaussians."""
-        return self.pixels.select(self.keep)
-
-    def posed_humans(self, body_model, bodies: list[BodyParams] | None = None,
-                     c2w: Tensor | None = None) -> list[Gaussians]:
-        """The people posed in the world: with their own body parameters and camera, or with
-        ``bodies`` (one camera-frame batch-1 set per person) and ``c2w`` (another frame's)."""
-        c2w = self.camera.c2w if c2w is None else c2w
-        out = []
-        for k, g in enumerate(self.humans):
-            b = bodies[k] if bodies is not None else self.body.select(k)
-            out.append(pose_track(body_model, g, b, c2w))
-        return out
+__all__ = ["FrameResult", "StreamingReconstructor"]
+# DecodedFrame, ReconstructorConfig and reconstructor_config_from_dict moved to
+# gush3r.stream.decode and gush3r.stream.config; importable from here for one release.
 
 
 @dataclass
@@ -129,7 +62,7 @@ class FrameResult:
 
     Attributes:
         index: frame index.
-        prior: the prior frame.
+        prior: the prior frame (:class:`~gush3r.foundation.PriorFrame`).
         camera: this frame's camera (intrinsics from the prior).
         scene: the accumulated scene Gaussians after this frame (G^s_t).
         track_ids: this frame's track ids in the prior's detection order.
@@ -147,6 +80,11 @@ class FrameResult:
     new_scene_gaussians: int
     _pose: Callable[[], dict[int, Gaussians]] = field(repr=False, default=dict)
 
+    @property
+    def prior_frame(self) -> PriorFrame:
+        """The prior frame (:attr:`prior`, under the name the package uses for it)."""
+        return self.prior
+
     @functools.cached_property
     def humans(self) -> dict[int, Gaussians]:
         return self._pose()
@@ -159,19 +97,6 @@ class FrameResult:
 def _device_of(module) -> torch.device:
     p = next(module.parameters(), None)
     return p.device if p is not None else torch.device("cpu")
-
-
-def reconstructor_config_from_dict(d: dict) -> ReconstructorConfig:
-    """A :class:`ReconstructorConfig` from its JSON form (a manifest's, a decoders file's;
-    missing keys take their defaults, unknown keys are refused by the dataclass, naming
-    them)."""
-    d = dict(d)
-    tracker = TrackerConfig(**d.pop("tracker", {}))
-    try:
-        return ReconstructorConfig(**d, tracker=tracker)
-    except TypeError as exc:
-        raise ValueError(f"the saved reconstructor config does not fit this gush3r: {exc}"
-                         ) from None
 
 
 def _jsonable(x):
@@ -209,20 +134,17 @@ class StreamingReconstructor:
 
     def __init__(self, prior: Prior, scene_decoder: SceneGaussianDecoder,
                  human_decoder: HumanGaussianDecoder, config: ReconstructorConfig | None = None,
-                 body_model=None, *, out: str | os.PathLike | None = None, save_every: int = 0,
-                 posed_ply: bool = False, overwrite: bool = False) -> None:
-        if scene_decoder.cfg.sh_degree != human_decoder.cfg.sh_degree:
-            raise ValueError(f"scene and human decoders must share an SH degree, got "
-                             f"{scene_decoder.cfg.sh_degree} and {human_decoder.cfg.sh_degree}")
+                 body_model: BodyModel | None = None, *, out: str | os.PathLike | None = None,
+                 save_every: int = 0, posed_ply: bool = False, overwrite: bool = False) -> None:
         if save_every < 0:
             raise ValueError(f"save_every must be >= 0, got {save_every}")
         self.prior = prior
-        self.scene_decoder = scene_decoder
-        self.human_decoder = human_decoder
-        self.config = config or ReconstructorConfig()
-        self.body_model = body_model if body_model is not None else getattr(
-            prior, "body_model", None)
-        self.sh_degree = scene_decoder.cfg.sh_degree
+        body_model = body_model if body_model is not None else getattr(prior, "body_model", None)
+        #: the pure per-frame decode (the decoders, the body model, the scene filter)
+        self.decoder = FrameDecoder(scene_decoder, human_decoder, body_model,
+                                    config or ReconstructorConfig(),
+                                    body_params=getattr(prior, "body_params", None))
+        self.sh_degree = self.decoder.sh_degree
         self.out = None if out is None else Path(out)
         self.save_every = int(save_every)
         self.posed_ply = posed_ply
@@ -256,26 +178,49 @@ class StreamingReconstructor:
         """GUSH3R with the weights that ship with the package (no network access): the
         trained prior ``name`` (:meth:`Human3R.from_pretrained`), the decoders trained on it
         (``gush3r/weights/gush3r-NAME.safetensors``, or the file ``decoders``) and the body
-        model (:class:`~gush3r.body.AnnyBody` for ``tiny``). ``config`` defaults to the
-        settings the decoders were trained with; other keyword arguments go to the
-        constructor (``out=``, ``save_every=``, ...). See docs/models.md.
+        model (:class:`~gush3r.body.AnnyBody` for ``tiny``), assembled by
+        :func:`gush3r.stream.model.load_model`. ``config`` defaults to the settings the
+        decoders were trained with; other keyword arguments go to the constructor
+        (``out=``, ``save_every=``, ...). See docs/models.md.
 
         Raises:
             ValueError: a name with no shipped prior or decoders.
         """
-        from gush3r.body import AnnyBody
-        from gush3r.decoders.weights import load_decoders, shipped_decoders_path
-        from gush3r.foundation import Human3R
+        from gush3r.foundation.human3r import pretrained_path, shipped_pretrained
+        from gush3r.stream.model import ModelSpec, load_model
 
-        path = shipped_decoders_path(name) if decoders is None else decoders
-        if decoders is None and not Path(path).is_file():
-            raise ValueError(f"no shipped decoders for {name!r} ({path} is missing)")
-        body = AnnyBody()
-        prior = Human3R.from_pretrained(name, body_model=body).to(device)
-        scene, human, meta = load_decoders(path, device)
-        if config is None:
-            config = reconstructor_config_from_dict(meta["reconstructor"])
-        return cls(prior, scene, human, config, body_model=body, **kw)
+        if not pretrained_path(name).is_file():
+            raise ValueError(f"no shipped weights for {name!r}; shipped: "
+                             f"{shipped_pretrained() or 'none'}; the released Human3R "
+                             "checkpoints load with gush3r.stream.model.load_model("
+                             "prior=PATH, decoders=...)")
+        model = load_model(ModelSpec(prior=name, decoders=decoders or "shipped",
+                                     device=str(device)))
+        return model.reconstructor(config=config, **kw)
+
+    @property
+    def config(self) -> ReconstructorConfig:
+        """The settings (the frame decoder's: one copy)."""
+        return self.decoder.config
+
+    @config.setter
+    def config(self, value: ReconstructorConfig) -> None:
+        self.decoder.config = value
+
+    @property
+    def body_model(self) -> BodyModel | None:
+        """The body model of the prior's people (the frame decoder's)."""
+        return self.decoder.body_model
+
+    @property
+    def scene_decoder(self) -> SceneGaussianDecoder:
+        """The Scene Gaussian Decoder (the frame decoder's)."""
+        return self.decoder.scene_decoder
+
+    @property
+    def human_decoder(self) -> HumanGaussianDecoder:
+        """The Human Gaussian Decoder (the frame decoder's)."""
+        return self.decoder.human_decoder
 
     @property
     def foundation(self) -> Prior:
@@ -294,66 +239,16 @@ class StreamingReconstructor:
     # -- the differentiable part ------------------------------------------------------------------
     def decode_frame(self, prior: PriorFrame, memory: Tensor | None = None, *,
                      scene: bool = True, humans: bool = True) -> DecodedFrame:
-        """Decode one prior frame: pure and differentiable with respect to the decoders
-        (nothing is stored; the prior's tensors are inputs).
+        """Decode one prior frame: :class:`~gush3r.stream.decode.FrameDecoder` (pure and
+        differentiable with respect to the decoders; nothing is stored).
 
         Args:
-            prior: the frame's prior.
+            prior: the frame's prior frame.
             memory: ``(K, D)`` memory tokens of its K people (detection order); None: the
-                learned initial token for everyone (new tracks; differentiable).
-            scene, humans: run the Scene / Human Gaussian Decoder (training one decoder
-                skips the other: its outputs are then None, and an empty list of people).
+                learned initial token for everyone.
+            scene, humans: run the Scene / Human Gaussian Decoder.
         """
-        H, W = prior.size
-        camera = Camera(prior.K[0].double(), prior.c2w[0].double(), W, H)
-        region = autocast(self.config.precision, prior.image.device)
-        with region:
-            pixels = self.scene_decoder(prior) if scene else None
-        keep = self._scene_keep(prior, camera) if scene else None
-        h = prior.humans
-        K = len(h) if humans else 0
-        if memory is None:
-            memory = self.human_decoder.initial_memory(K)
-        if K == 0:
-            return DecodedFrame(pixels, keep, [], memory, None, camera)
-        body = self._body(prior)
-        canon = self.body_model.canonical(body.shape, body.expression).vertices
-        with region:
-            out = self.human_decoder(prior.image_tokens, h.tokens, canon.to(memory), memory)
-        return DecodedFrame(pixels, keep, out.gaussians, out.memory.float(), body, camera)
-
-    def _body(self, prior: PriorFrame) -> BodyParams:
-        if self.body_model is None:
-            raise RuntimeError("human Gaussians need a body model: give the foundation model "
-                               "body_model= (AnnyBody for tiny, SMPLXBody for released presets) "
-                               "or pass body_model= to StreamingReconstructor")
-        h = prior.humans
-        if h.body is not None:
-            return h.body
-        return self.prior.body_params(h.rotations, h.shape, h.expression, h.transl,
-                                      body_model=self.body_model)
-
-    def _scene_keep(self, prior: PriorFrame, camera: Camera) -> Tensor:
-        c = self.config
-        keep = prior.conf_world[0] >= c.conf_threshold
-        keep &= prior.human_mask[0] <= c.human_mask_threshold
-        pts = prior.pts_world[0]
-        # finite and within what the voxel keys can address (far "sky" points are dropped)
-        keep &= torch.isfinite(pts).all(-1) & (pts.abs().amax(-1) < MAX_COORD_VOXELS
-                                               * self.config.voxel_size)
-        verts = prior.humans.vertices
-        if c.human_vertex_margin > 0 and verts is not None and len(prior.humans):
-            H, W = prior.size
-            cam = Camera(camera.K.to(verts.device), camera.c2w.to(verts.device), W, H)
-            uv, z = cam.project(verts.reshape(-1, 3).double())
-            ok = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
-            occ = torch.zeros(1, 1, H, W, device=keep.device)
-            u = uv[ok].floor().long()
-            occ[0, 0, u[:, 1], u[:, 0]] = 1.0
-            r = c.human_vertex_margin
-            occ = torch.nn.functional.max_pool2d(occ, 2 * r + 1, stride=1, padding=r)
-            keep &= occ[0, 0].to(keep.device) == 0
-        return keep
+        return self.decoder(prior, memory, scene=scene, humans=humans)
 
     # -- streaming ----------------------------------------------------------------------------
     def track(self, prior: PriorFrame, t: int) -> list[int]:
@@ -362,7 +257,7 @@ class StreamingReconstructor:
         if len(h) == 0:
             self.tracker.assign(t, [], self.human_decoder.initial_memory)
             return []
-        body = self._body(prior)
+        body = self.decoder.body(prior)
         c2w = prior.c2w[0]
         R, tr = c2w[:3, :3], c2w[:3, 3]
         obs = [Observation(position=R @ h.transl[k].to(R) + tr,
@@ -384,7 +279,7 @@ class StreamingReconstructor:
         if track_ids:
             self.tracker.update_memory(track_ids, decoded.memory)
             for k, tid in enumerate(track_ids):
-                rec.set_track(tid, decoded.humans[k], decoded.memory[k], t)
+                rec.set_track(tid, decoded.canonical[k], decoded.memory[k], t)
                 humans.append(FrameHuman(tid, decoded.body.select(k).detach()))
         rec.add_frame(decoded.camera, humans)
         canon = {h.track_id: rec.canonical(h.track_id) for h in humans}

@@ -1,10 +1,10 @@
 """The decoders' training task (GUSH3R sec. 3.5, eq. 8-11, appendix A.1).
 
 Per clip (:mod:`gush3r.train.decoder_data`), the frozen prior streams over the clip's frames in
-time order from a fresh state; the input frames are decoded by
-:meth:`~gush3r.stream.StreamingReconstructor.decode_frame` (the very function the stream
-calls), the Gaussians are rendered by :func:`~gush3r.render.rasterize` and compared with the
-frames by the losses of :mod:`~gush3r.train.decoder_losses` with :class:`~gush3r.eval.LPIPS`
+time order from a fresh state; the input frames are decoded by the task's
+:class:`~gush3r.stream.decode.FrameDecoder` (the very module the stream calls), the Gaussians
+are rendered by :func:`~gush3r.render.rasterize` and compared with the frames by the losses
+of :mod:`~gush3r.train.decoder_losses` with :class:`~gush3r.eval.LPIPS`
 (AlexNet, the official weights):
 
 - **scene** (eq. 8): the input frames' kept Gaussians together are rendered into every frame
@@ -37,14 +37,14 @@ from torch import Tensor, nn
 
 from gush3r.camera import Camera
 from gush3r.data.sequence import Sequence
-from gush3r.data.transforms import crop_intrinsics, scale_intrinsics
 from gush3r.eval.lpips import LPIPS
 from gush3r.eval.metrics import body_region_boxes
-from gush3r.eval.model import EvalModel
 from gush3r.foundation.detection import Detections
+from gush3r.foundation.prior import PriorFrame
 from gush3r.gaussians import Gaussians
 from gush3r.render import rasterize
-from gush3r.stream import ReconstructorConfig
+from gush3r.stream.decode import prior_camera
+from gush3r.stream.model import DECODERS_FRESH, Gush3rModel, ModelSpec, load_model
 from gush3r.stream.reconstruction import pose_track
 from gush3r.train.config import check_loss_weights
 from gush3r.train.decoder_losses import (
@@ -57,7 +57,8 @@ from gush3r.train.decoder_losses import (
 )
 from gush3r.train.prior_data import ClipSpec, _people
 
-__all__ = ["ClipFrame", "DecoderTask", "DecoderTaskConfig", "build_prior", "psnr_of_mse"]
+__all__ = ["ClipFrame", "DecoderTask", "DecoderTaskConfig", "prior_spec", "psnr_of_mse",
+           "task_model"]
 
 SCENE_TERMS = ("mse", "lpips", "depth", "reg")
 HUMAN_TERMS = ("mse", "part", "sil", "reg")
@@ -123,22 +124,15 @@ def psnr_of_mse(mse: float) -> float:
     return 10 * math.log10(1.0 / mse) if mse > 0 else math.inf
 
 
-def build_prior(spec: str, body_model, device: str | torch.device = "cpu"):
-    """``(foundation, oracle)`` for a ``--prior`` value (see :class:`DecoderTaskConfig`)."""
+def prior_spec(prior: str) -> ModelSpec:
+    """The :class:`~gush3r.stream.model.ModelSpec` of a ``--prior`` value (see
+    :class:`DecoderTaskConfig`): ``"oracle"`` is the tiny prior's tokens under the oracle."""
     from pathlib import Path
 
-    from gush3r.foundation import Human3R
-
-    if spec in ("tiny", "oracle"):
-        foundation = Human3R.from_pretrained("tiny", body_model=body_model)
-    else:
-        path = Path(spec)
-        if not path.is_file():
-            raise FileNotFoundError(f"--prior {spec}: not 'tiny', 'oracle' or an existing "
-                                    f"Human3R checkpoint file")
-        foundation = Human3R.from_official(path, body_model=body_model)
-    foundation = foundation.float().to(device).eval().requires_grad_(False)
-    return foundation, spec == "oracle"
+    if prior not in ("tiny", "oracle") and not Path(prior).is_file():
+        raise FileNotFoundError(f"--prior {prior}: not 'tiny', 'oracle' or an existing "
+                                f"Human3R checkpoint file")
+    return ModelSpec(prior="tiny" if prior == "oracle" else prior, oracle=prior == "oracle")
 
 
 @dataclass
@@ -147,7 +141,7 @@ class ClipFrame:
 
     Attributes:
         prior: the :class:`~gush3r.foundation.PriorFrame`.
-        camera: the prior's camera of the frame (float32).
+        camera: the prior's camera of the frame (float32: what the renders use).
         image: ``(H, W, 3)`` the network image in [0, 1] (the target).
         instance: ``(H, W)`` int ground-truth instance mask (0 background, ``k`` the
             sequence's person ``k - 1``).
@@ -155,7 +149,7 @@ class ClipFrame:
         slots: per detection of the prior (its order), the instance value of that person.
     """
 
-    prior: object
+    prior: PriorFrame
     camera: Camera
     image: Tensor
     instance: Tensor
@@ -169,35 +163,51 @@ class DecoderTask(nn.Module):
     docstring). Only ``cfg.decoder``'s parameters train.
 
     Args:
-        model: an :class:`~gush3r.eval.EvalModel` (prior, both decoders, body model, oracle
-            flag, reconstructor config).
+        model: the assembled model (:class:`~gush3r.stream.model.Gush3rModel`: prior, both
+            decoders, body model, oracle flag, reconstructor config).
         cfg: the task's settings.
         lpips: the LPIPS network (default: ``cfg.lpips_net`` with the shipped weights).
+
+    Submodules: ``decoder``, the :class:`~gush3r.stream.decode.FrameDecoder` over the model's
+    decoders (what trains), and the frozen ``prior`` and ``lpips`` (so ``.to(device)`` moves
+    them). The task's ``state_dict`` holds the two decoders only, under the keys
+    ``scene_decoder.*`` and ``human_decoder.*`` (the checkpoint format of earlier versions;
+    the frozen parts are not saved, and loading does not expect them).
     """
 
-    def __init__(self, model: EvalModel, cfg: DecoderTaskConfig, lpips: LPIPS | None = None
+    #: the checkpoint's key prefixes -> the submodules they are
+    CHECKPOINT_KEYS = {"scene_decoder.": "decoder.scene_decoder.",
+                       "human_decoder.": "decoder.human_decoder."}
+
+    def __init__(self, model: Gush3rModel, cfg: DecoderTaskConfig, lpips: LPIPS | None = None
                  ) -> None:
         super().__init__()
         self.cfg = cfg
-        self.scene_decoder = model.scene_decoder
-        self.human_decoder = model.human_decoder
+        self.model = model  # a dataclass, not a module: its parts are registered below
+        self.decoder = model.frame_decoder()
         other = self.human_decoder if cfg.decoder == "scene" else self.scene_decoder
         other.requires_grad_(False)
-        # not submodules: neither in the checkpoints nor in DDP's buckets
-        object.__setattr__(self, "em", model)
-        object.__setattr__(self, "lpips", lpips or LPIPS(cfg.lpips_net))
+        self.prior = model.prior.requires_grad_(False)
+        self.lpips = (lpips or LPIPS(cfg.lpips_net)).requires_grad_(False)
         self._seqs: dict[str, Sequence] = {}
-        fc = model.foundation.cfg
+        fc = model.prior.cfg
         self._spec = ClipSpec(mhmr_res=fc.mhmr_img_res, dino_patch=fc.dino_patch,
                               min_person_pixels=40)
-        # decode_frame is pure: one reconstructor over the task's decoders serves every clip
-        self._rec = model.reconstructor(None)
+        self.register_state_dict_post_hook(_to_checkpoint_keys)
+        self.register_load_state_dict_pre_hook(_from_checkpoint_keys)
+        self.register_load_state_dict_post_hook(_frozen_parts_not_expected)
 
-    def _apply(self, fn, *args, **kw):  # .to(device) moves the prior and LPIPS too
-        out = super()._apply(fn, *args, **kw)
-        self.em.foundation._apply(fn)
-        self.lpips._apply(fn)
-        return out
+    @property
+    def scene_decoder(self):
+        return self.decoder.scene_decoder
+
+    @property
+    def human_decoder(self):
+        return self.decoder.human_decoder
+
+    @property
+    def sh_degree(self) -> int:
+        return self.decoder.sh_degree
 
     @property
     def device(self) -> torch.device:
@@ -216,9 +226,8 @@ class DecoderTask(nn.Module):
                        ) -> tuple[Detections, list[int]]:
         """The ground-truth people's head cells in the human branch's grid, and their ids
         (``instance``: the frame's instance mask in the network's pixels)."""
-        (H0, W0), (Hr, Wr), (x0, y0) = prep.source_size, prep.resized_size, prep.crop_box
-        K = crop_intrinsics(scale_intrinsics(fr.K.double(), Wr / W0, Hr / H0), x0, y0)
-        ppl = _people(fr.bodies, seq.meta.person_ids, self.em.body_model, K,
+        K = prep.crop.intrinsics(fr.K.double())
+        ppl = _people(fr.bodies, seq.meta.person_ids, self.model.body_model, K,
                       torch.linalg.inv(fr.c2w.double()), instance, prep.size, self._spec)
         k = ppl["cell"].shape[0]
         dev = self.device
@@ -231,8 +240,8 @@ class DecoderTask(nn.Module):
     def stream_clip(self, sample: dict) -> dict[int, ClipFrame]:
         """The prior over ``sample["frames"]`` (time order, fresh state), by frame index."""
         seq = self._sequence(sample["path"])
-        em = self.em
-        prior = em.prior(seq)
+        em = self.model
+        prior = em.prior_for(seq)
         state = prior.init_state()
         ids = list(seq.meta.person_ids)
         out: dict[int, ClipFrame] = {}
@@ -247,8 +256,7 @@ class DecoderTask(nn.Module):
             else:
                 dets, pids = self._gt_detections(seq, fr, inp, instance)
                 pf, state = prior.step(inp, state, detections=dets)
-            H, W = pf.size
-            cam = Camera(pf.K[0].float(), pf.c2w[0].float(), W, H)
+            cam = prior_camera(pf, torch.float32)
             depth = crop.apply(torch.where(fr.depth_valid, fr.depth, torch.zeros_like(fr.depth)))
             out[f] = ClipFrame(prior=pf, camera=cam, image=pf.image[0].permute(1, 2, 0).float(),
                                instance=instance.to(dev),
@@ -269,7 +277,7 @@ class DecoderTask(nn.Module):
         return loss / len(batch), logs
 
     def _depth_scale(self, frames: dict[int, ClipFrame], inputs: list[int]) -> float:
-        if not self.cfg.depth_align or self.em.oracle:
+        if not self.cfg.depth_align or self.model.oracle:
             return 1.0
         ratios = []
         for i in inputs:
@@ -284,8 +292,7 @@ class DecoderTask(nn.Module):
                    ) -> tuple[Tensor, dict[str, float], dict]:
         """The scene loss of one clip, its logged terms, and the renders (for images)."""
         c = self.cfg
-        rec = self._rec
-        decoded = [rec.decode_frame(frames[i].prior, humans=False) for i in sample["inputs"]]
+        decoded = [self.decoder(frames[i].prior, humans=False) for i in sample["inputs"]]
         scene = Gaussians.cat([d.scene() for d in decoded])
         s = self._depth_scale(frames, sample["inputs"])
         sums = {k: [] for k in SCENE_TERMS}
@@ -298,7 +305,7 @@ class DecoderTask(nn.Module):
         for v, kind in views:
             f = frames[v]
             out = rasterize(scene, f.camera, background=torch.zeros(3, device=self.device),
-                            sh_degree=rec.sh_degree, check_inputs=False)
+                            sh_degree=self.sh_degree, check_inputs=False)
             bg = f.instance == 0
             mse = masked_mse(out.rgb, f.image, bg)
             lp = masked_lpips_loss(self.lpips, out.rgb, f.image, bg)
@@ -326,9 +333,8 @@ class DecoderTask(nn.Module):
         """The human loss of one clip (summed over people and views, then averaged), its
         logged terms, and the renders ``{(view frame, slot, input frame): output}``."""
         c = self.cfg
-        rec = self._rec
         hd = self.human_decoder
-        bm = self.em.body_model
+        bm = self.model.body_model
         memory: dict[int, Tensor] = {}
         total = None
         sums = {k: 0.0 for k in HUMAN_TERMS}
@@ -342,20 +348,20 @@ class DecoderTask(nn.Module):
                 continue
             init = hd.initial_memory(1)[0]
             mem = torch.stack([memory.get(s, init) for s in f.slots])
-            d = rec.decode_frame(f.prior, mem, scene=False)
+            d = self.decoder(f.prior, mem, scene=False)
             for k, slot in enumerate(f.slots):
                 memory[slot] = d.memory[k]
             for k, slot in enumerate(f.slots):
-                reg = scale_ratio_reg(d.humans[k].scales, c.human_tau)
+                reg = scale_ratio_reg(d.canonical[k].scales, c.human_tau)
                 for v in [i] + list(sample["heldout"]):
                     fv = frames[v]
                     if slot not in fv.slots:
                         continue
                     body = (d.body.select(k) if v == i
                             else fv.prior.humans.body.select(fv.slots.index(slot)))
-                    posed = pose_track(bm, d.humans[k], body, fv.camera.c2w)
+                    posed = pose_track(bm, d.canonical[k], body, fv.camera.c2w)
                     out = rasterize(posed, fv.camera, background=torch.zeros(3, device=self.device),
-                                    sh_degree=rec.sh_degree, check_inputs=False)
+                                    sh_degree=self.sh_degree, check_inputs=False)
                     m = fv.instance == slot
                     wmap = ~((fv.instance > 0) & ~m)
                     target = fv.image * m[..., None]
@@ -394,28 +400,44 @@ class DecoderTask(nn.Module):
 
 
 def task_model(cfg: DecoderTaskConfig, body_model=None, device: str = "cpu", seed: int = 0,
-               init: str | None = None) -> EvalModel:
-    """The :class:`EvalModel` a task trains: the prior of ``cfg.prior``, fresh decoders (or
+               init: str | None = None) -> Gush3rModel:
+    """The model a task trains (:func:`~gush3r.stream.model.load_model`): the prior of
+    ``cfg.prior``, fresh decoders (with ``cfg``'s memory and cross-attention switches; or
     those of a decoders file ``init``), the reconstructor with ``cfg.conf_threshold``."""
-    from gush3r.body import AnnyBody
-    from gush3r.decoders import (
-        HumanDecoderConfig,
-        HumanGaussianDecoder,
-        SceneDecoderConfig,
-        SceneGaussianDecoder,
-    )
+    spec = replace(prior_spec(cfg.prior), decoders=DECODERS_FRESH if init is None else init,
+                   device=str(device), seed=seed, memory=cfg.memory,
+                   cross_attention=cfg.cross_attention, conf_threshold=cfg.conf_threshold)
+    model = load_model(spec, body_model=body_model)
+    model.name = f"gush3r {cfg.prior}"
+    return model
 
-    bm = body_model if body_model is not None else AnnyBody()
-    foundation, oracle = build_prior(cfg.prior, bm, device)
-    torch.manual_seed(seed)
-    if init is not None:
-        from gush3r.decoders.weights import load_decoders
 
-        sd, hd, _ = load_decoders(init)
-    else:
-        sd = SceneGaussianDecoder(SceneDecoderConfig.for_foundation(foundation.cfg))
-        hd = HumanGaussianDecoder(HumanDecoderConfig.for_foundation(
-            foundation.cfg, memory=cfg.memory, cross_attention=cfg.cross_attention))
-    rc = replace(ReconstructorConfig(), conf_threshold=cfg.conf_threshold)
-    return EvalModel(foundation, sd.to(device), hd.to(device), bm, oracle=oracle, config=rc,
-                     name=f"gush3r {cfg.prior}")
+def _to_checkpoint_keys(module: nn.Module, state: dict, prefix: str, local_metadata) -> None:
+    """State-dict post-hook: the decoders' keys as the checkpoint names them; nothing else."""
+    items = list(state.items())
+    state.clear()
+    for key, value in items:
+        if not key.startswith(prefix):
+            state[key] = value
+            continue
+        rel = key[len(prefix):]
+        for saved, ours in DecoderTask.CHECKPOINT_KEYS.items():
+            if rel.startswith(ours):
+                state[prefix + saved + rel[len(ours):]] = value
+
+
+def _from_checkpoint_keys(module: nn.Module, state: dict, prefix: str, local_metadata, strict,
+                          missing, unexpected, errors) -> None:
+    """Load pre-hook: a checkpoint's decoder keys -> the submodules'."""
+    for key in list(state):
+        rel = key[len(prefix):] if key.startswith(prefix) else None
+        for saved, ours in DecoderTask.CHECKPOINT_KEYS.items():
+            if rel is not None and rel.startswith(saved):
+                state[prefix + ours + rel[len(saved):]] = state.pop(key)
+
+
+def _frozen_parts_not_expected(module: nn.Module, incompatible) -> None:
+    """Load post-hook: a checkpoint holds no frozen part (prior, LPIPS, body model)."""
+    kept = [k for k in incompatible.missing_keys
+            if any(ours in k for ours in DecoderTask.CHECKPOINT_KEYS.values())]
+    incompatible.missing_keys[:] = kept

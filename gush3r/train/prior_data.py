@@ -33,8 +33,7 @@ from torch.utils.data import Dataset
 
 from gush3r.data.open import open_dataset
 from gush3r.data.sequence import Sequence
-from gush3r.data.transforms import crop_intrinsics, resize_nearest, scale_intrinsics
-from gush3r.eval.model import NetworkCrop
+from gush3r.data.transforms import resize_nearest
 from gush3r.foundation.preprocess import prepare_frame
 
 __all__ = ["ClipSpec", "PriorClips", "clip_length_at", "clip_targets", "collate_clips"]
@@ -165,11 +164,9 @@ def clip_targets(seq: Sequence, frames: list[int], spec: ClipSpec, body_model) -
     for i in frames:
         fr = seq.frame(i)
         prep = prepare_frame(fr.rgb, spec.image_size, spec.mhmr_res)
-        (H0, W0), (Hr, Wr), (x0, y0) = prep.source_size, prep.resized_size, prep.crop_box
         H, W = prep.size
-        K = crop_intrinsics(scale_intrinsics(fr.K.double(), Wr / W0, Hr / H0), x0, y0)
-
-        crop = NetworkCrop(prep.source_size, prep.resized_size, prep.crop_box, prep.size)
+        crop = prep.crop
+        K = crop.intrinsics(fr.K.double())
         depth = crop.apply(torch.where(fr.depth_valid, fr.depth, torch.zeros_like(fr.depth)))
         instance = crop.apply(fr.instance_mask)
         c2w = fr.c2w.double()

@@ -46,10 +46,10 @@ def stream_metrics(model, body_model, sequences: list, frames: int) -> dict[str,
     NMS), scored by :func:`gush3r.eval.protocols.video_depth` with the prior alone: depth
     AbsRel and δ<1.25 (one median scale per sequence, and metric), camera ATE, person
     recall / precision / MPJPE, and the confidence's AUROC against the depth error."""
-    from gush3r.eval.model import EvalModel
     from gush3r.eval.protocols import video_depth
+    from gush3r.stream.model import Gush3rModel
 
-    m = EvalModel(model, None, None, body_model, name="validation")
+    m = Gush3rModel(model, None, None, body_model, name="validation")
     out: dict[str, float] = {}
     for align in ("median", "metric"):
         r = video_depth(m, sequences, align=align, max_frames=frames, render=False)

@@ -1,0 +1,56 @@
+"""The reconstructor's settings: what a frame's decode keeps for the scene, the voxel size,
+tracking, retirement and the decoders' precision; and their JSON form (a manifest's, a
+decoders file's)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from gush3r.precision import check_precision
+from gush3r.stream.tracking import TrackerConfig
+
+__all__ = ["ReconstructorConfig", "reconstructor_config_from_dict"]
+
+
+@dataclass(frozen=True)
+class ReconstructorConfig:
+    """Attributes:
+        conf_threshold: drop scene pixels whose prior world confidence is below this (>= 1
+            for Human3R).
+        human_mask_threshold: drop scene pixels whose human-mask probability is above this.
+        human_vertex_margin: also drop pixels within this many pixels of a projected body
+            vertex (0: off).
+        voxel_size: metres.
+        tracker: identity matching settings.
+        retire_after: with an output folder, a track unseen for this many frames has its
+            canonical Gaussians dropped from memory at the next save (read back from the
+            folder when needed; a re-identified person gets new ones from the decoder).
+        precision: the decoders' compute, ``"fp32"`` or ``"bf16"`` (autocast; the Gaussians
+            come out float32 either way, :mod:`gush3r.precision`).
+    """
+
+    conf_threshold: float = 1.5
+    human_mask_threshold: float = 0.5
+    human_vertex_margin: int = 2
+    voxel_size: float = 0.02
+    tracker: TrackerConfig = field(default_factory=TrackerConfig)
+    retire_after: int = 30
+    precision: str = "fp32"
+
+    def __post_init__(self) -> None:
+        check_precision(self.precision)
+        if self.retire_after < 0:
+            raise ValueError(f"retire_after must be >= 0, got {self.retire_after}")
+
+
+def reconstructor_config_from_dict(d: dict) -> ReconstructorConfig:
+    """A :class:`ReconstructorConfig` from its JSON form (a manifest's, a decoders file's;
+    missing keys take their defaults, unknown keys are refused by the dataclass, naming
+    them)."""
+    d = dict(d)
+    tracker = TrackerConfig(**d.pop("tracker", {}))
+    try:
+        return ReconstructorConfig(**d, tracker=tracker)
+    except TypeError as exc:
+        raise ValueError(f"the saved reconstructor config does not fit this gush3r: {exc}"
+                         ) from None
