@@ -365,7 +365,7 @@ def test_clip_dataset_lengths_and_consecutive_frames(tmp_path):
 def test_npz_files_are_byte_reproducible():
     import numpy as np
 
-    from gush3r.data.sequence import _npz_bytes
+    from gush3r.data.sequence_writer import _npz_bytes
 
     a = np.arange(12, dtype=np.float64).reshape(3, 4)
     b = np.ones((2, 2), dtype=bool)

@@ -29,7 +29,8 @@ import torch
 
 from gush3r.body.base import BodyParams
 from gush3r.camera import Camera
-from gush3r.data.sequence import BodyTrack, Frame, FrameBody, Sequence, SequenceMeta, depth_to_units
+from gush3r.data.sequence import BodyTrack, Frame, FrameBody, Sequence, SequenceMeta
+from gush3r.io.depth_png import depth_to_units
 from gush3r.rotation import quat_to_rotmat
 
 __all__ = [
