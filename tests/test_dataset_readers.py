@@ -12,14 +12,13 @@ from __future__ import annotations
 import csv
 import math
 import pickle
-import struct
-import zlib
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 from PIL import Image
+from test_exr import write_exr
 from test_smpl_pickles import write_joblib
 
 from gush3r.body import SMPLBody, SMPLXBody
@@ -37,7 +36,7 @@ from gush3r.data import (
     neuman_splits,
     open_dataset,
 )
-from gush3r.data.bedlam import HUMAN3R_TEST_SCENES, read_exr_channel
+from gush3r.data.bedlam import HUMAN3R_TEST_SCENES
 
 # ---------------------------------------------------------------------- shared helpers
 
@@ -420,46 +419,6 @@ BED_CAMS = [  # x, y, z (cm), yaw, pitch, roll (deg), focal length (mm)
 ]
 
 
-def write_exr(path, channels, compression=3):
-    """A single-part scanline OpenEXR file (the OpenEXR 2 layout) with FLOAT channels, NONE
-    (0) or ZIP (3) compression (16 scanlines per chunk: zlib after interleaving the bytes'
-    two halves and a delta predictor; a chunk is stored raw when that is not smaller)."""
-    names = sorted(channels)
-    H, W = channels[names[0]].shape
-
-    def attr(name, kind, value):
-        return (name.encode() + b"\0" + kind.encode() + b"\0" + struct.pack("<i", len(value))
-                + value)
-
-    chlist = b"".join(n.encode() + b"\0" + struct.pack("<iB3xii", 2, 0, 1, 1)
-                      for n in names) + b"\0"
-    box = struct.pack("<4i", 0, 0, W - 1, H - 1)
-    header = (b"\x76\x2f\x31\x01" + struct.pack("<i", 2) + attr("channels", "chlist", chlist)
-              + attr("compression", "compression", bytes([compression]))
-              + attr("dataWindow", "box2i", box) + attr("displayWindow", "box2i", box)
-              + attr("lineOrder", "lineOrder", b"\0")
-              + attr("pixelAspectRatio", "float", struct.pack("<f", 1.0))
-              + attr("screenWindowCenter", "v2f", struct.pack("<2f", 0, 0))
-              + attr("screenWindowWidth", "float", struct.pack("<f", 1.0)) + b"\0")
-    lines = 16 if compression == 3 else 1
-    chunks = []
-    for y in range(0, H, lines):
-        raw = b"".join(channels[n][r].astype("<f4").tobytes()
-                       for r in range(y, min(y + lines, H)) for n in names)
-        data = raw
-        if compression == 3:
-            b = np.frombuffer(raw, np.uint8)
-            inter = np.concatenate([b[0::2], b[1::2]]).astype(np.int16)
-            inter[1:] = (inter[1:] - inter[:-1].copy() + 128) & 0xFF
-            packed = zlib.compress(inter.astype(np.uint8).tobytes())
-            data = packed if len(packed) < len(raw) else raw
-        chunks.append(struct.pack("<ii", y, len(data)) + data)
-    pos = len(header) + 8 * len(chunks)
-    offsets = np.cumsum([pos] + [len(c) for c in chunks[:-1]]).tolist()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_bytes(header + struct.pack(f"<{len(chunks)}Q", *offsets) + b"".join(chunks))
-
-
 def unreal_projection(cam, p):
     """Pixel and forward distance (cm) of Unreal point p for a BEDLAM camera, from the
     documented rotation order (bedlam_render, unreal/render/unreal_coordinate_system.md),
@@ -555,35 +514,6 @@ def bedlam(tmp_path_factory):
 
 
 # ---------------------------------------------------------------------- BEDLAM tests
-
-
-def test_exr_reader(tmp_path):
-    rng = np.random.default_rng(3)
-    d = rng.uniform(0, 5000, size=(37, 21)).astype(np.float32)
-    d[10:30] = 123.0  # compressible rows
-    a = rng.normal(size=d.shape).astype(np.float32)
-    for compression in (0, 3):
-        write_exr(tmp_path / "d.exr", {"Depth": d, "A": a}, compression)
-        np.testing.assert_array_equal(read_exr_channel(tmp_path / "d.exr"), d)
-        np.testing.assert_array_equal(read_exr_channel(tmp_path / "d.exr", "A"), a)
-    with pytest.raises(ValueError, match="no channel 'Z'"):
-        read_exr_channel(tmp_path / "d.exr", "Z")
-    (tmp_path / "bad.exr").write_bytes((tmp_path / "d.exr").read_bytes()[:400])
-    with pytest.raises(ValueError, match="bad.exr: truncated or corrupt"):
-        read_exr_channel(tmp_path / "bad.exr")
-    (tmp_path / "png.exr").write_bytes(b"\x89PNG....")
-    with pytest.raises(ValueError, match="not an OpenEXR file"):
-        read_exr_channel(tmp_path / "png.exr")
-
-
-def test_exr_reader_against_openexr(tmp_path):
-    OpenEXR = pytest.importorskip("OpenEXR")
-    d = np.random.default_rng(4).uniform(0, 9, size=(20, 33)).astype(np.float32)
-    for comp in ("ZIP_COMPRESSION", "ZIPS_COMPRESSION", "RLE_COMPRESSION", "NO_COMPRESSION"):
-        header = {"compression": getattr(OpenEXR, comp), "type": OpenEXR.scanlineimage}
-        with OpenEXR.File(header, {"Depth": d}) as f:
-            f.write(str(tmp_path / "o.exr"))
-        np.testing.assert_array_equal(read_exr_channel(tmp_path / "o.exr"), d)
 
 
 @pytest.mark.filterwarnings("ignore:.*in no actor mask")

@@ -39,8 +39,9 @@ Facts and their sources:
   one-channel float32 EXR, channel ``Depth``, Unreal's scene depth in cm (z-depth); Human3R
   reads ``channels['Depth']`` and divides by 100. Non-finite depths and depths over
   ``max_depth_m`` (200 m, as Human3R's and CUT3R's BEDLAM loaders,
-  ``src/dust3r/datasets/bedlam.py``) are invalid. The EXR is decoded here (NONE, RLE, ZIPS,
-  ZIP compression; the files are ZIP); other compressions need the ``OpenEXR`` package.
+  ``src/dust3r/datasets/bedlam.py``) are invalid. The EXR is decoded by
+  :func:`gush3r.io.exr.read_exr_channel` (NONE, RLE, ZIPS, ZIP compression; the files are
+  ZIP); other compressions need the ``OpenEXR`` package.
 - **Masks** (``exr_save_depth_masks.py``, ``process_masks``): ``<frame>_env.png`` is 255 on
   the environment (Human3R inverts it to a human mask); ``<frame>_{k:02}_{body,clothing,
   hair}.png`` are 255 on actor ``k``, the ``k``-th body of the sequence in ``be_seq.csv``
@@ -77,9 +78,7 @@ import csv
 import math
 import os
 import re
-import struct
 import warnings
-import zlib
 from pathlib import Path
 
 import numpy as np
@@ -92,6 +91,7 @@ from gush3r.data.external import (
     read_image,
     require_file,
 )
+from gush3r.io.exr import read_exr_channel
 
 __all__ = [
     "BEDLAM_FPS",
@@ -99,7 +99,6 @@ __all__ = [
     "BedlamSequence",
     "bedlam_sequences",
     "is_bedlam_scene",
-    "read_exr_channel",
     "unreal_camera_to_opencv",
 ]
 
@@ -112,134 +111,6 @@ HUMAN3R_TEST_SCENES = (
 )
 _ACTOR_PARTS = ("body", "clothing", "hair")
 NUM_SMPLX_JOINTS = 55
-
-
-# ---------------------------------------------------------------------- OpenEXR
-
-
-_EXR_MAGIC = b"\x76\x2f\x31\x01"
-_EXR_LINES = {0: 1, 1: 1, 2: 1, 3: 16}  # NONE, RLE, ZIPS, ZIP: scanlines per chunk
-_EXR_TYPES = {0: np.dtype("<u4"), 1: np.dtype("<f2"), 2: np.dtype("<f4")}
-
-
-def _exr_header(buf: bytes, where: Path) -> tuple[dict[str, tuple[str, bytes]], int]:
-    if buf[:4] != _EXR_MAGIC:
-        raise ValueError(f"{where}: not an OpenEXR file")
-    version = struct.unpack_from("<i", buf, 4)[0]
-    if version & 0xFF != 2 or version & 0x1A00:  # tiled (0x200), deep (0x800), multipart
-        raise ValueError(f"{where}: only single-part scanline OpenEXR files are read here")
-    attrs, pos = {}, 8
-    while buf[pos] != 0:
-        end = buf.index(b"\0", pos)
-        name = buf[pos:end].decode()
-        tend = buf.index(b"\0", end + 1)
-        kind = buf[end + 1:tend].decode()
-        size = struct.unpack_from("<i", buf, tend + 1)[0]
-        attrs[name] = (kind, buf[tend + 5:tend + 5 + size])
-        pos = tend + 5 + size
-    return attrs, pos + 1
-
-
-def _exr_channels(value: bytes, where: Path) -> list[tuple[str, np.dtype]]:
-    out, pos = [], 0
-    while value[pos] != 0:
-        end = value.index(b"\0", pos)
-        name = value[pos:end].decode()
-        ptype, _linear, xs, ys = struct.unpack_from("<iB3xii", value, end + 1)
-        if ptype not in _EXR_TYPES or (xs, ys) != (1, 1):
-            raise ValueError(f"{where}: channel {name!r} of pixel type {ptype}, sampling "
-                             f"{xs}x{ys} is not supported")
-        out.append((name, _EXR_TYPES[ptype]))
-        pos = end + 1 + 16
-    return out
-
-
-def _exr_unpack(data: bytes, compression: int, expected: int) -> bytes:
-    """One chunk's pixel bytes, decompressed (OpenEXR's ZIP/RLE: zlib or run-length, then a
-    byte predictor and the interleaving of the two halves undone)."""
-    if compression == 0 or len(data) == expected:  # stored raw when compression did not help
-        return data
-    if compression in (2, 3):
-        raw = np.frombuffer(zlib.decompress(data), np.uint8)
-    else:  # RLE: a signed count, then -count literal bytes or one byte repeated count + 1
-        parts, pos = [], 0
-        while pos < len(data):
-            n = struct.unpack_from("b", data, pos)[0]
-            if n < 0:
-                parts.append(data[pos + 1:pos + 1 - n])
-                pos += 1 - n
-            else:
-                parts.append(data[pos + 1:pos + 2] * (n + 1))
-                pos += 2
-        raw = np.frombuffer(b"".join(parts), np.uint8)
-    d = raw.astype(np.int64)
-    d[1:] -= 128
-    t = (np.cumsum(d) & 0xFF).astype(np.uint8)
-    half = (t.size + 1) // 2
-    out = np.empty_like(t)
-    out[0::2], out[1::2] = t[:half], t[half:]
-    return out.tobytes()
-
-
-def _read_exr_openexr(path: Path, channel: str) -> np.ndarray:
-    try:
-        import OpenEXR
-    except ImportError:
-        raise ValueError(f"{path}: its compression needs the OpenEXR package "
-                         "(pip install OpenEXR)") from None
-    with OpenEXR.File(str(path)) as f:
-        channels = f.parts[0].channels
-        if channel not in channels:
-            raise ValueError(f"{path}: no channel {channel!r} (has {sorted(channels)})")
-        return np.asarray(channels[channel].pixels, dtype=np.float32)
-
-
-def read_exr_channel(path: str | os.PathLike[str], channel: str = "Depth") -> np.ndarray:
-    """One channel of a single-part scanline OpenEXR file as ``(H, W)`` float32 (the
-    OpenEXR 2 file layout: header attributes, chunk offset table, chunks of scanlines with
-    the channels in ``chlist`` order). NONE, RLE, ZIPS and ZIP compression are decoded here;
-    other compressions use the ``OpenEXR`` package when it is installed.
-
-    Raises:
-        FileNotFoundError: no file.
-        ValueError: not an EXR, truncated, no such channel, or unsupported (naming the file).
-    """
-    path = Path(path)
-    buf = require_file(path, "OpenEXR image").read_bytes()
-    try:
-        attrs, pos = _exr_header(buf, path)
-        for key in ("channels", "compression", "dataWindow"):
-            if key not in attrs:
-                raise ValueError(f"{path}: EXR header without {key!r}")
-        compression = attrs["compression"][1][0]
-        if compression not in _EXR_LINES:
-            return _read_exr_openexr(path, channel)
-        channels = _exr_channels(attrs["channels"][1], path)
-        names = [c[0] for c in channels]
-        if channel not in names:
-            raise ValueError(f"{path}: no channel {channel!r} (has {names})")
-        x0, y0, x1, y1 = struct.unpack("<4i", attrs["dataWindow"][1])
-        W, H = x1 - x0 + 1, y1 - y0 + 1
-        lines = _EXR_LINES[compression]
-        n_chunks = math.ceil(H / lines)
-        offsets = struct.unpack_from(f"<{n_chunks}Q", buf, pos)
-        row_bytes = [W * dt.itemsize for _, dt in channels]
-        c = names.index(channel)
-        skip, dtype = sum(row_bytes[:c]), channels[c][1]
-        out = np.zeros((H, W), np.float32)
-        for off in offsets:
-            y, size = struct.unpack_from("<ii", buf, off)
-            n = min(lines, y1 + 1 - y)
-            data = buf[off + 8:off + 8 + size]
-            if len(data) != size or not y0 <= y <= y1:
-                raise ValueError(f"{path}: truncated or corrupt chunk at offset {off}")
-            block = _exr_unpack(data, compression, n * sum(row_bytes))
-            for r in range(n):
-                start = r * sum(row_bytes) + skip
-                out[y - y0 + r] = np.frombuffer(block, dtype, W, start).astype(np.float32)
-    except (struct.error, IndexError, zlib.error, UnicodeDecodeError) as exc:
-        raise ValueError(f"{path}: truncated or corrupt OpenEXR file ({exc})") from None
-    return out
 
 
 # ---------------------------------------------------------------------- cameras
