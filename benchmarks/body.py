@@ -15,8 +15,9 @@ rotated by up to about 1 rad about a random axis; the mean shape.
 
 SMPL-X: without ``--smplx PATH`` a synthetic stand-in with the real sizes (10475 vertices,
 55 joints, 20908 faces, ``shapedirs`` 10 + 10) is written to a temporary folder
-(:func:`gush3r.body.smplx.write_synthetic_smplx`); the cost of ``forward`` depends only on the
-sizes, so the times hold for the real file. With ``--smplx`` the user's licensed file is used.
+(``write_synthetic_smplx`` of ``benchmarks/synthetic_smpl.py``); the cost of ``forward`` depends
+only on the sizes, so the times hold for the real file. With ``--smplx`` the user's licensed
+file is used.
 
 Adding a model: append ``(name, factory)`` to :data:`MODELS`, the factory taking the parsed
 arguments and a dtype and returning a :class:`~gush3r.body.base.BodyModel` (or ``None`` with a
@@ -44,8 +45,10 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from synthetic_smpl import write_synthetic_smplx  # noqa: E402  (benchmarks/, this folder)
+
 from gush3r.body.base import BodyModel, BodyParams  # noqa: E402
-from gush3r.body.smplx import SMPLXBody, write_synthetic_smplx  # noqa: E402
+from gush3r.body.smplx import SMPLXBody  # noqa: E402
 from gush3r.rotation import normalize_quat, quat_to_rotmat  # noqa: E402
 
 _TMP = tempfile.TemporaryDirectory(prefix="gush3r_bench_body_")

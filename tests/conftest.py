@@ -1,10 +1,22 @@
 """Shared fixtures: the Anny body model, and one short run of `gush3r demo` (a generated
 sequence with two people, reconstructed with the shipped model) that the application, viewer,
-precision and bad-input tests read."""
+precision and bad-input tests read.
+
+``benchmarks/`` is put on ``sys.path`` (last, so nothing there shadows an installed module): the
+tests share its helper ``synthetic_smpl`` (stand-in SMPL / SMPL-X model files) with the
+benchmarks.
+"""
 
 from __future__ import annotations
 
+import sys
+from pathlib import Path
+
 import pytest
+
+_BENCHMARKS = str(Path(__file__).resolve().parents[1] / "benchmarks")
+if _BENCHMARKS not in sys.path:
+    sys.path.append(_BENCHMARKS)
 
 
 @pytest.fixture(scope="module")

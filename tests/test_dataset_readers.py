@@ -18,12 +18,11 @@ import numpy as np
 import pytest
 import torch
 from PIL import Image
+from synthetic_smpl import write_synthetic_smpl, write_synthetic_smplx  # benchmarks/, conftest.py
 from test_exr import write_exr
 from test_smpl_pickles import write_joblib
 
 from gush3r.body import SMPLBody, SMPLXBody
-from gush3r.body.smpl import write_synthetic_smpl
-from gush3r.body.smplx import write_synthetic_smplx
 from gush3r.data import (
     BedlamSequence,
     EmdbSequence,

@@ -12,11 +12,11 @@ import types
 import numpy as np
 import pytest
 import torch
+from synthetic_smpl import write_synthetic_smpl, write_synthetic_smplx  # benchmarks/, conftest.py
 
 from gush3r.body import BodyModel, BodyParams, SMPLBody, SMPLXBody
 from gush3r.body.skinning import apply_transforms
-from gush3r.body.smpl import SMPL_JOINT_NAMES, SMPL_PARENTS, find_smpl_file, write_synthetic_smpl
-from gush3r.body.smplx import write_synthetic_smplx
+from gush3r.body.smpl import SMPL_JOINT_NAMES, SMPL_PARENTS, find_smpl_file
 
 
 def rotation(axis_angle: np.ndarray) -> np.ndarray:

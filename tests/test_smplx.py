@@ -9,6 +9,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from synthetic_smpl import write_synthetic_smplx  # benchmarks/, see conftest.py
 
 from gush3r.body import BodyModel, BodyParams, SMPLXBody, skin_gaussians
 from gush3r.body.skinning import apply_transforms
@@ -16,7 +17,6 @@ from gush3r.body.smplx import (
     SMPLX_JOINT_NAMES,
     human3r_to_smplx_rotations,
     smplx_to_human3r_rotations,
-    write_synthetic_smplx,
 )
 from gush3r.gaussians import Gaussians
 

@@ -357,7 +357,9 @@ def test_reconstructor_with_the_foundation_model_directly(tiny, synth_seq):
 def test_reconstructor_with_an_smplx_body_head(tmp_path):
     """The human path with the SMPL-X layout (released presets) on a small random model and a
     synthetic SMPL-X file with the real sizes."""
-    from gush3r.body.smplx import SMPLXBody, write_synthetic_smplx
+    from synthetic_smpl import write_synthetic_smplx  # benchmarks/, see conftest.py
+
+    from gush3r.body.smplx import SMPLXBody
     from gush3r.foundation import BodyHeadLayout, Human3R, StreamConfig, preset
     from gush3r.stream import StreamingReconstructor
 

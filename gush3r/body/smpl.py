@@ -32,7 +32,6 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from gush3r.body.smpl_family import (
@@ -40,7 +39,6 @@ from gush3r.body.smpl_family import (
     SMPLFamilyBody,
     default_model_paths,
     find_model_file,
-    write_synthetic_model,
 )
 from gush3r.body.smplx import A_POSE_DEGREES, SMPLX_JOINT_NAMES, SMPLX_PARENTS
 
@@ -52,7 +50,6 @@ __all__ = [
     "SMPLBody",
     "default_smpl_paths",
     "find_smpl_file",
-    "write_synthetic_smpl",
 ]
 
 #: The 24 SMPL joints, in the model's order.
@@ -133,27 +130,3 @@ class SMPLBody(SMPLFamilyBody):
         super().__init__(path, num_betas=num_betas, num_expression=0, dtype=dtype,
                          device=device, stem=_stem(gender))
         self.gender = gender
-
-
-def write_synthetic_smpl(path: str | os.PathLike, *, num_vertices: int = 6890,
-                         num_faces: int | None = 13776, num_betas: int = 10, seed: int = 0,
-                         float_dtype=np.float32, root_parent: int = 4294967295) -> Path:
-    """Writes a random ``.npz`` stand-in with the real SMPL key names and shapes (see
-    :func:`~gush3r.body.smpl_family.write_synthetic_model`; not a body), for tests and
-    benchmarks where the licensed file is not available.
-
-    Args:
-        path: where to write the ``.npz``.
-        num_vertices: V (6890 in real files).
-        num_faces: F (13776 in real files; ``None``: ``max(2 V - 42, 1)``).
-        num_betas: ``shapedirs`` columns (10 in v1.0.0 files, 300 in v1.1.0).
-        seed: numpy seed.
-        float_dtype: dtype of the float arrays.
-        root_parent: the root's entry in ``kintree_table`` row 0 (real files: 4294967295).
-
-    Returns:
-        the path written.
-    """
-    return write_synthetic_model(SMPL, path, num_vertices=num_vertices, num_faces=num_faces,
-                                 num_shape_dirs=num_betas, seed=seed, float_dtype=float_dtype,
-                                 root_parent=root_parent)

@@ -56,7 +56,7 @@ from gush3r.body.skinning import (
 )
 from gush3r.io.safe_pickle import load_pickle
 
-__all__ = ["ModelKind", "SMPLFamilyBody", "find_model_file", "write_synthetic_model"]
+__all__ = ["ModelKind", "SMPLFamilyBody", "find_model_file"]
 
 
 @dataclass(frozen=True)
@@ -68,7 +68,7 @@ class ModelKind:
         label: the model's name in messages ("SMPL", "SMPL-X").
         joint_names: the ``J`` joints in the model's order.
         parents: the real files' kinematic tree (the model uses the file's
-            ``kintree_table``; this is what :func:`write_synthetic_model` writes).
+            ``kintree_table``; ``benchmarks/synthetic_smpl.py``'s stand-in files hold it).
         shape_splits: number of ``shapedirs`` columns -> how many of them are shape
             directions (the rest are expression); ``None``: any number, all shape.
         a_pose_degrees: canonical A-pose, joint name -> rotation about +Z in degrees.
@@ -554,62 +554,3 @@ class SMPLFamilyBody(torch.nn.Module):
         p.rotations = torch.eye(3, dtype=self.dtype, device=self.device).expand_as(
             p.rotations).clone()
         return p
-
-
-# ---------------------------------------------------------------------- synthetic stand-in
-
-
-def write_synthetic_model(kind: ModelKind, path: str | os.PathLike, *, num_vertices: int,
-                          num_faces: int | None = None, num_shape_dirs: int,
-                          seed: int = 0, float_dtype=np.float32,
-                          root_parent: int = 4294967295) -> Path:
-    """Writes a random ``.npz`` stand-in with the real key names and shapes of ``kind``, for
-    tests and benchmarks where the licensed file is not available. It is not a body: a blob
-    of vertices, joints regressed from 8 random vertices each, 1 to 3 skinning joints per
-    vertex (some one-hot), small random shape/pose directions, the real kinematic tree
-    (:attr:`ModelKind.parents`).
-
-    Args:
-        kind: the model.
-        path: where to write the ``.npz``.
-        num_vertices: V.
-        num_faces: F (default ``max(2 V - 42, 1)``).
-        num_shape_dirs: ``shapedirs`` columns (shape plus expression directions).
-        seed: numpy seed.
-        float_dtype: dtype of the float arrays.
-        root_parent: the root's entry in ``kintree_table`` row 0 (real files: 4294967295).
-
-    Returns:
-        the path written.
-    """
-    rng = np.random.default_rng(seed)
-    V, J = num_vertices, kind.num_joints
-    F = max(2 * V - 42, 1) if num_faces is None else num_faces
-    v_template = rng.normal(size=(V, 3)) * np.array([0.25, 0.5, 0.12]) + np.array([0, 0.3, 0])
-    J_regressor = np.zeros((J, V))
-    for j in range(J):
-        idx = rng.choice(V, size=min(8, V), replace=False)
-        w = rng.uniform(0.2, 1.0, size=idx.size)
-        J_regressor[j, idx] = w / w.sum()
-    # 1, 2 or 3 distinct joints per vertex (vertex v gets 1 + v % 3), positive, normalised.
-    picks = rng.random((V, J)).argsort(axis=1)[:, :3]
-    w = rng.uniform(0.2, 1.0, size=(V, 3)) * (np.arange(3) < (1 + np.arange(V) % 3)[:, None])
-    weights = np.zeros((V, J))
-    np.put_along_axis(weights, picks, w / w.sum(axis=1, keepdims=True), axis=1)
-    parents = np.array(kind.parents, dtype=np.int64)
-    parents[0] = root_parent
-    kintree = np.stack([parents, np.arange(J, dtype=np.int64)])
-    arrays = {
-        "v_template": v_template,
-        "shapedirs": rng.normal(scale=0.01, size=(V, 3, num_shape_dirs)),
-        "posedirs": rng.normal(scale=0.005, size=(V, 3, kind.num_pose_features)),
-        "J_regressor": J_regressor,
-        "weights": weights,
-        "kintree_table": kintree,
-        "f": rng.integers(0, V, size=(F, 3)).astype(np.int32),
-    }
-    arrays = {k: (a.astype(float_dtype) if a.dtype == np.float64 else a)
-              for k, a in arrays.items()}
-    path = Path(path)
-    np.savez(path, **arrays)
-    return path

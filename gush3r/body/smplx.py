@@ -33,7 +33,6 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-import numpy as np
 import torch
 from torch import Tensor
 
@@ -43,7 +42,6 @@ from gush3r.body.smpl_family import (
     SMPLFamilyBody,
     default_model_paths,
     find_model_file,
-    write_synthetic_model,
 )
 
 __all__ = [
@@ -57,7 +55,6 @@ __all__ = [
     "find_smplx_file",
     "human3r_to_smplx_rotations",
     "smplx_to_human3r_rotations",
-    "write_synthetic_smplx",
 ]
 
 _HAND = [f"{finger}{i}" for finger in ("index", "middle", "pinky", "ring", "thumb")
@@ -73,8 +70,8 @@ SMPLX_JOINT_NAMES: list[str] = [
 ]  # fmt: skip
 
 #: The SMPL-X kinematic tree (parent of each joint, -1 for the pelvis). The model uses the
-#: file's ``kintree_table``; this list is what real files hold (used by
-#: :func:`write_synthetic_smplx`).
+#: file's ``kintree_table``; this list is what real files hold (and what the stand-in files of
+#: ``benchmarks/synthetic_smpl.py`` hold).
 SMPLX_PARENTS: list[int] = [
     -1, 0, 0, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 9, 9, 12, 13, 14, 16, 17, 18, 19, 15, 15, 15,
     20, 25, 26, 20, 28, 29, 20, 31, 32, 20, 34, 35, 20, 37, 38,
@@ -262,34 +259,3 @@ def smplx_to_human3r_rotations(rotations: Tensor) -> Tensor:
         raise ValueError(f"smplx_to_human3r_rotations: rotations must be "
                          f"(B, {NUM_JOINTS}, 3, 3), got {tuple(rotations.shape)}")
     return rotations[:, _HUMAN3R_TO_SMPLX]
-
-
-
-
-# ---------------------------------------------------------------------- synthetic stand-in
-
-
-def write_synthetic_smplx(path: str | os.PathLike, *, num_vertices: int = 10475,
-                          num_faces: int | None = None, layout: str = "v1.0",
-                          seed: int = 0, float_dtype=np.float32,
-                          root_parent: int = 4294967295) -> Path:
-    """Writes a random stand-in with the real SMPL-X key names and shapes, for tests and
-    benchmarks where the licensed file is not available (see
-    :func:`~gush3r.body.smpl_family.write_synthetic_model`; not a body), with the real
-    kinematic tree (:data:`SMPLX_PARENTS`).
-
-    Args:
-        path: where to write the ``.npz``.
-        num_vertices: V (10475 in real files).
-        num_faces: F (default ``max(2 V - 42, 1)``, 20908 for V = 10475).
-        layout: ``"v1.0"`` (``shapedirs`` with 10 + 10 directions) or ``"v1.1"`` (300 + 100).
-        seed: numpy seed.
-        float_dtype: dtype of the float arrays.
-        root_parent: the root's entry in ``kintree_table`` row 0 (real files: 4294967295).
-
-    Returns:
-        the path written.
-    """
-    return write_synthetic_model(SMPLX, path, num_vertices=num_vertices, num_faces=num_faces,
-                                 num_shape_dirs={"v1.0": 20, "v1.1": 400}[layout], seed=seed,
-                                 float_dtype=float_dtype, root_parent=root_parent)
