@@ -175,7 +175,7 @@ def test_projection_backward_matches_autograd_of_twin(ext, seed, sh_degree, sett
     a, b, c = tcon.detach().unbind(-1)
     cond = (a * c / (a * c - b * b)).nan_to_num(1.0)
     rows = keep.bool()
-    for name, g_kernel, leaf in zip(("means", "quats", "scales", "sh"), got, leaves):
+    for name, g_kernel, leaf in zip(("means", "quats", "scales", "sh"), got, leaves, strict=True):
         assert (g_kernel[~drawn] == 0).all(), f"{name}: culled Gaussians got gradients"
         gk, gt = g_kernel[rows].double().flatten(1), leaf.grad[rows].flatten(1)
         scale = gt.norm(dim=-1)
@@ -238,7 +238,8 @@ def test_binning_and_depth_sort_match_twin(ext, size, seed):
     m2, depths, radii = random_binning_input(300, W, H, seed)
     got = ext.bin_gaussians(m2, depths, radii, W, H)
     want = bin_twin(m2, depths, radii, W, H)
-    for name, g, w in zip(("tile_offsets", "tile_list", "pair_src", "gauss_offsets"), got, want):
+    names = ("tile_offsets", "tile_list", "pair_src", "gauss_offsets")
+    for name, g, w in zip(names, got, want, strict=True):
         assert g.dtype == torch.int32
         assert torch.equal(g.long(), w), f"{name} differs from the twin"
     assert want[1].numel() > 60
@@ -254,7 +255,7 @@ def test_binning_of_projected_gaussians_matches_twin(ext):
         g.means, g.quats, g.scales, g.opacities, g.sh, cam.viewmat, cam.K, W, H, 0, s.eps2d,
         s.near_plane, s.far_plane, s.alpha_min)
     got = ext.bin_gaussians(m2, dep, rad, W, H)
-    for g_, w in zip(got, bin_twin(m2, dep, rad, W, H)):
+    for g_, w in zip(got, bin_twin(m2, dep, rad, W, H), strict=True):
         assert torch.equal(g_.long(), w)
 
 
@@ -316,9 +317,10 @@ def composite_twin(means2d, conics, opacities, feats, tile_offsets, tile_list, w
 
 def random_splats(n: int, width: int, height: int, F: int, seed: int, settings):
     """Projected 2D Gaussians as the kernels take them (float32): means2d (N,2) in and around
-    the image, conics (N,3) of dilated covariances (round, elongated, thin and huge ones),
-    opacities (N,) (a few at the 0.99 clamp, a few just above alpha_min), feats (N,F),
-    depths (N,) with ties, radii (N,2) int32 from reference.screen_radii."""
+    the image (dense on the left), conics (N,3) of dilated covariances (round, elongated,
+    thin and large ones), opacities (N,) (some clamped to alpha_max at a pixel centre, some
+    just above alpha_min), feats (N,F), depths (N,) with ties, radii (N,2) int32 from
+    reference.screen_radii."""
     gen = torch.Generator().manual_seed(seed)
     m2 = torch.rand(n, 2, generator=gen, dtype=F64)
     m2[:, 0] = m2[:, 0] ** 2  # dense (opaque) on the left, sparse on the right
@@ -335,7 +337,8 @@ def random_splats(n: int, width: int, height: int, F: int, seed: int, settings):
     inv = torch.linalg.inv(cov)
     conics = torch.stack([inv[:, 0, 0], inv[:, 0, 1], inv[:, 1, 1]], -1)
     opac = torch.rand(n, generator=gen, dtype=F64) * 0.75 + 0.1
-    opac[kind == 2] = 0.995
+    opac[kind == 2] = 0.9995  # centred on a pixel: clamped to alpha_max there
+    m2[kind == 2] = m2[kind == 2].floor() + 0.5
     opac[kind == 3] = settings.alpha_min * 1.5
     radii = ref.screen_radii(cov, opac, settings).to(torch.int32)
     depths = torch.rand(n, generator=gen) * 4 + 1
@@ -396,7 +399,8 @@ def test_compositing_backward_matches_autograd_of_twin(ext, F, seed, settings):
     got = ext.rasterize_backward(m2, con, op, feats, radii, toff, tlist, psrc, goff, T, last,
                                  g_out.float(), g_alpha.float(), W, H, settings.alpha_min,
                                  settings.alpha_max)
-    for name, g_kernel, leaf in zip(("means2d", "conics", "opacities", "colours"), got, leaves):
+    names = ("means2d", "conics", "opacities", "colours")
+    for name, g_kernel, leaf in zip(names, got, leaves, strict=True):
         want = leaf.grad
         scale = want.norm().item()
         assert scale > 0, f"reference gradient of {name} is zero: the scene is degenerate"
