@@ -20,6 +20,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from gush3r.typing import Float
+
 __all__ = [
     "ORTHONORMAL_ATOL",
     "Camera",
@@ -49,8 +51,8 @@ class Camera:
     its rotation orthonormal with det +1 (within :data:`ORTHONORMAL_ATOL`).
     """
 
-    K: Tensor
-    c2w: Tensor
+    K: Float[Tensor, "*C 3 3"]
+    c2w: Float[Tensor, "*C 4 4"]
     width: int
     height: int
 
@@ -139,27 +141,27 @@ class Camera:
         return self.c2w.device
 
     @property
-    def fx(self) -> Tensor:
+    def fx(self) -> Float[Tensor, "*C"]:
         """``()`` or ``(C,)``."""
         return self.K[..., 0, 0]
 
     @property
-    def fy(self) -> Tensor:
+    def fy(self) -> Float[Tensor, "*C"]:
         """``()`` or ``(C,)``."""
         return self.K[..., 1, 1]
 
     @property
-    def cx(self) -> Tensor:
+    def cx(self) -> Float[Tensor, "*C"]:
         """``()`` or ``(C,)``."""
         return self.K[..., 0, 2]
 
     @property
-    def cy(self) -> Tensor:
+    def cy(self) -> Float[Tensor, "*C"]:
         """``()`` or ``(C,)``."""
         return self.K[..., 1, 2]
 
     @property
-    def viewmat(self) -> Tensor:
+    def viewmat(self) -> Float[Tensor, "*C 4 4"]:
         """World-to-camera ``(4, 4)`` or ``(C, 4, 4)``: ``[[R^T, -R^T t], [0, 0, 0, 1]]``."""
         R = self.c2w[..., :3, :3]
         t = self.c2w[..., :3, 3:]
@@ -170,7 +172,7 @@ class Camera:
         return torch.cat([top, bottom], dim=-2)
 
     @property
-    def center(self) -> Tensor:
+    def center(self) -> Float[Tensor, "*C 3"]:
         """Camera centre in world coordinates, ``(3,)`` or ``(C, 3)``."""
         return self.c2w[..., :3, 3]
 
@@ -229,7 +231,7 @@ class Camera:
         fov_x_deg: float,
         width: int,
         height: int,
-        c2w: Tensor | None = None,
+        c2w: Float[Tensor, "*C 4 4"] | None = None,
     ) -> Camera:
         """Camera with square pixels and the principal point at the image centre.
 
@@ -257,9 +259,9 @@ class Camera:
     @classmethod
     def look_at(
         cls,
-        eye: Tensor | Sequence[float],
-        target: Tensor | Sequence[float],
-        up: Tensor | Sequence[float],
+        eye: Float[Tensor, "3"] | Sequence[float],
+        target: Float[Tensor, "3"] | Sequence[float],
+        up: Float[Tensor, "3"] | Sequence[float],
         fx: float,
         width: int,
         height: int,
@@ -344,7 +346,8 @@ class Camera:
 
     # ------------------------------------------------------------------ projection
 
-    def project(self, points: Tensor) -> tuple[Tensor, Tensor]:
+    def project(self, points: Float[Tensor, "N 3"]
+                ) -> tuple[Float[Tensor, "*C N 2"], Float[Tensor, "*C N"]]:
         """Project world points to pixels (no clipping, no near plane).
 
         Args:
@@ -387,8 +390,8 @@ def _as_size(value: int, name: str) -> int:
 
 
 def umeyama_sim3(
-    src: Tensor, dst: Tensor, *, with_scale: bool = True
-) -> tuple[Tensor, Tensor, Tensor]:
+    src: Float[Tensor, "*B N 3"], dst: Float[Tensor, "*B N 3"], *, with_scale: bool = True
+) -> tuple[Float[Tensor, "*B"], Float[Tensor, "*B 3 3"], Float[Tensor, "*B 3"]]:
     """Least-squares similarity ``dst ~ s R src + t`` (Umeyama, 1991).
 
     Minimises ``mean_i |dst_i - (s R src_i + t)|^2`` over rotations ``R`` (det +1), scales
@@ -439,7 +442,9 @@ def umeyama_sim3(
     return s.to(out_dtype), R.to(out_dtype), t.to(out_dtype)
 
 
-def apply_sim3(points: Tensor, s: Tensor | float, R: Tensor, t: Tensor) -> Tensor:
+def apply_sim3(points: Float[Tensor, "*B N 3"], s: Float[Tensor, "*B"] | float,
+               R: Float[Tensor, "*B 3 3"], t: Float[Tensor, "*B 3"]
+               ) -> Float[Tensor, "*B N 3"]:
     """``s R p + t`` for every point.
 
     Args:
@@ -455,7 +460,8 @@ def apply_sim3(points: Tensor, s: Tensor | float, R: Tensor, t: Tensor) -> Tenso
     return s[..., None, None] * (points @ R.transpose(-1, -2)) + t[..., None, :]
 
 
-def sim3_to_matrix(s: Tensor | float, R: Tensor, t: Tensor) -> Tensor:
+def sim3_to_matrix(s: Float[Tensor, "*B"] | float, R: Float[Tensor, "*B 3 3"],
+                   t: Float[Tensor, "*B 3"]) -> Float[Tensor, "*B 4 4"]:
     """``(..., 4, 4)`` matrix ``[[s R, t], [0, 0, 0, 1]]`` (e.g. for :meth:`Gaussians.transform`).
 
     Args:

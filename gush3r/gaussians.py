@@ -19,6 +19,7 @@ from torch import Tensor
 from gush3r.rotation import normalize_quat, quat_multiply, quat_to_rotmat, rotmat_to_quat
 from gush3r.sh import num_sh_bases, rgb_to_sh, sh_degree_from_bases
 from gush3r.sh import rotate_sh as _rotate_sh
+from gush3r.typing import Float, Shaped
 
 __all__ = ["Gaussians"]
 
@@ -43,11 +44,11 @@ class Gaussians:
     containers inside a training step stays cheap.
     """
 
-    means: Tensor
-    quats: Tensor
-    scales: Tensor
-    opacities: Tensor
-    sh: Tensor
+    means: Float[Tensor, "N 3"]
+    quats: Float[Tensor, "N 4"]
+    scales: Float[Tensor, "N 3"]
+    opacities: Float[Tensor, " N"]
+    sh: Float[Tensor, "N K 3"]
 
     FIELDS: ClassVar[tuple[str, ...]] = ("means", "quats", "scales", "opacities", "sh")
 
@@ -205,10 +206,10 @@ class Gaussians:
     @classmethod
     def from_points(
         cls,
-        means: Tensor,
-        colors: Tensor,
-        scale: float | Tensor = 0.01,
-        opacity: float | Tensor = 0.5,
+        means: Float[Tensor, "N 3"],
+        colors: Shaped[Tensor, "N 3"],
+        scale: float | Float[Tensor, " N"] = 0.01,
+        opacity: float | Float[Tensor, " N"] = 0.5,
         *,
         sh_degree: int = 0,
     ) -> Gaussians:
@@ -348,7 +349,7 @@ class Gaussians:
     def _map(self, fn) -> Gaussians:
         return type(self)(**{name: fn(getattr(self, name)) for name in self.FIELDS})
 
-    def replace(self, **changes: Tensor) -> Gaussians:
+    def replace(self, **changes: Float[Tensor, "N ..."]) -> Gaussians:
         """A copy with some fields replaced (``dataclasses.replace``; fields are shared)."""
         return dataclasses.replace(self, **changes)
 
@@ -378,17 +379,18 @@ class Gaussians:
 
     # ------------------------------------------------------------------ geometry
 
-    def rotmats(self) -> Tensor:
+    def rotmats(self) -> Float[Tensor, "N 3 3"]:
         """``(N, 3, 3)`` rotation matrices of :attr:`quats`."""
         return quat_to_rotmat(self.quats)
 
-    def covariances(self) -> Tensor:
+    def covariances(self) -> Float[Tensor, "N 3 3"]:
         """``(N, 3, 3)`` world covariances ``R diag(scales^2) R^T``."""
         R = self.rotmats()
         M = R * self.scales[:, None, :]
         return M @ M.transpose(-1, -2)
 
-    def transform(self, T: Tensor, *, rotate_sh: bool = True, atol: float = 1e-4) -> Gaussians:
+    def transform(self, T: Float[Tensor, "4 4"], *, rotate_sh: bool = True,
+                  atol: float = 1e-4) -> Gaussians:
         """Apply a rigid or similarity transform ``x -> s R x + t``.
 
         ``T`` is ``[[s R, t], [0, 0, 0, 1]]`` with ``R`` a rotation (det +1) and ``s > 0`` a

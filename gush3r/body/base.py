@@ -18,6 +18,8 @@ from typing import Protocol, runtime_checkable
 import torch
 from torch import Tensor
 
+from gush3r.typing import Float, Int
+
 
 @dataclass
 class BodyParams:
@@ -33,10 +35,10 @@ class BodyParams:
         model: name of the body model the parameters belong to ("anny", "smpl", "smplx").
     """
 
-    rotations: Tensor
-    shape: Tensor
-    expression: Tensor
-    translation: Tensor
+    rotations: Float[Tensor, "B J 3 3"]
+    shape: Float[Tensor, "B S"]
+    expression: Float[Tensor, "B E"]
+    translation: Float[Tensor, "B 3"]
     model: str
 
     def __post_init__(self) -> None:
@@ -93,10 +95,10 @@ class BodyOutput:
         joint_transforms: ``(B, J, 4, 4)`` world transform of every joint's frame.
     """
 
-    vertices: Tensor
-    joints: Tensor
-    vertex_transforms: Tensor
-    joint_transforms: Tensor
+    vertices: Float[Tensor, "B V 3"]
+    joints: Float[Tensor, "B J 3"]
+    vertex_transforms: Float[Tensor, "B V 4 4"]
+    joint_transforms: Float[Tensor, "B J 4 4"]
 
 
 @dataclass
@@ -109,9 +111,9 @@ class CanonicalBody:
         joint_transforms: ``(B, J, 4, 4)`` world transforms of the joints' frames in the A-pose.
     """
 
-    vertices: Tensor
-    joints: Tensor
-    joint_transforms: Tensor
+    vertices: Float[Tensor, "B V 3"]
+    joints: Float[Tensor, "B J 3"]
+    joint_transforms: Float[Tensor, "B J 4 4"]
 
 
 @runtime_checkable
@@ -127,7 +129,7 @@ class BodyModel(Protocol):
     def num_joints(self) -> int: ...
 
     @property
-    def faces(self) -> Tensor:
+    def faces(self) -> Int[Tensor, "F 3"]:
         """``(F, 3)`` long triangle indices."""
         ...
 
@@ -135,16 +137,17 @@ class BodyModel(Protocol):
     def joint_names(self) -> list[str]: ...
 
     @property
-    def parents(self) -> Tensor:
+    def parents(self) -> Int[Tensor, " J"]:
         """``(J,)`` long parent index of each joint, -1 for the root."""
         ...
 
     @property
-    def skinning_weights(self) -> Tensor:
+    def skinning_weights(self) -> Float[Tensor, "V J"]:
         """``(V, J)`` linear-blend-skinning weights, rows summing to 1."""
         ...
 
-    def canonical(self, shape: Tensor, expression: Tensor | None = None) -> CanonicalBody:
+    def canonical(self, shape: Float[Tensor, "B S"], expression: Float[Tensor, "B E"] | None = None
+                  ) -> CanonicalBody:
         """A-pose body of ``shape (B, S)`` (and ``expression (B, E)``)."""
         ...
 

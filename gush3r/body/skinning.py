@@ -11,9 +11,10 @@ from torch.autograd.function import once_differentiable
 
 from gush3r.gaussians import Gaussians
 from gush3r.rotation import normalize_quat, quat_multiply, rotmat_to_quat
+from gush3r.typing import Float, Int
 
 
-def rigid(R: Tensor, t: Tensor) -> Tensor:
+def rigid(R: Float[Tensor, "*B 3 3"], t: Float[Tensor, "*B 3"]) -> Float[Tensor, "*B 4 4"]:
     """``R (..., 3, 3)``, ``t (..., 3)`` -> ``(..., 4, 4)`` ``[[R, t], [0, 1]]``."""
     top = torch.cat([R, t[..., :, None]], dim=-1)
     bottom = torch.zeros_like(top[..., :1, :])
@@ -21,7 +22,7 @@ def rigid(R: Tensor, t: Tensor) -> Tensor:
     return torch.cat([top, bottom], dim=-2)
 
 
-def topological_order(parents: Tensor) -> list[int]:
+def topological_order(parents: Int[Tensor, " J"]) -> list[int]:
     """Joint indices ordered so that every parent comes before its children."""
     return list(_topological_order(tuple(int(p) for p in parents.tolist())))
 
@@ -41,8 +42,10 @@ def _topological_order(par: tuple[int, ...]) -> tuple[int, ...]:
     return tuple(order)
 
 
-def forward_kinematics(rotations: Tensor, rest_joints: Tensor, parents: Tensor,
-                       root_translation: Tensor | None = None) -> Tensor:
+def forward_kinematics(rotations: Float[Tensor, "B J 3 3"], rest_joints: Float[Tensor, "*B J 3"],
+                       parents: Int[Tensor, " J"],
+                       root_translation: Float[Tensor, "B 3"] | None = None
+                       ) -> Float[Tensor, "B J 4 4"]:
     """World transforms of the joint frames.
 
     Joint ``j`` sits at ``rest_joints[j]`` in the rest pose and rotates its subtree by the
@@ -79,7 +82,8 @@ def forward_kinematics(rotations: Tensor, rest_joints: Tensor, parents: Tensor,
     return torch.stack(G, dim=1)
 
 
-def relative_transforms(G: Tensor, rest_joints: Tensor) -> Tensor:
+def relative_transforms(G: Float[Tensor, "B J 4 4"], rest_joints: Float[Tensor, "*B J 3"]
+                        ) -> Float[Tensor, "B J 4 4"]:
     """``A_j = G_j @ T(-c_j)``: the transform that takes a rest-pose point rigidly attached to
     joint ``j`` to its posed position. G ``(B, J, 4, 4)``, rest_joints ``(B|1, J, 3)``."""
     R, t = G[..., :3, :3], G[..., :3, 3]
@@ -89,14 +93,16 @@ def relative_transforms(G: Tensor, rest_joints: Tensor) -> Tensor:
     return rigid(R, t_rel)
 
 
-def blend_transforms(weights: Tensor, A: Tensor) -> Tensor:
+def blend_transforms(weights: Float[Tensor, "V J"], A: Float[Tensor, "B J 4 4"]
+                     ) -> Float[Tensor, "B V 4 4"]:
     """Per-vertex LBS transforms ``sum_j w_vj A_j``. weights ``(V, J)``, A ``(B, J, 4, 4)``
     -> ``(B, V, 4, 4)``."""
     B, J = A.shape[:2]
     return (weights @ A.reshape(B, J, 16)).reshape(B, -1, 4, 4)
 
 
-def apply_transforms(T: Tensor, points: Tensor) -> Tensor:
+def apply_transforms(T: Float[Tensor, "*B 4 4"], points: Float[Tensor, "*B 3"]
+                     ) -> Float[Tensor, "*B 3"]:
     """``T (..., 4, 4)`` applied to ``points (..., 3)``."""
     return (T[..., :3, :3] @ points[..., None])[..., 0] + T[..., :3, 3]
 
@@ -135,7 +141,7 @@ class _ClosestRotation(torch.autograd.Function):
         return U @ K @ Vh
 
 
-def closest_rotation(M: Tensor) -> Tensor:
+def closest_rotation(M: Float[Tensor, "*B 3 3"]) -> Float[Tensor, "*B 3 3"]:
     """The rotation nearest to each ``M (..., 3, 3)`` in Frobenius norm (det +1), by SVD:
     ``U diag(1, 1, det(U V^T)) V^T``; for ``det M > 0`` the orthonormal factor of its polar
     decomposition. Differentiable, with finite gradients also at exact rotations (repeated
@@ -147,8 +153,8 @@ def closest_rotation(M: Tensor) -> Tensor:
     return _ClosestRotation.apply(M)
 
 
-def skin_gaussians(gaussians: Gaussians, transforms: Tensor,
-                   vertex_index: Tensor | None = None) -> Gaussians:
+def skin_gaussians(gaussians: Gaussians, transforms: Float[Tensor, "V 4 4"],
+                   vertex_index: Int[Tensor, " N"] | None = None) -> Gaussians:
     """Moves canonical Gaussians with per-vertex LBS transforms.
 
     - means: by the blended transform of their vertex;

@@ -20,6 +20,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from gush3r.typing import Float
+
 
 @dataclass(frozen=True)
 class GaussianRanges:
@@ -61,8 +63,9 @@ class GaussianAdapter(torch.nn.Module):
         self.channels = raw_channels(sh_degree)
         self.register_buffer("_quat_bias", torch.tensor([1.0, 0.0, 0.0, 0.0]), persistent=False)
 
-    def forward(self, raw: Tensor, unit: Tensor | float
-                ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    def forward(self, raw: Float[Tensor, "*B C"], unit: Float[Tensor, "*B"] | float
+                ) -> tuple[Float[Tensor, "*B"], Float[Tensor, "*B 4"], Float[Tensor, "*B 3"],
+                           Float[Tensor, "*B K 3"]]:
         """raw ``(..., C)``; unit broadcastable to ``(...)``.
 
         Returns opacities ``(...)``, quats ``(..., 4)``, scales ``(..., 3)``, sh ``(..., K, 3)``.

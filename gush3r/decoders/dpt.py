@@ -5,6 +5,7 @@ from __future__ import annotations
 from torch import Tensor, nn
 
 from gush3r.foundation.heads.dpt import DPTHead
+from gush3r.typing import Float
 
 
 class DPTFeatureDecoder(nn.Module):
@@ -27,6 +28,7 @@ class DPTFeatureDecoder(nn.Module):
         # foundation's heads keep it for the official state dict; a decoder has no use for it)
         self.dpt.scratch.refinenet4.resConfUnit1 = None
 
-    def forward(self, layers: list[Tensor], image_size: tuple[int, int]) -> Tensor:
+    def forward(self, layers: list[Float[Tensor, "B P _C"]], image_size: tuple[int, int]
+                ) -> Float[Tensor, "B D H W"]:
         """layers: four ``(B, h*w, C_i)``. Returns ``(B, out_dim, H, W)``."""
         return self.dpt(layers, image_size)

@@ -24,9 +24,10 @@ from torch import Tensor, nn
 
 from gush3r.decoders.adapter import GaussianAdapter, GaussianRanges, raw_channels
 from gush3r.gaussians import Gaussians
+from gush3r.typing import Float
 
 
-def fourier_encode(x: Tensor, bands: int) -> Tensor:
+def fourier_encode(x: Float[Tensor, "*B 3"], bands: int) -> Float[Tensor, "*B _F"]:
     """``(..., 3)`` -> ``(..., 3 + 6 bands)``: ``[x, sin(2^k pi x), cos(2^k pi x)]``."""
     freqs = (2.0 ** torch.arange(bands, device=x.device, dtype=x.dtype)) * math.pi
     ang = x[..., None] * freqs  # (..., 3, bands)
@@ -97,7 +98,7 @@ class HumanDecoderOutput:
     """
 
     gaussians: list[Gaussians]
-    memory: Tensor
+    memory: Float[Tensor, "K D"]
 
 
 class HumanGaussianDecoder(nn.Module):
@@ -117,12 +118,13 @@ class HumanGaussianDecoder(nn.Module):
                                   nn.Linear(cfg.mlp_hidden, raw_channels(cfg.sh_degree)))
         self.adapter = GaussianAdapter(cfg.sh_degree, cfg.ranges)
 
-    def initial_memory(self, k: int) -> Tensor:
+    def initial_memory(self, k: int) -> Float[Tensor, "k D"]:
         """``(k, dim)`` memory tokens of new tracks (the learned initial token)."""
         return self.memory_init[None].expand(k, -1)
 
-    def forward(self, image_tokens: Tensor, human_tokens: Tensor, canonical_vertices: Tensor,
-                memory: Tensor) -> HumanDecoderOutput:
+    def forward(self, image_tokens: Float[Tensor, "1 P C"], human_tokens: Float[Tensor, "K C_h"],
+                canonical_vertices: Float[Tensor, "K V 3"],
+                memory: Float[Tensor, "K D"]) -> HumanDecoderOutput:
         """Decode K people of one frame.
 
         Args:

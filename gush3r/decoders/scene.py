@@ -19,6 +19,7 @@ from gush3r.decoders.dpt import DPTFeatureDecoder
 from gush3r.foundation.prior import PriorFrame
 from gush3r.gaussians import Gaussians
 from gush3r.sh import rgb_to_sh
+from gush3r.typing import Bool, Float
 
 
 @dataclass(frozen=True)
@@ -62,13 +63,13 @@ class PixelGaussians:
     opacities ``(H, W)``, sh ``(H, W, K, 3)``.
     """
 
-    means: Tensor
-    quats: Tensor
-    scales: Tensor
-    opacities: Tensor
-    sh: Tensor
+    means: Float[Tensor, "H W 3"]
+    quats: Float[Tensor, "H W 4"]
+    scales: Float[Tensor, "H W 3"]
+    opacities: Float[Tensor, "H W"]
+    sh: Float[Tensor, "H W K 3"]
 
-    def select(self, keep: Tensor) -> Gaussians:
+    def select(self, keep: Bool[Tensor, "H W"]) -> Gaussians:
         """Gaussians of the pixels where ``keep (H, W)`` is True (row-major)."""
         return Gaussians(means=self.means[keep], quats=self.quats[keep],
                          scales=self.scales[keep], opacities=self.opacities[keep],

@@ -8,7 +8,8 @@ from typing import Any, Protocol, runtime_checkable
 import torch
 from torch import Tensor
 
-from gush3r.body.base import BodyParams
+from gush3r.body.base import BodyModel, BodyParams
+from gush3r.typing import Float, Int, Shaped
 
 
 @dataclass
@@ -34,27 +35,28 @@ class HumanPriors:
         vertices: ``(K, V, 3)`` posed vertices in the world frame (None without a body model).
     """
 
-    track_ids: Tensor
-    scores: Tensor
-    head_uv: Tensor
-    head_patch: Tensor
-    tokens: Tensor
-    fused_tokens: Tensor
-    dino_tokens: Tensor
-    rotations: Tensor
-    pose6d: Tensor
-    shape: Tensor
-    expression: Tensor
-    transl: Tensor
+    track_ids: Int[Tensor, " K"]
+    scores: Float[Tensor, " K"]
+    head_uv: Float[Tensor, "K 2"]
+    head_patch: Int[Tensor, "K 2"]
+    tokens: Float[Tensor, "K C"]
+    fused_tokens: Float[Tensor, "K C"]
+    dino_tokens: Float[Tensor, "K C_dino"]
+    rotations: Float[Tensor, "K J 3 3"]
+    pose6d: Float[Tensor, "K 6*J"]
+    shape: Float[Tensor, "K S"]
+    expression: Float[Tensor, "K E"]
+    transl: Float[Tensor, "K 3"]
     body: BodyParams | None = None
-    vertices: Tensor | None = None
+    vertices: Float[Tensor, "K V 3"] | None = None
 
     def __len__(self) -> int:
         return int(self.track_ids.numel())
 
     @classmethod
     def empty(cls, *, token_dim: int, dino_dim: int, num_joints: int, num_shape: int,
-              num_expression: int, like: Tensor, num_vertices: int | None = None
+              num_expression: int, like: Shaped[Tensor, "..."],
+              num_vertices: int | None = None
               ) -> HumanPriors:
         """No humans (K = 0): every field with its size 0 batch, on ``like``'s device and
         dtype (``vertices`` ``(0, V, 3)`` when ``num_vertices`` is given, else None)."""
@@ -95,22 +97,22 @@ class PriorFrame:
     """
 
     index: int
-    image: Tensor
-    image_tokens: Tensor
+    image: Float[Tensor, "1 3 H W"]
+    image_tokens: Float[Tensor, "1 P C"]
     grid: tuple[int, int]
-    hook_layers: list[Tensor]
-    pose_token: Tensor
-    human_tokens: Tensor
-    pts_world: Tensor
-    conf_world: Tensor
-    pts_self: Tensor
-    conf_self: Tensor
-    rgb: Tensor
-    c2w: Tensor
-    K: Tensor
+    hook_layers: list[Float[Tensor, "1 P _C"]]
+    pose_token: Float[Tensor, "1 C"]
+    human_tokens: Float[Tensor, "1 K C"]
+    pts_world: Float[Tensor, "1 H W 3"]
+    conf_world: Float[Tensor, "1 H W"]
+    pts_self: Float[Tensor, "1 H W 3"]
+    conf_self: Float[Tensor, "1 H W"]
+    rgb: Float[Tensor, "1 H W 3"]
+    c2w: Float[Tensor, "1 4 4"]
+    K: Float[Tensor, "1 3 3"]
     humans: HumanPriors
-    human_mask: Tensor
-    detection_scores: Tensor
+    human_mask: Float[Tensor, "1 H W"]
+    detection_scores: Float[Tensor, "1 n n"]
     reset_after: bool = False
 
     @property
@@ -132,12 +134,13 @@ class Prior(Protocol):
       of K people -> camera-frame :class:`~gush3r.body.BodyParams`.
     """
 
-    body_model: Any
+    body_model: BodyModel | None
 
     def init_state(self) -> Any: ...
 
     def step(self, frame: Any, state: Any) -> tuple[PriorFrame, Any]: ...
 
-    def body_params(self, rotations: Tensor, shape: Tensor, expression: Tensor,
-                    transl: Tensor, body_model: Any = None) -> BodyParams: ...
+    def body_params(self, rotations: Float[Tensor, "K J 3 3"], shape: Float[Tensor, "K S"],
+                    expression: Float[Tensor, "K E"], transl: Float[Tensor, "K 3"],
+                    body_model: BodyModel | None = None) -> BodyParams: ...
 

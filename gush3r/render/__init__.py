@@ -19,6 +19,7 @@ from torch import Tensor
 from gush3r.camera import Camera
 from gush3r.gaussians import Gaussians
 from gush3r.render.settings import DEFAULT_SETTINGS, TILE_SIZE, RasterSettings
+from gush3r.typing import Float
 
 __all__ = ["BACKENDS", "RasterSettings", "RenderOutput", "TILE_SIZE", "rasterize"]
 
@@ -34,9 +35,9 @@ class RenderOutput:
     the mode did not ask for it. depth is the expected depth sum_i w_i z_i / alpha (z the
     camera-space depth of each Gaussian's mean), 0 where alpha is 0."""
 
-    rgb: Tensor | None
-    depth: Tensor | None
-    alpha: Tensor
+    rgb: Float[Tensor, "*C H W 3"] | None
+    depth: Float[Tensor, "*C H W"] | None
+    alpha: Float[Tensor, "*C H W"]
 
 
 def _resolve_backend(backend: str, device: torch.device) -> str:
@@ -99,7 +100,7 @@ def rasterize(
     gaussians: Gaussians,
     camera: Camera,
     *,
-    background: Tensor | tuple[float, float, float] | None = None,
+    background: Float[Tensor, "*C 3"] | tuple[float, float, float] | None = None,
     sh_degree: int | None = None,
     backend: str = "auto",
     mode: str = "rgb+depth",

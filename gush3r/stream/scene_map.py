@@ -22,13 +22,14 @@ import torch
 from torch import Tensor
 
 from gush3r.gaussians import Gaussians
+from gush3r.typing import Float, Int, Shaped
 
 _BITS = 21
 _OFFSET = 1 << (_BITS - 1)
 _MASK = (1 << _BITS) - 1
 
 
-def voxel_keys(means: Tensor, voxel_size: float) -> Tensor:
+def voxel_keys(means: Float[Tensor, "N 3"], voxel_size: float) -> Int[Tensor, " N"]:
     """``(N, 3)`` metres -> ``(N,)`` int64 keys of the voxels holding them.
 
     Integer voxel coordinates must lie in ``[-2^20, 2^20)`` (about +-1000 km at 1 mm)."""
@@ -40,7 +41,7 @@ def voxel_keys(means: Tensor, voxel_size: float) -> Tensor:
     return (ijk[:, 0] << (2 * _BITS)) | (ijk[:, 1] << _BITS) | ijk[:, 2]
 
 
-def key_centres(keys: Tensor, voxel_size: float) -> Tensor:
+def key_centres(keys: Int[Tensor, " V"], voxel_size: float) -> Float[Tensor, "V 3"]:
     """Inverse of :func:`voxel_keys`: ``(V,)`` keys -> ``(V, 3)`` voxel centres (metres)."""
     ijk = torch.stack(((keys >> (2 * _BITS)) & _MASK, (keys >> _BITS) & _MASK, keys & _MASK), -1)
     return ((ijk - _OFFSET).to(torch.float64) + 0.5) * voxel_size
@@ -67,7 +68,22 @@ class SceneMap:
     Args:
         config: voxel size etc.
         sh_degree: SH degree of the Gaussians it will hold.
+
+    Attributes (one row per occupied voxel, ``V`` of them, sorted by key): ``keys`` the voxel
+    keys; ``center``, ``best_conf``, ``best_quat`` of the voxel's highest-confidence member;
+    ``weight`` the sum of its members' confidences, and the weighted sums ``sum_quat``,
+    ``sum_log_scale``, ``sum_opacity``, ``sum_sh``.
     """
+
+    keys: Int[Tensor, " V"]
+    center: Float[Tensor, "V 3"]
+    best_conf: Float[Tensor, " V"]
+    best_quat: Float[Tensor, "V 4"]
+    weight: Float[Tensor, " V"]
+    sum_quat: Float[Tensor, "V 4"]
+    sum_log_scale: Float[Tensor, "V 3"]
+    sum_opacity: Float[Tensor, " V"]
+    sum_sh: Float[Tensor, "V K 3"]
 
     def __init__(self, config: SceneMapConfig | None = None, sh_degree: int = 0,
                  device: torch.device | str = "cpu", dtype: torch.dtype = torch.float32) -> None:
@@ -101,7 +117,7 @@ class SceneMap:
     def _arrays(self) -> list[Tensor]:
         return [getattr(self, k) for k in self._NAMES]
 
-    def merge(self, gaussians: Gaussians, confidence: Tensor) -> None:
+    def merge(self, gaussians: Gaussians, confidence: Float[Tensor, " N"]) -> None:
         """Fold new Gaussians into the map.
 
         Args:
@@ -175,19 +191,19 @@ class SceneMap:
                          opacities=self.sum_opacity[keep] / w[:, 0],
                          sh=self.sum_sh[keep] / w[:, :, None])
 
-    def state_dict(self) -> dict[str, Tensor]:
+    def state_dict(self) -> dict[str, Shaped[Tensor, "..."]]:
         """The map's arrays (references, not copies) and its settings."""
         return dict(zip(self._NAMES, self._arrays(), strict=True)) | {
             "voxel_size": torch.tensor(self.voxel_size, dtype=torch.float64),
             "min_weight": torch.tensor(self.config.min_weight, dtype=torch.float64)}
 
-    def load_state_dict(self, sd: dict[str, Tensor]) -> None:
+    def load_state_dict(self, sd: dict[str, Shaped[Tensor, "..."]]) -> None:
         """Take the arrays of ``sd`` (from :meth:`state_dict`; kept, not copied)."""
         for k in self._NAMES:
             setattr(self, k, sd[k])
 
     @classmethod
-    def from_state_dict(cls, sd: dict[str, Tensor]) -> "SceneMap":
+    def from_state_dict(cls, sd: dict[str, Shaped[Tensor, "..."]]) -> "SceneMap":
         K = sd["sum_sh"].shape[1]
         deg = int(round(K ** 0.5)) - 1
         m = cls(SceneMapConfig(float(sd["voxel_size"]), float(sd["min_weight"])), deg,
