@@ -21,7 +21,7 @@ from typing import Literal
 import torch
 from torch import Tensor
 
-from gush3r.body.base import BodyParams
+from gush3r.body.base import BodyModel, BodyParams
 from gush3r.foundation.checkpoint import materialize, read_checkpoint
 from gush3r.foundation.config import Human3RConfig
 from gush3r.foundation.detection import TrackMemory, assign_ids, mhmr_to_image
@@ -118,7 +118,7 @@ class Human3R(Human3RNet):
     """
 
     def __init__(self, cfg: Human3RConfig, stream: StreamConfig | None = None,
-                 body_model=None) -> None:
+                 body_model: BodyModel | None = None) -> None:
         super().__init__(cfg)
         self.stream = stream or StreamConfig()
         # kept outside the module tree: its buffers are not part of Human3R's state dict
@@ -128,7 +128,8 @@ class Human3R(Human3RNet):
 
     # -- construction -------------------------------------------------------------------------
     @classmethod
-    def from_preset(cls, name: str, stream: StreamConfig | None = None, body_model=None,
+    def from_preset(cls, name: str, stream: StreamConfig | None = None,
+                    body_model: BodyModel | None = None,
                     seed: int | None = 0) -> "Human3R":
         """A model of a named layout with freshly initialised weights (see
         :mod:`gush3r.foundation.presets`)."""
@@ -147,7 +148,8 @@ class Human3R(Human3RNet):
 
     @classmethod
     def from_pretrained(cls, name: str = "tiny", stream: StreamConfig | None = None,
-                        body_model=None, *, map_location: str | torch.device = "cpu"
+                        body_model: BodyModel | None = None, *,
+                        map_location: str | torch.device = "cpu"
                         ) -> "Human3R":
         """The trained weights that ship with the package (no network access): ``"tiny"``
         (trained by gush3r on synthetic sequences, Anny body head; see docs/models.md).
@@ -166,7 +168,7 @@ class Human3R(Human3RNet):
 
     @classmethod
     def from_official(cls, path: str | os.PathLike, stream: StreamConfig | None = None,
-                      body_model=None, *, preset: str | None = None,
+                      body_model: BodyModel | None = None, *, preset: str | None = None,
                       map_location: str | torch.device = "cpu") -> "Human3R":
         """Load an official Human3R checkpoint (``.pth``) or our converted ``.safetensors``,
         every weight strictly (see :mod:`gush3r.foundation.checkpoint`).
@@ -191,7 +193,7 @@ class Human3R(Human3RNet):
             model.set_body_model(body_model)
         return model.eval()
 
-    def set_body_model(self, body_model) -> None:
+    def set_body_model(self, body_model: BodyModel) -> None:
         """Attach the body model that turns body-head outputs into meshes (not moved by
         ``.to()``: keep it on the model's device)."""
         layout = self.cfg.body
@@ -355,7 +357,7 @@ class Human3R(Human3RNet):
             vertices=verts)
 
     def body_params(self, rotations: Tensor, shape: Tensor, expression: Tensor,
-                    transl: Tensor, body_model=None) -> BodyParams:
+                    transl: Tensor, body_model: BodyModel | None = None) -> BodyParams:
         """Body-head outputs of K humans -> camera-frame :class:`BodyParams` of the body model
         (``body_model``, default this model's)."""
         body_model = body_model if body_model is not None else self.body_model
@@ -366,8 +368,8 @@ class Human3R(Human3RNet):
         return anny_params_from_head(body_model, rotations, shape, expression, transl)
 
 
-def anny_params_from_head(body_model, rotations: Tensor, shape: Tensor, expression: Tensor,
-                          head: Tensor) -> BodyParams:
+def anny_params_from_head(body_model: BodyModel, rotations: Tensor, shape: Tensor,
+                          expression: Tensor, head: Tensor) -> BodyParams:
     """Anny body-head outputs -> camera-frame :class:`BodyParams`: phenotypes clamped to
     ``[0, 1]``, and the root translation that puts the posed head joint at ``head``.
 
@@ -396,7 +398,7 @@ def shipped_pretrained() -> list[str]:
 
 
 def load_official(path: str | os.PathLike, *, stream: StreamConfig | None = None,
-                  body_model=None, preset: str | None = None,
+                  body_model: BodyModel | None = None, preset: str | None = None,
                   map_location: str | torch.device = "cpu") -> Human3R:
     """:meth:`Human3R.from_official` as a function: a :class:`Human3R` from an official ``.pth``
     or a converted ``.safetensors`` file, every weight loaded strictly."""

@@ -23,7 +23,7 @@ from dataclasses import dataclass, replace
 import torch
 from torch import Tensor
 
-from gush3r.body.base import BodyParams
+from gush3r.body.base import BodyModel, BodyParams
 from gush3r.data.sequence import Sequence
 from gush3r.data.transforms import crop_intrinsics
 from gush3r.foundation.preprocess import PreparedFrame, pad_to_square
@@ -60,7 +60,8 @@ class OraclePrior:
         valid_conf: confidence of pixels with valid depth.
     """
 
-    def __init__(self, sequence: Sequence, foundation, body_model, valid_conf: float = 10.0
+    def __init__(self, sequence: Sequence, foundation, body_model: BodyModel | None,
+                 valid_conf: float = 10.0
                  ) -> None:
         self.sequence = sequence
         self.foundation = foundation
@@ -71,7 +72,7 @@ class OraclePrior:
         return OracleState(self.foundation.init_state())
 
     def body_params(self, rotations: Tensor, shape: Tensor, expression: Tensor,
-                    transl: Tensor, body_model=None) -> BodyParams:
+                    transl: Tensor, body_model: BodyModel | None = None) -> BodyParams:
         """The foundation's conversion of body-head outputs (the oracle's own people already
         come with :class:`BodyParams`)."""
         return self.foundation.body_params(rotations, shape, expression, transl,

@@ -18,10 +18,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from gush3r.train.prior_data import ClipSpec, PriorClips
+
+if TYPE_CHECKING:
+    from gush3r.body.base import BodyModel
 
 __all__ = ["DecoderClipSpec", "DecoderClips"]
 
@@ -66,7 +70,8 @@ class DecoderClips(PriorClips):
     def __init__(self, root: str | Path | None, spec: DecoderClipSpec | None = None, *,
                  generate: int = 0, cache: str | Path | None = None, frames: int = 32,
                  size: tuple[int, int] = (256, 192), people: tuple[int, int] = (1, 3),
-                 seed: int = 0, body_model=None, need_people: int = 0) -> None:
+                 seed: int = 0, body_model: BodyModel | None = None, need_people: int = 0
+                 ) -> None:
         self.clip_spec = spec or DecoderClipSpec()
         base = ClipSpec(length=self.clip_spec.window, max_stride=1,
                         start_every=self.clip_spec.start_every)

@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 from dataclasses import replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import torch
 
@@ -21,6 +22,9 @@ from gush3r.train.decoder_data import DecoderClips, DecoderClipSpec
 from gush3r.train.decoder_task import DecoderTask, DecoderTaskConfig, task_model
 from gush3r.train.prior_data import collate_clips
 from gush3r.train.trainer import Trainer, in_run_folder
+
+if TYPE_CHECKING:
+    from gush3r.body.base import BodyModel
 
 __all__ = ["default_config", "export_decoders", "train_decoder", "validation_fn"]
 
@@ -69,7 +73,8 @@ def validation_fn(task: DecoderTask, samples: list[dict]):
 def train_decoder(out: str | Path, data: str | Path | None, cfg: TrainConfig, *,
                   val: str | Path | None = None, generate: int = 64, resume: bool = False,
                   device: str = "cpu", time_limit_s: float | None = None,
-                  stop_at: int | None = None, progress: bool = True, body_model=None,
+                  stop_at: int | None = None, progress: bool = True,
+                  body_model: BodyModel | None = None,
                   init: str | Path | None = None) -> Trainer:
     """Train (or continue training) the decoder ``cfg.task.decoder`` with the frozen prior
     ``cfg.task.prior``; returns the :class:`Trainer` after ``fit``.

@@ -25,6 +25,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -36,6 +37,9 @@ from gush3r.data.sequence import Sequence
 from gush3r.data.transforms import crop_intrinsics, resize_nearest, scale_intrinsics
 from gush3r.eval.model import NetworkCrop
 from gush3r.foundation.preprocess import prepare_frame
+
+if TYPE_CHECKING:
+    from gush3r.body.base import BodyModel
 
 __all__ = ["ClipSpec", "PriorClips", "clip_length_at", "clip_targets", "collate_clips"]
 
@@ -92,7 +96,7 @@ def _mask_to_square(mask: Tensor, box: tuple[int, int, int, int], res: int) -> T
     return out
 
 
-def _people(bodies, person_ids: list[int], body_model, K: Tensor, w2c: Tensor,
+def _people(bodies, person_ids: list[int], body_model: BodyModel, K: Tensor, w2c: Tensor,
             instance: Tensor, size, spec: ClipSpec) -> dict[str, Tensor]:
     """One frame's visible people (see the module docstring): ``bodies`` its
     :class:`~gush3r.data.sequence.FrameBody` list, ``person_ids`` the sequence's."""
@@ -149,7 +153,8 @@ def _people(bodies, person_ids: list[int], body_model, K: Tensor, w2c: Tensor,
     }
 
 
-def clip_targets(seq: Sequence, frames: list[int], spec: ClipSpec, body_model) -> dict:
+def clip_targets(seq: Sequence, frames: list[int], spec: ClipSpec, body_model: BodyModel
+                 ) -> dict:
     """The network inputs and targets of ``frames`` of ``seq`` (see the module docstring).
 
     Returns a dict: ``img (T, 3, H, W)`` and ``img_mhmr (T, 3, R, R)`` in [-1, 1];
@@ -218,7 +223,7 @@ class PriorClips(Dataset):
     def __init__(self, root: str | Path | None, spec: ClipSpec | None = None, *,
                  generate: int = 0, cache: str | Path | None = None, frames: int = 32,
                  size: tuple[int, int] = (256, 192), people: tuple[int, int] = (1, 3),
-                 seed: int = 0, body_model=None) -> None:
+                 seed: int = 0, body_model: BodyModel | None = None) -> None:
         self.spec = spec or ClipSpec()
         self.seed = seed
         self._body = body_model
@@ -254,7 +259,7 @@ class PriorClips(Dataset):
     def __len__(self) -> int:
         return len(self.index)
 
-    def body_model(self):
+    def body_model(self) -> BodyModel:
         if self._body is None:
             from gush3r.body import AnnyBody
 

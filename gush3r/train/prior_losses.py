@@ -38,7 +38,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from gush3r.body.base import BodyParams
+from gush3r.body.base import BodyModel, BodyParams
 from gush3r.rotation import rotmat_to_quat
 
 __all__ = [
@@ -249,7 +249,7 @@ def _geodesic(a: Tensor, b: Tensor) -> Tensor:
     return torch.atan2(sin, cos)
 
 
-def body_losses(body_model, pred: BodyParams, gt: BodyParams, K: Tensor,
+def body_losses(body_model: BodyModel, pred: BodyParams, gt: BodyParams, K: Tensor,
                 image_size: tuple[int, int], *, min_depth: float = 1e-3,
                 max_error_px: float = math.inf) -> dict[str, Tensor]:
     """Losses of N matched people's camera-frame body parameters (batch N each).

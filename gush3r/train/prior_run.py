@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import torch
 
@@ -18,6 +19,9 @@ from gush3r.train.config import TrainConfig
 from gush3r.train.prior_data import ClipSpec, PriorClips, clip_targets, collate_clips
 from gush3r.train.prior_task import PriorLoss, PriorTask, PriorTaskConfig, depth_abs_rel
 from gush3r.train.trainer import Trainer, in_run_folder
+
+if TYPE_CHECKING:
+    from gush3r.body.base import BodyModel
 
 __all__ = ["default_config", "export_prior", "stream_metrics", "train_prior", "warm_start"]
 
@@ -40,7 +44,7 @@ def _spec(model, task: PriorTaskConfig) -> ClipSpec:
                     mhmr_res=c.mhmr_img_res, dino_patch=c.dino_patch)
 
 
-def stream_metrics(model, body_model, sequences: list, frames: int) -> dict[str, float]:
+def stream_metrics(model, body_model: BodyModel, sequences: list, frames: int) -> dict[str, float]:
     """The test protocol on validation sequences: the first ``frames`` frames of each
     streamed through ``model.step`` as inference does (its own detections, threshold and
     NMS), scored by :func:`gush3r.eval.protocols.video_depth` with the prior alone: depth
@@ -135,7 +139,8 @@ def warm_start(model, init: str) -> None:
 def train_prior(out: str | Path, data: str | Path | None, cfg: TrainConfig, *,
                 val: str | Path | None = None, generate: int = 64, resume: bool = False,
                 device: str = "cpu", time_limit_s: float | None = None,
-                stop_at: int | None = None, progress: bool = True, body_model=None,
+                stop_at: int | None = None, progress: bool = True,
+                body_model: BodyModel | None = None,
                 init: str | Path | None = None) -> Trainer:
     """Train (or continue training) the prior; returns the :class:`Trainer` after ``fit``.
 

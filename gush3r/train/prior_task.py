@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from gush3r.body.base import BodyParams
+from gush3r.body.base import BodyModel, BodyParams
 from gush3r.foundation.detection import Detections
 from gush3r.foundation.heads.activations import pose_to_c2w
 from gush3r.foundation.human3r import anny_params_from_head
@@ -123,7 +123,7 @@ class PriorTask(nn.Module):
         cfg: the task's settings.
     """
 
-    def __init__(self, model: nn.Module, body_model, cfg: PriorTaskConfig) -> None:
+    def __init__(self, model: nn.Module, body_model: BodyModel, cfg: PriorTaskConfig) -> None:
         super().__init__()
         if model.cfg.body.model != "anny":
             raise ValueError(f"the prior task trains Anny body heads; this layout's is "
