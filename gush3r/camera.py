@@ -28,6 +28,7 @@ __all__ = [
     "apply_sim3",
     "sim3_to_matrix",
     "umeyama_sim3",
+    "world_to_camera",
 ]
 
 ORTHONORMAL_ATOL = 1e-4
@@ -162,14 +163,9 @@ class Camera:
 
     @property
     def viewmat(self) -> Float[Tensor, "*C 4 4"]:
-        """World-to-camera ``(4, 4)`` or ``(C, 4, 4)``: ``[[R^T, -R^T t], [0, 0, 0, 1]]``."""
-        R = self.c2w[..., :3, :3]
-        t = self.c2w[..., :3, 3:]
-        Rt = R.transpose(-1, -2)
-        top = torch.cat([Rt, -(Rt @ t)], dim=-1)
-        bottom = torch.zeros_like(self.c2w[..., 3:, :])
-        bottom[..., 0, 3] = 1.0
-        return torch.cat([top, bottom], dim=-2)
+        """World-to-camera ``(4, 4)`` or ``(C, 4, 4)``: ``[[R^T, -R^T t], [0, 0, 0, 1]]``
+        (:func:`world_to_camera` of :attr:`c2w`)."""
+        return world_to_camera(self.c2w)
 
     @property
     def center(self) -> Float[Tensor, "*C 3"]:
@@ -365,6 +361,19 @@ class Camera:
         z = p[..., 2]
         uvw = p @ self.K.transpose(-1, -2)
         return uvw[..., :2] / z[..., None], z
+
+
+def world_to_camera(c2w: Float[Tensor, "*B 4 4"]) -> Float[Tensor, "*B 4 4"]:
+    """The inverse ``[[R^T, -R^T t], [0, 0, 0, 1]]`` of rigid camera-to-world poses
+    ``c2w = [[R, t], [0, 0, 0, 1]]`` (no check that ``R`` is a rotation; its dtype and device,
+    differentiable). :attr:`Camera.viewmat` is this of a camera's ``c2w``."""
+    R = c2w[..., :3, :3]
+    t = c2w[..., :3, 3:]
+    Rt = R.transpose(-1, -2)
+    top = torch.cat([Rt, -(Rt @ t)], dim=-1)
+    bottom = torch.zeros_like(c2w[..., 3:, :])
+    bottom[..., 0, 3] = 1.0
+    return torch.cat([top, bottom], dim=-2)
 
 
 def _raise_first(bad: Tensor, message: str, values: Tensor, batched: bool) -> None:

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from gush3r import Camera, Gaussians
-from gush3r.camera import apply_sim3, sim3_to_matrix, umeyama_sim3
+from gush3r.camera import apply_sim3, sim3_to_matrix, umeyama_sim3, world_to_camera
 from gush3r.rotation import normalize_quat, quat_to_rotmat
 
 
@@ -52,6 +52,32 @@ def test_viewmat_closed_form_matches_inverse():
     torch.testing.assert_close(cam.center, c2w[:, :3, 3])
     single = Camera(make_K(), c2w[2], 32, 32)
     torch.testing.assert_close(single.viewmat, torch.linalg.inv(c2w[2]), rtol=0, atol=1e-13)
+
+
+def test_world_to_camera_inverts_rigid_poses():
+    c2w = random_c2w(7, 11).reshape(7, 1, 4, 4).expand(7, 2, 4, 4)  # any leading axes
+    w2c = world_to_camera(c2w)
+    assert w2c.shape == (7, 2, 4, 4) and w2c.dtype == torch.float64
+    torch.testing.assert_close(w2c, torch.linalg.inv(c2w), rtol=0, atol=1e-13)
+    torch.testing.assert_close(w2c @ c2w, torch.eye(4, dtype=torch.float64).expand_as(c2w),
+                               rtol=0, atol=1e-13)
+    # a world point lands at R^T (x - t) in the camera
+    x = torch.randn(3, generator=torch.Generator().manual_seed(3), dtype=torch.float64)
+    R, t = c2w[0, 0, :3, :3], c2w[0, 0, :3, 3]
+    torch.testing.assert_close(w2c[0, 0, :3, :3] @ x + w2c[0, 0, :3, 3], R.T @ (x - t),
+                               rtol=0, atol=1e-13)
+    torch.testing.assert_close(world_to_camera(c2w[3, 0]), torch.linalg.inv(c2w[3, 0]),
+                               rtol=0, atol=1e-13)
+    back = world_to_camera(w2c)  # its own inverse: the rotation part exactly
+    assert torch.equal(back[..., :3, :3], c2w[..., :3, :3])
+    torch.testing.assert_close(back, c2w, rtol=0, atol=1e-13)
+    # Camera.viewmat is this function of the camera's pose, bit for bit
+    cam = Camera(make_K().expand(7, 3, 3), c2w[:, 0], 32, 32)
+    assert torch.equal(cam.viewmat, world_to_camera(c2w[:, 0]))
+    # differentiable
+    c = c2w[:2, 0].clone().requires_grad_(True)
+    world_to_camera(c)[..., :3, 3].sum().backward()
+    assert c.grad is not None and torch.isfinite(c.grad).all()
 
 
 def test_broadcast_unbatched_K_or_pose():
