@@ -24,7 +24,6 @@ import torch
 from torch import Tensor
 
 from gush3r.body.base import BodyModel, BodyParams
-from gush3r.camera import world_to_camera
 from gush3r.data.sequence import Sequence
 from gush3r.data.transforms import crop_intrinsics
 from gush3r.foundation.preprocess import PreparedFrame, pad_to_square
@@ -109,7 +108,7 @@ class OraclePrior:
         mask = fr.instance_mask[y0:y0 + H, x0:x0 + W]
         K = crop_intrinsics(fr.K.double(), x0, y0)
         world_from_seq = (state.world_from_seq if state.world_from_seq is not None
-                          else world_to_camera(fr.c2w.double()))
+                          else torch.linalg.inv(fr.c2w.double()))
         c2w = world_from_seq @ fr.c2w.double()
 
         img = (rgb.permute(2, 0, 1)[None] - 0.5) / 0.5
@@ -144,7 +143,7 @@ class OraclePrior:
         ids = list(self.sequence.meta.person_ids)
         bodies = [b for b in fr.bodies if b.visible]
         C = tokens.shape[-1]
-        w2c = world_to_camera(c2w)
+        w2c = torch.linalg.inv(c2w)
         rows = {"ids": [], "tok": [], "params": [], "verts": [], "transl": []}
         for b in bodies:
             slot = ids.index(b.person_id) + 1
