@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from gush3r.camera import Camera
+from gush3r.camera import Camera, world_to_camera
 from gush3r.data.transforms import resize_image
 from gush3r.io.image import depth_to_image
 from gush3r.io.video import VideoWriter
@@ -197,7 +197,7 @@ def scene_depth(rec: Reconstruction) -> float:
     if len(rec) == 0 or g.num == 0:
         return 2.0
     cam = rec.camera(0)
-    w2c = torch.linalg.inv(cam.c2w.double())
+    w2c = world_to_camera(cam.c2w.double())
     means = g.means.detach().double().cpu()[:200_000]
     z = (means @ w2c[:3, :3].T + w2c[:3, 3])[:, 2]
     z = z[z > 0.05]

@@ -24,6 +24,7 @@ import torch
 from torch import Tensor
 
 from gush3r.body.base import BodyModel, BodyParams
+from gush3r.camera import world_to_camera
 from gush3r.data.sequence import Sequence
 from gush3r.foundation.preprocess import NetworkCrop, PreparedFrame, pad_to_square
 from gush3r.foundation.prior import HumanPriors, PriorFrame
@@ -108,7 +109,7 @@ class OraclePrior:
         mask = fr.instance_mask[y0:y0 + H, x0:x0 + W]
         K = crop.intrinsics(fr.K.double())
         world_from_seq = (state.world_from_seq if state.world_from_seq is not None
-                          else torch.linalg.inv(fr.c2w.double()))
+                          else world_to_camera(fr.c2w.double()))
         c2w = world_from_seq @ fr.c2w.double()
 
         img = (rgb.permute(2, 0, 1)[None] - 0.5) / 0.5
@@ -143,7 +144,7 @@ class OraclePrior:
         ids = list(self.sequence.meta.person_ids)
         bodies = [b for b in fr.bodies if b.visible]
         C = tokens.shape[-1]
-        w2c = torch.linalg.inv(c2w)
+        w2c = world_to_camera(c2w)
         rows = {"ids": [], "tok": [], "params": [], "verts": [], "transl": []}
         for b in bodies:
             slot = ids.index(b.person_id) + 1

@@ -32,6 +32,7 @@ import torch
 from torch import Tensor
 from torch.utils.data import Dataset
 
+from gush3r.camera import world_to_camera
 from gush3r.data.open import open_dataset
 from gush3r.data.sequence import Sequence
 from gush3r.data.transforms import resize_nearest
@@ -176,7 +177,7 @@ def clip_targets(seq: Sequence, frames: list[int], spec: ClipSpec, body_model: B
         instance = crop.apply(fr.instance_mask)
         c2w = fr.c2w.double()
         if w_first is None:
-            w_first = torch.linalg.inv(c2w)
+            w_first = world_to_camera(c2w)
         rel = w_first @ c2w
         pts = _backproject(depth, K)
         out["img"].append(prep.img[0])
@@ -188,7 +189,7 @@ def clip_targets(seq: Sequence, frames: list[int], spec: ClipSpec, body_model: B
         out["K"].append(K.float())
         out["mask"].append(_mask_to_square(instance > 0, prep.mhmr_box, spec.mhmr_res))
         out["people"].append(_people(fr.bodies, seq.meta.person_ids, body_model, K,
-                                     torch.linalg.inv(c2w), instance, (H, W), spec))
+                                     world_to_camera(c2w), instance, (H, W), spec))
     clip = {k: (torch.stack(v) if k != "people" else v) for k, v in out.items()}
     clip["source"] = (str(seq.path), list(frames))
     return clip
