@@ -55,6 +55,7 @@ import gush3r.foundation.model as model_module  # noqa: E402
 from gush3r.allocator import keep_freed_memory  # noqa: E402
 from gush3r.foundation import Human3R, StreamConfig  # noqa: E402
 from gush3r.foundation.presets import PRESET_IMAGE_SIZE  # noqa: E402
+from gush3r.profiling import StageTimer  # noqa: E402
 
 SIZES = {"tiny": (192, 256)}
 DEFAULT_SIZE = (288, 512)
@@ -123,32 +124,19 @@ def count_flops(model: Human3R, frame, state) -> float:
     return float(fc.get_total_flops())
 
 
-class StageTimer:
-    """Wall time of the model's stages (wraps the bound methods of one model)."""
-
-    def __init__(self, model: Human3R, device: torch.device) -> None:
-        self.times: dict[str, float] = {}
-        self.device = device
-        model.encode = self._wrap("encoder", model.encode)
-        model.encode_human = self._wrap("DINOv2 branch", model.encode_human)
-        model.downstream_head.dense = self._wrap("dense heads", model.downstream_head.dense)
-        model.pose_retriever.write = self._wrap("pose memory", model.pose_retriever.write)
-        model.pose_retriever.read = self._wrap("pose memory", model.pose_retriever.read)
-        self._orig = model_module.run_decoders
-        model_module.run_decoders = self._wrap("decoders", self._orig)
-
-    def _wrap(self, name, fn):
-        def run(*a, **k):
-            sync(self.device)
-            t = time.perf_counter()
-            out = fn(*a, **k)
-            sync(self.device)
-            self.times[name] = self.times.get(name, 0.0) + time.perf_counter() - t
-            return out
-        return run
-
-    def restore(self) -> None:
-        model_module.run_decoders = self._orig
+def time_model_stages(model: Human3R, device: torch.device) -> StageTimer:
+    """A :class:`~gush3r.profiling.StageTimer` on the model's stages (its bound methods and
+    ``run_decoders`` of :mod:`gush3r.foundation.model`), synchronising a CUDA device around
+    each call and leaving the CUDA peak counter to the caller (``peak MB`` is over the
+    whole stream)."""
+    timer = StageTimer(cuda=device.type == "cuda", peak_memory=False)
+    timer.wrap(model, "encode", "encoder")
+    timer.wrap(model, "encode_human", "DINOv2 branch")
+    timer.wrap(model.downstream_head, "dense", "dense heads")
+    timer.wrap(model.pose_retriever, "write", "pose memory")
+    timer.wrap(model.pose_retriever, "read", "pose memory")
+    timer.wrap(model_module, "run_decoders", "decoders")
+    return timer
 
 
 class UpstreamStyle:
@@ -253,7 +241,7 @@ def bench_preset(name: str, args, device: torch.device, rate: float) -> dict:
                 up.restore()
             base_times += t2
         times += t1
-    timer = StageTimer(model, device)
+    timer = time_model_stages(model, device)
     sync(device)
     t = time.perf_counter()
     model.step(prepared[-1], state)

@@ -44,8 +44,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from foundation import current_rss_mb  # noqa: E402  (benchmarks/foundation.py)
 
 from gush3r.allocator import keep_freed_memory  # noqa: E402
-from gush3r.eval.protocols import StageTimer  # noqa: E402
+from gush3r.eval.speed import SPEED_STAGES, wrap_stream_stages  # noqa: E402
 from gush3r.gaussians import Gaussians  # noqa: E402
+from gush3r.profiling import StageTimer  # noqa: E402
 from gush3r.stream.scene_map import SceneMap, SceneMapConfig, voxel_keys  # noqa: E402
 
 
@@ -198,7 +199,7 @@ def main(argv=None) -> int:
                                  out=out_dir, save_every=args.save_every,
                                  body_model=body)
     st = StageTimer()
-    st.wrap_stream(rec)
+    wrap_stream_stages(st, rec)
     per_frame: list[dict[str, float]] = []
     marks = sorted({1, 5, args.frames // 4, args.frames // 2, args.frames})
     rows, merged, memory = [], [], []
@@ -231,7 +232,7 @@ def main(argv=None) -> int:
         naive_merge(voxels, g, c, args.voxel)
         base_t.append(time.perf_counter() - t)
     assert len(voxels) == len(m)
-    names = ["prior", "scene decoder", "filter+merge", "humans", "render", "total"]
+    names = list(SPEED_STAGES)
     med = {n: statistics.median(f.get(n, 0.0) for f in per_frame[1:] or per_frame) for n in names}
     print("\nper frame (median, s):")
     print("| " + " | ".join(names) + " | fps |")

@@ -4,7 +4,7 @@
 ``--every`` steps (means of the logged steps since the previous row) and a PNG of the input and
 held-out view PSNR (train, smoothed; validation points).
 
-``nvs``: the [eval] novel-view protocol (``gush3r.eval.protocols.nvs``) on test sequences for
+``nvs``: the [eval] novel-view protocol (``gush3r.eval.nvs.nvs``) on test sequences for
 rows ``LABEL=DECODERS[:oracle][:VIEWS]`` (a decoders file from ``gush3r train export``; the
 shipped tiny prior, or the oracle prior over the ground truth; input views per window), written
 to ``--out`` as JSON and markdown (input-view and held-out-view tables).
@@ -93,7 +93,7 @@ def nvs_rows(specs: list[str], test: Path, limit: int | None, out: Path) -> dict
     from gush3r.data.open import open_dataset
     from gush3r.eval.lpips import LPIPS
     from gush3r.eval.model import load_eval_model
-    from gush3r.eval.protocols import NVSConfig, nvs
+    from gush3r.eval.nvs import NVSConfig, nvs
     from gush3r.eval.report import nvs_table
 
     seqs = open_dataset(test, "synth")[:limit]

@@ -99,7 +99,7 @@ def curves(run: Path, every: int, png: Path | None) -> str:
 def evaluate(weights: Path, test: Path, frames: int | None) -> dict:
     from gush3r.data.open import open_dataset
     from gush3r.eval.model import load_eval_model
-    from gush3r.eval.protocols import video_depth
+    from gush3r.eval.video_depth import video_depth
 
     seqs = open_dataset(str(test), "synth")
     out = {"weights": str(weights), "sequences": len(seqs),
@@ -128,7 +128,7 @@ def detection_sweep(weights: Path, test: Path, frames: int | None, low: float = 
     from gush3r.data.open import open_dataset
     from gush3r.eval.model import load_eval_model
     from gush3r.eval.people import detection_metrics, head_radius
-    from gush3r.eval.protocols import _gt_people_in_camera
+    from gush3r.eval.video_depth import _gt_people_in_camera
 
     m = load_eval_model(str(weights))
     m.foundation.cfg = replace(m.foundation.cfg, det_threshold=low,

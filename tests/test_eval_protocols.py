@@ -14,18 +14,24 @@ from gush3r.camera import sim3_to_matrix
 from gush3r.decoders.scene import PixelGaussians, SceneGaussianDecoder
 from gush3r.eval.metrics import psnr
 from gush3r.eval.model import NetworkCrop, load_eval_model
-from gush3r.eval.protocols import (
-    NVSConfig,
-    StageTimer,
-    align_cameras,
-    input_frames,
-    nvs,
-    speed,
-    video_depth,
-    windows,
-)
+from gush3r.eval.nvs import NVSConfig, align_cameras, input_frames, nvs, windows
+from gush3r.eval.speed import speed
+from gush3r.eval.video_depth import video_depth
 from gush3r.rotation import quat_to_rotmat
 from gush3r.sh import SH_C0
+
+
+def test_the_former_protocols_module_re_exports_the_moved_names():
+    import gush3r.eval.nvs as nvs_module
+    import gush3r.eval.protocols as protocols
+    import gush3r.eval.speed as speed_module
+    import gush3r.eval.video_depth as video_depth_module
+    import gush3r.profiling as profiling
+
+    homes = {"StageTimer": profiling, "speed": speed_module, "SPEED_STAGES": speed_module,
+             "video_depth": video_depth_module}
+    for name in protocols.__all__:
+        assert getattr(protocols, name) is getattr(homes.get(name, nvs_module), name)
 
 
 def test_windows_and_input_frames_rule():
@@ -98,21 +104,6 @@ def test_network_crop_maps_ground_truth_into_network_pixels():
         crop.apply(depth[:10])
 
 
-def test_stage_timer_restores_wrapped_methods():
-    class Thing:
-        def go(self, x):
-            return x + 1
-
-    th = Thing()
-    st = StageTimer()
-    st.wrap(th, "go", "go")
-    with st.frame() as times:
-        assert th.go(1) == 2
-    assert set(times) == {"go", "total"} and times["total"] >= times["go"] >= 0
-    st.restore()
-    assert "go" not in th.__dict__ and th.go(2) == 3
-
-
 @pytest.fixture(scope="module")
 def synth(tmp_path_factory):
     pytest.importorskip("anny")
@@ -151,7 +142,7 @@ def oracle_model():
 
 
 def test_nvs_with_a_colour_copy_decoder(synth, oracle_model, monkeypatch):
-    import gush3r.eval.protocols as protocols
+    import gush3r.eval.nvs as nvs_module
 
     _, seq = synth
     r = nvs(oracle_model, [seq], NVSConfig(views=4, span=9, body="gt"))
@@ -175,7 +166,7 @@ def test_nvs_with_a_colour_copy_decoder(synth, oracle_model, monkeypatch):
     assert r["input"]["scene"]["psnr"] > 16 and r["input"]["scene"]["ssim"] > 0.65
     assert r["target"]["scene"]["psnr"] > 16 and r["target"]["scene"]["ssim"] > 0.65
     # ... and a camera alignment off by 5 degrees is seen
-    real = protocols.align_cameras
+    real = nvs_module.align_cameras
 
     def off(pred, gt):
         s, R, t = real(pred, gt)
@@ -185,10 +176,10 @@ def test_nvs_with_a_colour_copy_decoder(synth, oracle_model, monkeypatch):
         Rz[0, 1], Rz[1, 0] = -a.sin(), a.sin()
         return s, Rz @ R, t
 
-    monkeypatch.setattr(protocols, "align_cameras", off)
+    monkeypatch.setattr(nvs_module, "align_cameras", off)
     bad = nvs(oracle_model, [seq], NVSConfig(views=4, span=9, body="gt"))
     assert bad["target"]["scene"]["ssim"] < r["target"]["scene"]["ssim"] - 0.1
-    monkeypatch.setattr(protocols, "align_cameras", real)
+    monkeypatch.setattr(nvs_module, "align_cameras", real)
     # the oracle's bodies are the ground truth: both body settings give the same renders
     r2 = nvs(oracle_model, [seq], NVSConfig(views=4, span=9, body="prior"))
     assert abs(r2["target"]["human"]["psnr"] - r["target"]["human"]["psnr"]) < 1e-3

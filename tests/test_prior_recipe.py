@@ -218,7 +218,7 @@ def test_video_depth_scores_a_meaningful_confidence(synth, monkeypatch):
     """An oracle whose depth is wrong on a random third of the pixels, which it marks with a
     low confidence: the AUROC is 1, and keeping the confident two thirds drops the error."""
     from gush3r.eval.model import EvalModel, load_eval_model
-    from gush3r.eval.protocols import video_depth
+    from gush3r.eval.video_depth import video_depth
     from gush3r.stream import OraclePrior
 
     class NoisyOracle(OraclePrior):
@@ -266,7 +266,7 @@ def test_warm_start_loads_the_shipped_prior_exactly(body):
 def test_stream_metrics_score_the_inference_path(synth, body):
     """The validation's streaming scores are the test protocol's on the same frames."""
     from gush3r.eval.model import EvalModel
-    from gush3r.eval.protocols import video_depth
+    from gush3r.eval.video_depth import video_depth
     from gush3r.foundation import Human3R
     from gush3r.train.prior_run import stream_metrics
 

@@ -35,6 +35,7 @@ from gush3r import __version__
 from gush3r.data.video import FrameSource, open_frames
 from gush3r.io.outputs import is_inside
 from gush3r.precision import PRECISIONS
+from gush3r.profiling import StageTimer
 
 __all__ = ["ReconstructSettings", "estimate_bytes", "input_fingerprint", "open_source",
            "reconstruct"]
@@ -376,8 +377,6 @@ def _reconstruct(source, out: Path, settings: ReconstructSettings | None, *, res
             notes.append(str(w.message))
             log(f"note: {w.message}")
     load_s = time.perf_counter() - t0
-    from gush3r.eval.protocols import StageTimer
-
     timer = StageTimer()  # the seconds in the prior's step (summary.json's fps per stage)
     timer.wrap(model.foundation, "step", "prior")
     prior = model.foundation

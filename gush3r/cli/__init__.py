@@ -9,7 +9,8 @@ function a user can also call from Python.
 - ``gush3r convert SRC DST``: checkpoints to safetensors, PLY <-> .splat, a reconstruction's
   frames to one PLY each.
 - ``gush3r synth``: synthetic sequences (:func:`gush3r.data.synth.generate_sequences`).
-- ``gush3r eval nvs|depth|speed``: the paper's protocols (:mod:`gush3r.eval.protocols`).
+- ``gush3r eval nvs|depth|speed``: the paper's protocols (:mod:`gush3r.eval.nvs`,
+  :mod:`gush3r.eval.video_depth`, :mod:`gush3r.eval.speed`).
 - ``gush3r train prior|scene|human|export``: training (:mod:`gush3r.train`).
 - ``gush3r fetch lpips-vgg``: data gush3r does not ship.
 

@@ -1,4 +1,5 @@
-"""`gush3r eval`: the paper's protocols (over `gush3r.eval.protocols`)."""
+"""`gush3r eval`: the paper's protocols (over `gush3r.eval.nvs`, `gush3r.eval.video_depth` and
+`gush3r.eval.speed`)."""
 
 from __future__ import annotations
 
@@ -107,8 +108,10 @@ def evaluate(
     from gush3r import __version__
     from gush3r.data.open import open_dataset
     from gush3r.eval.model import load_eval_model
-    from gush3r.eval.protocols import NVSConfig, nvs, speed, video_depth
+    from gush3r.eval.nvs import NVSConfig, nvs
     from gush3r.eval.report import table
+    from gush3r.eval.speed import speed
+    from gush3r.eval.video_depth import video_depth
     from gush3r.io.atomic import atomic_write_bytes
     from gush3r.io.outputs import check_new_file, output_lock
 

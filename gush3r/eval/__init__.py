@@ -6,8 +6,10 @@ paper's protocols.
   protocol (one alignment per sequence, valid-pixel weighted dataset aggregate);
 - :mod:`gush3r.eval.trajectory`: ATE / RPE after sim(3) Umeyama alignment (CUT3R + evo);
 - :mod:`gush3r.eval.people`: detection by head matching, MPJPE / PVE / PA-MPJPE;
-- :mod:`gush3r.eval.protocols`: novel view synthesis, video depth, speed
-  (:mod:`gush3r.eval.model` builds what they evaluate).
+- the protocols, one module each: :mod:`gush3r.eval.nvs` (novel view synthesis),
+  :mod:`gush3r.eval.video_depth` (video depth, with the prior's cameras and people),
+  :mod:`gush3r.eval.speed` (per-stage time and memory); :mod:`gush3r.eval.model` builds what
+  they evaluate (:mod:`gush3r.eval.protocols` re-exports them for one release).
 """
 
 from gush3r.eval import depth, people, trajectory

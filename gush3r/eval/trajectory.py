@@ -156,11 +156,11 @@ def _aligned(
     P, Q = _pair(pred_c2w, gt_c2w, max(min_frames, 3 if align != "none" else 1))
     scale = 1.0
     if align != "none":
-        s, R, t = umeyama_sim3(P[:, :3, 3], Q[:, :3, 3], with_scale=align == "sim3")
+        s, R, t = align_trajectory(P, Q, with_scale=align == "sim3")
         if align == "sim3" and not float(s) > 1e-9:
             # a camera that does not move (in the ground truth or the prediction) has no
             # scale to fit: the rigid fit instead
-            s, R, t = umeyama_sim3(P[:, :3, 3], Q[:, :3, 3], with_scale=False)
+            s, R, t = align_trajectory(P, Q, with_scale=False)
         P = transform_poses(P, s, R, t)
         scale = float(s)
     return P, Q, scale

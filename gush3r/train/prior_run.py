@@ -43,11 +43,11 @@ def _spec(model, task: PriorTaskConfig) -> ClipSpec:
 def stream_metrics(model, body_model, sequences: list, frames: int) -> dict[str, float]:
     """The test protocol on validation sequences: the first ``frames`` frames of each
     streamed through ``model.step`` as inference does (its own detections, threshold and
-    NMS), scored by :func:`gush3r.eval.protocols.video_depth` with the prior alone: depth
+    NMS), scored by :func:`gush3r.eval.video_depth.video_depth` with the prior alone: depth
     AbsRel and δ<1.25 (one median scale per sequence, and metric), camera ATE, person
     recall / precision / MPJPE, and the confidence's AUROC against the depth error."""
     from gush3r.eval.model import EvalModel
-    from gush3r.eval.protocols import video_depth
+    from gush3r.eval.video_depth import video_depth
 
     m = EvalModel(model, None, None, body_model, name="validation")
     out: dict[str, float] = {}
