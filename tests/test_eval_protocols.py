@@ -62,10 +62,11 @@ def _random_poses(n: int, gen: torch.Generator, line: bool = False) -> torch.Ten
     return c2w
 
 
+@pytest.mark.parametrize("n", [2, 5])  # 2: the fewest input views a window has
 @pytest.mark.parametrize("line", [False, True])
-def test_align_cameras_recovers_a_similarity(line):
+def test_align_cameras_recovers_a_similarity(line, n):
     g = torch.Generator().manual_seed(4 + line)
-    pred = _random_poses(5, g, line)
+    pred = _random_poses(n, g, line)
     q = torch.randn(4, generator=g, dtype=torch.float64)
     R = quat_to_rotmat(q / q.norm())
     s, t = 1.7, torch.randn(3, generator=g, dtype=torch.float64)
@@ -76,6 +77,44 @@ def test_align_cameras_recovers_a_similarity(line):
     assert abs(s2 - s) < 1e-9
     torch.testing.assert_close(R2, R, atol=1e-9, rtol=0)
     torch.testing.assert_close(t2, t, atol=1e-9, rtol=0)
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_align_cameras_rotation_is_the_chordal_mean(seed):
+    # cameras a noisy similarity apart (orientations off by ~30 degrees each, centres by
+    # 0.3): R maximises trace(R^T sum_i R_gt,i R_pred,i^T) over rotations, and s, t are the
+    # least-squares fit of the centres given R
+    g = torch.Generator().manual_seed(seed)
+    pred = _random_poses(6, g)
+    q = torch.randn(4, generator=g, dtype=torch.float64)
+    Rw = quat_to_rotmat(q / q.norm())
+    dq = torch.cat([torch.ones(6, 1, dtype=torch.float64),
+                    0.25 * torch.randn(6, 3, generator=g, dtype=torch.float64)], -1)
+    gt = pred.clone()
+    gt[:, :3, :3] = quat_to_rotmat(dq / dq.norm(dim=-1, keepdim=True)) @ Rw @ pred[:, :3, :3]
+    gt[:, :3, 3] = 1.3 * pred[:, :3, 3] @ Rw.T + 0.3 * torch.randn(6, 3, generator=g,
+                                                                  dtype=torch.float64)
+    s, R, t = align_cameras(pred, gt)
+    assert 0.5 < s < 3 and float((R - Rw).abs().max()) > 1e-3  # a fit, not the truth
+    M = (gt[:, :3, :3] @ pred[:, :3, :3].transpose(1, 2)).sum(0)
+    torch.testing.assert_close(R.T @ R, torch.eye(3, dtype=torch.float64), atol=1e-12, rtol=0)
+    assert abs(float(torch.linalg.det(R)) - 1) < 1e-12
+    best = float((R * M).sum())
+    for _ in range(200):
+        w = 0.05 * torch.randn(3, generator=g, dtype=torch.float64)
+        q = torch.cat([torch.ones(1, dtype=torch.float64), w / 2])
+        Q = quat_to_rotmat(q / q.norm()) @ R
+        assert float((Q * M).sum()) <= best + 1e-12
+    cp, cg = pred[:, :3, 3] @ R.T, gt[:, :3, 3]
+
+    def loss(scale, shift):
+        return float(((scale * cp + shift - cg) ** 2).sum())
+
+    for ds in (1e-4, -1e-4):
+        assert loss(s, t) <= loss(s + ds, t)
+    for _ in range(20):
+        assert loss(s, t) <= loss(s, t + 1e-4 * torch.randn(3, generator=g,
+                                                           dtype=torch.float64))
 
 
 def test_align_cameras_static_camera_keeps_unit_scale():
