@@ -4,7 +4,7 @@
 ``--every`` steps (means of the logged steps since the previous row) and a PNG of the input and
 held-out view PSNR (train, smoothed; validation points).
 
-``nvs``: the [eval] novel-view protocol (``gush3r.eval.protocols.nvs``) on test sequences for
+``nvs``: the [eval] novel-view protocol (``gush3r.eval.nvs.nvs``) on test sequences for
 rows ``LABEL=DECODERS[:oracle][:VIEWS]`` (a decoders file from ``gush3r train export``; the
 shipped tiny prior, or the oracle prior over the ground truth; input views per window), written
 to ``--out`` as JSON and markdown (input-view and held-out-view tables).
@@ -92,9 +92,9 @@ def nvs_rows(specs: list[str], test: Path, limit: int | None, out: Path) -> dict
 
     from gush3r.data.open import open_dataset
     from gush3r.eval.lpips import LPIPS
-    from gush3r.eval.model import load_eval_model
-    from gush3r.eval.protocols import NVSConfig, nvs
+    from gush3r.eval.nvs import NVSConfig, nvs
     from gush3r.eval.report import nvs_table
+    from gush3r.stream.model import load_model
 
     seqs = open_dataset(test, "synth")[:limit]
     lp = LPIPS("alex")
@@ -102,7 +102,7 @@ def nvs_rows(specs: list[str], test: Path, limit: int | None, out: Path) -> dict
     for spec in specs:
         label, path, oracle, views = _row(spec)
         t0 = time.perf_counter()
-        m = load_eval_model("tiny", oracle=oracle, decoders=path)
+        m = load_model(oracle=oracle, decoders=path)
         m.name = label
         with torch.no_grad():
             r = nvs(m, seqs, NVSConfig(views=views), lpips=lp)

@@ -98,14 +98,14 @@ def curves(run: Path, every: int, png: Path | None) -> str:
 
 def evaluate(weights: Path, test: Path, frames: int | None) -> dict:
     from gush3r.data.open import open_dataset
-    from gush3r.eval.model import load_eval_model
-    from gush3r.eval.protocols import video_depth
+    from gush3r.eval.video_depth import video_depth
+    from gush3r.stream.model import load_model
 
     seqs = open_dataset(str(test), "synth")
     out = {"weights": str(weights), "sequences": len(seqs),
            "people_per_sequence": sum(s.meta.num_people for s in seqs) / len(seqs)}
     for align in ("median", "metric"):
-        m = load_eval_model(str(weights))
+        m = load_model(prior=str(weights))
         t0 = time.perf_counter()
         r = video_depth(m, seqs, align=align, max_frames=frames, render=False)
         out[align] = {"depth": r["prior"], "camera": r["camera"], "people": r.get("people"),
@@ -126,11 +126,11 @@ def detection_sweep(weights: Path, test: Path, frames: int | None, low: float = 
     import torch
 
     from gush3r.data.open import open_dataset
-    from gush3r.eval.model import load_eval_model
     from gush3r.eval.people import detection_metrics, head_radius
-    from gush3r.eval.protocols import _gt_people_in_camera
+    from gush3r.eval.video_depth import _gt_people_in_camera
+    from gush3r.stream.model import load_model
 
-    m = load_eval_model(str(weights))
+    m = load_model(prior=str(weights))
     m.foundation.cfg = replace(m.foundation.cfg, det_threshold=low,
                                nms_kernel=nms_kernel or m.foundation.cfg.nms_kernel)
     preds, gts, radii = [], [], []

@@ -13,19 +13,27 @@ import torch
 from gush3r.camera import sim3_to_matrix
 from gush3r.decoders.scene import PixelGaussians, SceneGaussianDecoder
 from gush3r.eval.metrics import psnr
-from gush3r.eval.model import NetworkCrop, load_eval_model
-from gush3r.eval.protocols import (
-    NVSConfig,
-    StageTimer,
-    align_cameras,
-    input_frames,
-    nvs,
-    speed,
-    video_depth,
-    windows,
-)
+from gush3r.eval.nvs import NVSConfig, align_cameras, input_frames, nvs, windows
+from gush3r.eval.speed import speed
+from gush3r.eval.video_depth import video_depth
+from gush3r.foundation.preprocess import NetworkCrop
 from gush3r.rotation import quat_to_rotmat
 from gush3r.sh import SH_C0
+from gush3r.stream.model import load_model
+from gush3r.stream.reconstructor import StreamingReconstructor
+
+
+def test_the_former_protocols_module_re_exports_the_moved_names():
+    import gush3r.eval.nvs as nvs_module
+    import gush3r.eval.protocols as protocols
+    import gush3r.eval.speed as speed_module
+    import gush3r.eval.video_depth as video_depth_module
+    import gush3r.profiling as profiling
+
+    homes = {"StageTimer": profiling, "speed": speed_module, "SPEED_STAGES": speed_module,
+             "video_depth": video_depth_module}
+    for name in protocols.__all__:
+        assert getattr(protocols, name) is getattr(homes.get(name, nvs_module), name)
 
 
 def test_windows_and_input_frames_rule():
@@ -56,10 +64,11 @@ def _random_poses(n: int, gen: torch.Generator, line: bool = False) -> torch.Ten
     return c2w
 
 
+@pytest.mark.parametrize("n", [2, 5])  # 2: the fewest input views a window has
 @pytest.mark.parametrize("line", [False, True])
-def test_align_cameras_recovers_a_similarity(line):
+def test_align_cameras_recovers_a_similarity(line, n):
     g = torch.Generator().manual_seed(4 + line)
-    pred = _random_poses(5, g, line)
+    pred = _random_poses(n, g, line)
     q = torch.randn(4, generator=g, dtype=torch.float64)
     R = quat_to_rotmat(q / q.norm())
     s, t = 1.7, torch.randn(3, generator=g, dtype=torch.float64)
@@ -70,6 +79,44 @@ def test_align_cameras_recovers_a_similarity(line):
     assert abs(s2 - s) < 1e-9
     torch.testing.assert_close(R2, R, atol=1e-9, rtol=0)
     torch.testing.assert_close(t2, t, atol=1e-9, rtol=0)
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_align_cameras_rotation_is_the_chordal_mean(seed):
+    # cameras a noisy similarity apart (orientations off by ~30 degrees each, centres by
+    # 0.3): R maximises trace(R^T sum_i R_gt,i R_pred,i^T) over rotations, and s, t are the
+    # least-squares fit of the centres given R
+    g = torch.Generator().manual_seed(seed)
+    pred = _random_poses(6, g)
+    q = torch.randn(4, generator=g, dtype=torch.float64)
+    Rw = quat_to_rotmat(q / q.norm())
+    dq = torch.cat([torch.ones(6, 1, dtype=torch.float64),
+                    0.25 * torch.randn(6, 3, generator=g, dtype=torch.float64)], -1)
+    gt = pred.clone()
+    gt[:, :3, :3] = quat_to_rotmat(dq / dq.norm(dim=-1, keepdim=True)) @ Rw @ pred[:, :3, :3]
+    gt[:, :3, 3] = 1.3 * pred[:, :3, 3] @ Rw.T + 0.3 * torch.randn(6, 3, generator=g,
+                                                                  dtype=torch.float64)
+    s, R, t = align_cameras(pred, gt)
+    assert 0.5 < s < 3 and float((R - Rw).abs().max()) > 1e-3  # a fit, not the truth
+    M = (gt[:, :3, :3] @ pred[:, :3, :3].transpose(1, 2)).sum(0)
+    torch.testing.assert_close(R.T @ R, torch.eye(3, dtype=torch.float64), atol=1e-12, rtol=0)
+    assert abs(float(torch.linalg.det(R)) - 1) < 1e-12
+    best = float((R * M).sum())
+    for _ in range(200):
+        w = 0.05 * torch.randn(3, generator=g, dtype=torch.float64)
+        q = torch.cat([torch.ones(1, dtype=torch.float64), w / 2])
+        Q = quat_to_rotmat(q / q.norm()) @ R
+        assert float((Q * M).sum()) <= best + 1e-12
+    cp, cg = pred[:, :3, 3] @ R.T, gt[:, :3, 3]
+
+    def loss(scale, shift):
+        return float(((scale * cp + shift - cg) ** 2).sum())
+
+    for ds in (1e-4, -1e-4):
+        assert loss(s, t) <= loss(s + ds, t)
+    for _ in range(20):
+        assert loss(s, t) <= loss(s, t + 1e-4 * torch.randn(3, generator=g,
+                                                           dtype=torch.float64))
 
 
 def test_align_cameras_static_camera_keeps_unit_scale():
@@ -96,21 +143,6 @@ def test_network_crop_maps_ground_truth_into_network_pixels():
     assert out[5, 7] == depth[2 * (5 + 3) + 1, 2 * (7 + 4) + 1]
     with pytest.raises(ValueError, match="expected"):
         crop.apply(depth[:10])
-
-
-def test_stage_timer_restores_wrapped_methods():
-    class Thing:
-        def go(self, x):
-            return x + 1
-
-    th = Thing()
-    st = StageTimer()
-    st.wrap(th, "go", "go")
-    with st.frame() as times:
-        assert th.go(1) == 2
-    assert set(times) == {"go", "total"} and times["total"] >= times["go"] >= 0
-    st.restore()
-    assert "go" not in th.__dict__ and th.go(2) == 3
 
 
 @pytest.fixture(scope="module")
@@ -145,13 +177,13 @@ class ColourCopyDecoder(SceneGaussianDecoder):
 
 @pytest.fixture(scope="module")
 def oracle_model():
-    m = load_eval_model("tiny", oracle=True, image_size=96)
+    m = load_model(oracle=True, image_size=96)
     m.scene_decoder = ColourCopyDecoder(m.scene_decoder.cfg)
     return m
 
 
 def test_nvs_with_a_colour_copy_decoder(synth, oracle_model, monkeypatch):
-    import gush3r.eval.protocols as protocols
+    import gush3r.eval.nvs as nvs_module
 
     _, seq = synth
     r = nvs(oracle_model, [seq], NVSConfig(views=4, span=9, body="gt"))
@@ -164,7 +196,7 @@ def test_nvs_with_a_colour_copy_decoder(synth, oracle_model, monkeypatch):
             assert all(v == v for v in r[kind][region].values())  # no NaN
     # the ground-truth camera after alignment renders what the reconstructor renders from its
     # own camera (an independent stream of the same frames)
-    rec = oracle_model.reconstructor(oracle_model.prior(seq))
+    rec = StreamingReconstructor.from_model(oracle_model, oracle_model.prior_for(seq))
     cams = [rec.step(i).camera for i in w["inputs"]]
     for t, (i, row) in enumerate(zip(w["inputs"], w["frames"]["input"], strict=True)):
         out = rec.render(cams[t], t, background=torch.zeros(3))
@@ -175,7 +207,7 @@ def test_nvs_with_a_colour_copy_decoder(synth, oracle_model, monkeypatch):
     assert r["input"]["scene"]["psnr"] > 16 and r["input"]["scene"]["ssim"] > 0.65
     assert r["target"]["scene"]["psnr"] > 16 and r["target"]["scene"]["ssim"] > 0.65
     # ... and a camera alignment off by 5 degrees is seen
-    real = protocols.align_cameras
+    real = nvs_module.align_cameras
 
     def off(pred, gt):
         s, R, t = real(pred, gt)
@@ -185,10 +217,10 @@ def test_nvs_with_a_colour_copy_decoder(synth, oracle_model, monkeypatch):
         Rz[0, 1], Rz[1, 0] = -a.sin(), a.sin()
         return s, Rz @ R, t
 
-    monkeypatch.setattr(protocols, "align_cameras", off)
+    monkeypatch.setattr(nvs_module, "align_cameras", off)
     bad = nvs(oracle_model, [seq], NVSConfig(views=4, span=9, body="gt"))
     assert bad["target"]["scene"]["ssim"] < r["target"]["scene"]["ssim"] - 0.1
-    monkeypatch.setattr(protocols, "align_cameras", real)
+    monkeypatch.setattr(nvs_module, "align_cameras", real)
     # the oracle's bodies are the ground truth: both body settings give the same renders
     r2 = nvs(oracle_model, [seq], NVSConfig(views=4, span=9, body="prior"))
     assert abs(r2["target"]["human"]["psnr"] - r["target"]["human"]["psnr"]) < 1e-3
@@ -196,7 +228,7 @@ def test_nvs_with_a_colour_copy_decoder(synth, oracle_model, monkeypatch):
 
 def test_nvs_with_the_model_prior_runs(synth):
     _, seq = synth
-    m = load_eval_model("tiny", oracle=False, image_size=96)
+    m = load_model(image_size=96)
     r = nvs(m, [seq], NVSConfig(views=3, span=6, body="prior"))
     assert r["target"]["full"]["frames"] == 3
     assert 0 < r["target"]["full"]["psnr"] < 60 and 0 <= r["target"]["full"]["lpips"] <= 2
@@ -232,14 +264,14 @@ def _head_oracle_class():
 
 
 def test_video_depth_people_and_camera_metrics(synth, monkeypatch):
-    from gush3r.eval.model import EvalModel
+    from gush3r.stream.model import Gush3rModel
 
     _, seq = synth
-    m = load_eval_model("tiny", oracle=True, image_size=96)
+    m = load_model(oracle=True, image_size=96)
     m.oracle = False  # score the people as if they came from a model
     head_oracle = _head_oracle_class()
-    monkeypatch.setattr(EvalModel, "prior",
-                        lambda self, s: head_oracle(s, self.foundation, self.body_model))
+    monkeypatch.setattr(Gush3rModel, "prior_for",
+                        lambda self, s: head_oracle(s, self.prior, self.body_model))
     r = video_depth(m, [seq], align="metric", max_frames=4)
     people = r["people"]
     assert people["recall"] == 1.0 and people["precision"] == 1.0 and people["fn"] == 0
@@ -250,7 +282,7 @@ def test_video_depth_people_and_camera_metrics(synth, monkeypatch):
 
 def test_video_depth_untrained_model_reports_instead_of_crashing(synth):
     _, seq = synth
-    m = load_eval_model("tiny", oracle=False, image_size=96, pretrained=False)
+    m = load_model(image_size=96, pretrained=False)
     r = video_depth(m, [seq], align="median", max_frames=3)
     assert r["settings"]["max_frames"] == 3
     assert "failed_sequences" in r["prior"]
@@ -260,7 +292,7 @@ def test_video_depth_untrained_model_reports_instead_of_crashing(synth):
 
 def test_video_depth_prior_only_scores_the_same_prior(synth):
     _, seq = synth
-    m = load_eval_model("tiny", oracle=False, image_size=96, pretrained=False)
+    m = load_model(image_size=96, pretrained=False)
     full = video_depth(m, [seq], align="metric", max_frames=3)
     alone = video_depth(m, [seq], align="metric", max_frames=3, render=False)
     assert "render" not in alone and "render" in full
@@ -327,17 +359,17 @@ def test_oracle_prior_without_depth_is_refused(tmp_path):
         for _ in range(2):
             w.add_frame(rng.integers(0, 256, (48, 64, 3), dtype=np.uint8), np.zeros((48, 64)),
                         np.zeros((48, 64), dtype=np.int64), K, np.eye(4))
-    m = load_eval_model("tiny", oracle=True, image_size=64)
+    m = load_model(oracle=True, image_size=64)
     with pytest.raises(ValueError, match="needs ground-truth depth"):
         m.prior(Sequence(tmp_path / "nodepth"))
 
 
 def test_oracle_prior_with_another_body_model_is_refused(synth, monkeypatch):
     _, seq = synth
-    m = load_eval_model("tiny", oracle=True, image_size=64)
+    m = load_model(oracle=True, image_size=64)
     monkeypatch.setattr(seq.meta, "body_model", "smpl")
     with pytest.raises(ValueError, match="'smpl', with the model's body model, 'anny'"):
-        m.prior(seq)
+        m.prior_for(seq)
 
 
 def test_align_cameras_ignores_the_jitter_of_a_still_camera():

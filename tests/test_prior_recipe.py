@@ -217,7 +217,7 @@ def synth(tmp_path_factory):
 def test_video_depth_scores_a_meaningful_confidence(synth, monkeypatch):
     """An oracle whose depth is wrong on a random third of the pixels, which it marks with a
     low confidence: the AUROC is 1, and keeping the confident two thirds drops the error."""
-    from gush3r.eval.protocols import video_depth
+    from gush3r.eval.video_depth import video_depth
     from gush3r.stream import OraclePrior
     from gush3r.stream.model import Gush3rModel, load_model
 
@@ -265,9 +265,10 @@ def test_warm_start_loads_the_shipped_prior_exactly(body):
 
 def test_stream_metrics_score_the_inference_path(synth, body):
     """The validation's streaming scores are the test protocol's on the same frames."""
-    from gush3r.eval.protocols import video_depth
+    from gush3r.eval.video_depth import video_depth
     from gush3r.foundation import Human3R
     from gush3r.stream.model import Gush3rModel
+    from gush3r.stream.reconstructor import StreamingReconstructor
     from gush3r.train.prior_run import stream_metrics
 
     net = Human3R.from_pretrained("tiny", body_model=body).eval()
@@ -283,7 +284,7 @@ def test_stream_metrics_score_the_inference_path(synth, body):
     assert set(got) >= {"abs_rel_metric", "delta_median", "delta_metric", "precision",
                         "mpjpe"}
     with pytest.raises(ValueError, match="no decoders"):
-        Gush3rModel(net, None, None, body).reconstructor(net)
+        StreamingReconstructor.from_model(Gush3rModel(net, None, None, body), net)
 
 
 def test_train_prior_warm_start_is_recorded_and_resumes(tmp_path, synth):

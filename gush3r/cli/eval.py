@@ -1,4 +1,5 @@
-"""`gush3r eval`: the paper's protocols (over `gush3r.eval.protocols`)."""
+"""`gush3r eval`: the paper's protocols (over `gush3r.eval.nvs`, `gush3r.eval.video_depth` and
+`gush3r.eval.speed`)."""
 
 from __future__ import annotations
 
@@ -106,11 +107,13 @@ def evaluate(
 
     from gush3r import __version__
     from gush3r.data.open import open_dataset
-    from gush3r.eval.model import load_eval_model
-    from gush3r.eval.protocols import NVSConfig, nvs, speed, video_depth
+    from gush3r.eval.nvs import NVSConfig, nvs
     from gush3r.eval.report import table
+    from gush3r.eval.speed import speed
+    from gush3r.eval.video_depth import video_depth
     from gush3r.io.atomic import atomic_write_bytes
     from gush3r.io.outputs import check_new_file, output_lock
+    from gush3r.stream.model import ModelSpec, load_model
 
     out_path = Path(out)
     if out_path.is_dir():
@@ -133,11 +136,11 @@ def evaluate(
         rows = []
         t0 = time.perf_counter()
         for oracle in oracles:
-            m = load_eval_model(model, oracle=oracle, body=BodyModelName(body_model).value,
-                                smplx=smplx, device=Device(device).value, seed=seed,
-                                image_size=image_size, pretrained=not random_weights,
-                                precision=Precision(precision).value,
-                                decoders=decoders)
+            m = load_model(ModelSpec(prior=model, oracle=oracle,
+                                     body_model_name=BodyModelName(body_model).value,
+                                     smplx=smplx, device=Device(device).value, seed=seed,
+                                     image_size=image_size, pretrained=not random_weights,
+                                     precision=Precision(precision).value, decoders=decoders))
             bar = tqdm(seqs, desc=f"{proto}: {m.name}", unit="seq")
             if proto == "nvs":
                 rows.append(nvs(m, bar, cfg, progress=bar.write))

@@ -9,8 +9,10 @@ the model's tokens). :meth:`StreamingReconstructor.from_pretrained
 training and the benchmarks all call it, so a model means the same thing everywhere.
 
 :class:`Gush3rModel` is what it returns: the parts, and what a run needs of them (the prior
-for a sequence, the frame decoder, a fresh reconstructor, the prior's input for a dataset
-frame and the crop the network sees).
+for a sequence, the frame decoder, the prior's input for a dataset frame and the crop the
+network sees); :meth:`StreamingReconstructor.from_model
+<gush3r.stream.StreamingReconstructor.from_model>` streams with it (the reconstructor sits
+above this module: it holds a stream's state, this the model's parts).
 """
 
 from __future__ import annotations
@@ -34,7 +36,6 @@ from gush3r.precision import check_precision
 from gush3r.stream.config import ReconstructorConfig, reconstructor_config_from_dict
 from gush3r.stream.decode import FrameDecoder
 from gush3r.stream.oracle import OraclePrior
-from gush3r.stream.reconstructor import StreamingReconstructor
 
 __all__ = ["BODY_MODEL_NAMES", "DECODERS_FRESH", "DECODERS_SHIPPED", "Gush3rModel", "ModelSpec",
            "load_body_model", "load_model"]
@@ -143,7 +144,9 @@ class Gush3rModel:
                              f"and this sequence has none (use the model's prior)")
         return OraclePrior(sequence, self.prior, self.body_model)
 
-    def _decoders(self) -> tuple[SceneGaussianDecoder, HumanGaussianDecoder]:
+    def decoders(self) -> tuple[SceneGaussianDecoder, HumanGaussianDecoder]:
+        """``(scene_decoder, human_decoder)``; a prior-only model has none (an error naming
+        the model)."""
         if self.scene_decoder is None or self.human_decoder is None:
             raise ValueError(f"{self.name}: a prior-only model has no decoders to reconstruct "
                              "with (evaluate it with render=False)")
@@ -151,19 +154,9 @@ class Gush3rModel:
 
     def frame_decoder(self) -> FrameDecoder:
         """The per-frame decode over this model's decoders (their parameters, not copies)."""
-        sd, hd = self._decoders()
+        sd, hd = self.decoders()
         return FrameDecoder(sd, hd, self.body_model, self.config,
                             body_params=self.prior.body_params)
-
-    def reconstructor(self, prior: Prior | None = None, *,
-                      config: ReconstructorConfig | None = None, **kw
-                      ) -> StreamingReconstructor:
-        """A fresh reconstructor over ``prior`` (default: the model's own prior) with this
-        model's settings (or ``config``); keyword arguments go to
-        :class:`~gush3r.stream.StreamingReconstructor` (``out=``, ``save_every=``, ...)."""
-        sd, hd = self._decoders()
-        return StreamingReconstructor(self.prior if prior is None else prior, sd, hd,
-                                      config or self.config, body_model=self.body_model, **kw)
 
     def prior_input(self, prior: Prior, sequence, i: int, rgb: Tensor | None = None
                     ) -> tuple[object, NetworkCrop]:

@@ -43,6 +43,7 @@ from gush3r.io.outputs import HeldLock
 from gush3r.io.state import load_state, state_files
 from gush3r.stream.config import ReconstructorConfig, reconstructor_config_from_dict
 from gush3r.stream.decode import DecodedFrame, FrameDecoder
+from gush3r.stream.model import DECODERS_SHIPPED, Gush3rModel, ModelSpec, load_model
 from gush3r.stream.reconstruction import (
     FrameHuman,
     Reconstruction,
@@ -172,6 +173,21 @@ class StreamingReconstructor:
         self.close()
 
     @classmethod
+    def from_model(cls, model: Gush3rModel, prior: Prior | None = None, *,
+                   config: ReconstructorConfig | None = None, **kw) -> StreamingReconstructor:
+        """A fresh reconstructor with an assembled model's decoders, body model and settings
+        (or ``config``), over ``prior`` (default: the model's own prior; an evaluation passes
+        :meth:`Gush3rModel.prior_for <gush3r.stream.model.Gush3rModel.prior_for>`'s).
+        Keyword arguments go to the constructor (``out=``, ``save_every=``, ...).
+
+        Raises:
+            ValueError: a prior-only model (no decoders).
+        """
+        sd, hd = model.decoders()
+        return cls(model.prior if prior is None else prior, sd, hd, config or model.config,
+                   body_model=model.body_model, **kw)
+
+    @classmethod
     def from_pretrained(cls, name: str = "tiny", *, device: str | torch.device = "cpu",
                         config: ReconstructorConfig | None = None, decoders: str | None = None,
                         **kw) -> StreamingReconstructor:
@@ -187,16 +203,15 @@ class StreamingReconstructor:
             ValueError: a name with no shipped prior or decoders.
         """
         from gush3r.foundation.human3r import pretrained_path, shipped_pretrained
-        from gush3r.stream.model import ModelSpec, load_model
 
         if not pretrained_path(name).is_file():
             raise ValueError(f"no shipped weights for {name!r}; shipped: "
                              f"{shipped_pretrained() or 'none'}; the released Human3R "
                              "checkpoints load with gush3r.stream.model.load_model("
                              "prior=PATH, decoders=...)")
-        model = load_model(ModelSpec(prior=name, decoders=decoders or "shipped",
+        model = load_model(ModelSpec(prior=name, decoders=decoders or DECODERS_SHIPPED,
                                      device=str(device)))
-        return model.reconstructor(config=config, **kw)
+        return cls.from_model(model, config=config, **kw)
 
     @property
     def config(self) -> ReconstructorConfig:
