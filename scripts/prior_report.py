@@ -23,7 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 CURVE_TERMS = ("loss", "self", "world", "self_metric", "pose", "rgb", "score", "mask",
                "joints_cam", "head", "rotation")
-#: the validation's streamed test protocol (gush3r.train.prior_run.stream_metrics)
+#: the validation's streamed test protocol (gush3r.eval.video_depth.prior_stream_scores)
 VAL_TERMS = ("stream_abs_rel_median", "stream_abs_rel_metric", "stream_ate", "stream_recall",
              "stream_precision", "stream_mpjpe", "stream_conf_auroc")
 VAL_LABELS = ("AbsRel", "AbsRel metric", "ATE (m)", "recall", "precision", "MPJPE (mm)",

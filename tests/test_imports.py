@@ -16,7 +16,7 @@ import importlib.util
 from pathlib import Path
 
 #: DESIGN.md's floors, by the name under ``gush3r``; a module imports only from its own floor or
-#: below. The package root re-exports ``Camera`` and ``Gaussians`` (floor 1); ``__main__`` runs
+#: below (the viewer above the application's library, the command line above everything). The package root re-exports ``Camera`` and ``Gaussians`` (floor 1); ``__main__`` runs
 #: the command line.
 FLOORS: dict[str, int] = {
     **dict.fromkeys(("gaussians", "camera", "io", "render", "sh", "rotation", "cache", "precision",
@@ -25,7 +25,16 @@ FLOORS: dict[str, int] = {
     "foundation": 3,
     "decoders": 4,
     "stream": 5,
-    **dict.fromkeys(("train", "eval", "app", "viewer", "cli", "__main__"), 6),
+    **dict.fromkeys(("train", "eval", "app"), 6),
+    "viewer": 7,
+    **dict.fromkeys(("cli", "__main__"), 8),
+}
+#: floor 6 holds peers: none imports another, except what this allows (DESIGN.md: "train may
+#: use eval's image metrics, nothing else of eval; what two of them need moves down")
+PEER_IMPORTS: dict[str, set[str]] = {
+    "train": {"gush3r.eval.metrics", "gush3r.eval.lpips"},
+    "eval": set(),
+    "app": set(),
 }
 ROOT_FLOOR = 1
 
@@ -173,3 +182,35 @@ def test_no_imports_upwards():
                for m, e in sorted(edges.items()) for t, ln in e
                if _floor(m) is not None and (_floor(t) or 0) > _floor(m)]
     assert not upwards, "imports upwards across the floors:\n  " + "\n  ".join(upwards)
+
+
+def _peer_crossings(edges: dict[str, list[tuple[str, int]]]) -> list[str]:
+    """The imports between floor 6's peers that :data:`PEER_IMPORTS` does not allow."""
+    crossing = []
+    for m, e in sorted(edges.items()):
+        part = m.split(".")[1] if "." in m else None
+        if part not in PEER_IMPORTS:
+            continue
+        for t, ln in e:
+            other = t.split(".")[1] if "." in t else None
+            if other in PEER_IMPORTS and other != part and t not in PEER_IMPORTS[part]:
+                crossing.append(f"{m} -> {t}, line {ln}")
+    return crossing
+
+
+def test_the_peer_rule():
+    edges = {"gush3r.train.a": [("gush3r.eval.metrics", 1), ("gush3r.eval.nvs", 2),
+                                ("gush3r.stream.model", 3)],
+             "gush3r.app.b": [("gush3r.eval.metrics", 4), ("gush3r.train.trainer", 5)],
+             "gush3r.eval.c": [("gush3r.eval.depth", 6)],
+             "gush3r.cli.d": [("gush3r.eval.nvs", 7)]}
+    assert _peer_crossings(edges) == ["gush3r.app.b -> gush3r.eval.metrics, line 4",
+                                      "gush3r.app.b -> gush3r.train.trainer, line 5",
+                                      "gush3r.train.a -> gush3r.eval.nvs, line 2"]
+
+
+def test_floor_six_are_peers():
+    edges, _ = _graph()
+    crossing = _peer_crossings(edges)
+    assert not crossing, ("floor 6 (train, eval, app) are peers; move what two need down "
+                          "(the model: gush3r.stream.model):\n  " + "\n  ".join(crossing))

@@ -265,14 +265,13 @@ def test_warm_start_loads_the_shipped_prior_exactly(body):
 
 def test_stream_metrics_score_the_inference_path(synth, body):
     """The validation's streaming scores are the test protocol's on the same frames."""
-    from gush3r.eval.video_depth import video_depth
+    from gush3r.eval.video_depth import prior_stream_scores, video_depth
     from gush3r.foundation import Human3R
     from gush3r.stream.model import Gush3rModel
     from gush3r.stream.reconstructor import StreamingReconstructor
-    from gush3r.train.prior_run import stream_metrics
 
     net = Human3R.from_pretrained("tiny", body_model=body).eval()
-    got = stream_metrics(net, body, [synth], frames=3)
+    got = prior_stream_scores(net, body, [synth], frames=3)
     ref = video_depth(Gush3rModel(net, None, None, body), [synth], align="median", max_frames=3,
                       render=False)
     assert got["abs_rel_median"] == pytest.approx(ref["prior"]["abs_rel"])

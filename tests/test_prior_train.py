@@ -190,6 +190,7 @@ def test_task_loss_is_finite_and_reaches_every_trained_part(seq_dir, body):
 
 
 def test_validation_scores_and_images(seq_a, body):
+    from gush3r.eval.video_depth import prior_stream_scores
     from gush3r.train.prior_run import _val_fn
 
     net = Human3R.from_preset("tiny", body_model=body).eval()
@@ -197,7 +198,7 @@ def test_validation_scores_and_images(seq_a, body):
     task.clip_length = 2
     clips = [clip_targets(seq_a, [0, 1, 2], SPEC, body), clip_targets(seq_a, [3, 4, 5], SPEC, body)]
     with torch.no_grad():
-        scalars, images = _val_fn(task, clips, [seq_a], 0)(task, 0)
+        scalars, images = _val_fn(task, clips, [seq_a], 0, prior_stream_scores)(task, 0)
         _, first = task([clips[0]])
         _, second = task([clips[1]])
     assert scalars["self"] == pytest.approx((first["self"] + second["self"]) / 2, rel=1e-5)
@@ -213,10 +214,12 @@ def test_validation_scores_and_images(seq_a, body):
     assert scalars["depth_abs_rel"] == pytest.approx(sum(rel) / len(rel), rel=1e-5)
     assert not any(k.startswith("stream_") for k in scalars)  # val_frames=0: clips only
     with torch.no_grad():
-        streamed, _ = _val_fn(task, clips, [seq_a], 2)(task, 0)
+        streamed, _ = _val_fn(task, clips, [seq_a], 2, prior_stream_scores)(task, 0)
+        unscored, _ = _val_fn(task, clips, [seq_a], 2, None)(task, 0)
     assert {"stream_abs_rel_median", "stream_ate", "stream_recall", "stream_precision",
             "stream_mpjpe", "stream_conf_auroc"} <= set(streamed)
     assert streamed["self"] == scalars["self"]
+    assert not any(k.startswith("stream_") for k in unscored)  # no protocol given: clips only
     assert images["val/depth_pred_gt"].shape == (96, 256, 3)
     assert images["val/rgb_pred_gt"].shape == (96, 256, 3)
 

@@ -71,6 +71,7 @@ def train_prior_cmd(
 ) -> int:
     from dataclasses import replace
 
+    from gush3r.eval.video_depth import prior_stream_scores
     from gush3r.train.config import apply_overrides
     from gush3r.train.prior_run import default_config, train_prior
 
@@ -81,7 +82,8 @@ def train_prior_cmd(
     trainer = train_prior(out, data, cfg, val=val, generate=generate, resume=resume,
                           overwrite=overwrite, device=Device(device).value,
                           time_limit_s=None if hours is None else hours * 3600.0,
-                          stop_at=stop_at, progress=progress, init=init)
+                          stop_at=stop_at, progress=progress, init=init,
+                          stream_scores=prior_stream_scores)
     _report_run("prior", trainer, out, t0)
     return 0
 

@@ -18,6 +18,7 @@ from collections.abc import Callable, Iterable
 import torch
 from torch import Tensor
 
+from gush3r.body.base import BodyModel
 from gush3r.eval.depth import (
     aggregate,
     confidence_auroc,
@@ -30,7 +31,7 @@ from gush3r.eval.trajectory import trajectory_metrics
 from gush3r.stream.model import Gush3rModel
 from gush3r.stream.reconstructor import StreamingReconstructor
 
-__all__ = ["video_depth"]
+__all__ = ["prior_stream_scores", "video_depth"]
 
 
 def _gt_people_in_camera(frame, body_model, crop) -> dict | None:
@@ -211,3 +212,27 @@ def _people_errors(pf, gt: dict, bm, crop, det: dict, errs: dict) -> None:
     errs["mpjpe"].append(mpjpe(pj, gj, reduction="none").reshape(-1))
     errs["pve"].append(pve(pv, gv, pj[:, 0], gj[:, 0], reduction="none").reshape(-1))
     errs["pa_mpjpe"].append(pa_mpjpe(pj, gj, reduction="none").reshape(-1))
+
+
+def prior_stream_scores(prior, body_model: BodyModel, sequences: list, frames: int
+                        ) -> dict[str, float]:
+    """The test protocol on validation sequences: the first ``frames`` frames of each
+    streamed through ``prior.step`` as inference does (its own detections, threshold and
+    NMS), scored by :func:`gush3r.eval.video_depth.video_depth` with the prior alone: depth
+    AbsRel and δ<1.25 (one median scale per sequence, and metric), camera ATE, person
+    recall / precision / MPJPE, and the confidence's AUROC against the depth error."""
+    m = Gush3rModel(prior, None, None, body_model, name="validation")
+    out: dict[str, float] = {}
+    for align in ("median", "metric"):
+        r = video_depth(m, sequences, align=align, max_frames=frames, render=False)
+        d = r["prior"]
+        out[f"abs_rel_{align}"] = d.get("abs_rel", math.nan)
+        out[f"delta_{align}"] = d.get("delta_1.25", math.nan)
+        if align == "median":
+            out["ate"] = r["camera"].get("ate", math.nan)
+            people = r.get("people") or {}
+            for k in ("recall", "precision", "mpjpe"):
+                v = people.get(k, math.nan)
+                out[k] = math.nan if v is None else float(v)
+            out["conf_auroc"] = (r.get("confidence") or {}).get("auroc", math.nan)
+    return out

@@ -10,8 +10,9 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import torch
 
@@ -23,7 +24,7 @@ from gush3r.train.trainer import Trainer, in_run_folder
 if TYPE_CHECKING:
     from gush3r.body.base import BodyModel
 
-__all__ = ["default_config", "export_prior", "stream_metrics", "train_prior", "warm_start"]
+__all__ = ["StreamScores", "default_config", "export_prior", "train_prior", "warm_start"]
 
 
 def default_config(steps: int = 1800) -> TrainConfig:
@@ -44,37 +45,18 @@ def _spec(model, task: PriorTaskConfig) -> ClipSpec:
                     mhmr_res=c.mhmr_img_res, dino_patch=c.dino_patch)
 
 
-def stream_metrics(model, body_model: BodyModel, sequences: list, frames: int) -> dict[str, float]:
-    """The test protocol on validation sequences: the first ``frames`` frames of each
-    streamed through ``model.step`` as inference does (its own detections, threshold and
-    NMS), scored by :func:`gush3r.eval.video_depth.video_depth` with the prior alone: depth
-    AbsRel and δ<1.25 (one median scale per sequence, and metric), camera ATE, person
-    recall / precision / MPJPE, and the confidence's AUROC against the depth error."""
-    from gush3r.eval.video_depth import video_depth
-    from gush3r.stream.model import Gush3rModel
-
-    m = Gush3rModel(model, None, None, body_model, name="validation")
-    out: dict[str, float] = {}
-    for align in ("median", "metric"):
-        r = video_depth(m, sequences, align=align, max_frames=frames, render=False)
-        d = r["prior"]
-        out[f"abs_rel_{align}"] = d.get("abs_rel", math.nan)
-        out[f"delta_{align}"] = d.get("delta_1.25", math.nan)
-        if align == "median":
-            out["ate"] = r["camera"].get("ate", math.nan)
-            people = r.get("people") or {}
-            for k in ("recall", "precision", "mpjpe"):
-                v = people.get(k, math.nan)
-                out[k] = math.nan if v is None else float(v)
-            out["conf_auroc"] = (r.get("confidence") or {}).get("auroc", math.nan)
-    return out
+#: scores a prior on sequences with the test protocol: ``(prior, body_model, sequences,
+#: frames) -> {name: value}`` (``gush3r train prior`` passes
+#: :func:`gush3r.eval.video_depth.prior_stream_scores`; train imports no protocol of eval's)
+StreamScores = Callable[[Any, Any, list, int], dict[str, float]]
 
 
-def _val_fn(task: PriorTask, clips: list[dict], sequences: list, frames: int):
+def _val_fn(task: PriorTask, clips: list[dict], sequences: list, frames: int,
+            stream_scores: StreamScores | None):
     """Validation: the loss terms and the median-aligned depth AbsRel on fixed clips, the test
-    protocol on the first ``frames`` frames of the validation sequences
-    (:func:`stream_metrics`, logged as ``stream_*``), and the first clip's depth and colour
-    beside the ground truth as images."""
+    protocol on the first ``frames`` frames of the validation sequences (``stream_scores``,
+    logged as ``stream_*``), and the first clip's depth and colour beside the ground truth as
+    images."""
 
     def run(module, step: int) -> tuple[dict, dict]:
         sums: dict[str, float] = {}
@@ -91,9 +73,9 @@ def _val_fn(task: PriorTask, clips: list[dict], sequences: list, frames: int):
                 rel.append(depth_abs_rel(out["pts_self"][t, ..., 2], clip["pts_self"][t, ..., 2],
                                          clip["valid"][t]))
         sums["depth_abs_rel"] = float(sum(r for r in rel if math.isfinite(r)) / max(len(rel), 1))
-        if frames > 0:
+        if frames > 0 and stream_scores is not None:
             sums.update({f"stream_{k}": v for k, v in
-                         stream_metrics(task.model, task.body_model, sequences, frames).items()})
+                         stream_scores(task.model, task.body_model, sequences, frames).items()})
         clip, out = clips[0], outs[0]
         z, zg = out["pts_self"][0, ..., 2], clip["pts_self"][0, ..., 2]
         top = float(zg[clip["valid"][0]].max()) if clip["valid"][0].any() else 1.0
@@ -141,7 +123,8 @@ def train_prior(out: str | Path, data: str | Path | None, cfg: TrainConfig, *,
                 device: str = "cpu", time_limit_s: float | None = None,
                 stop_at: int | None = None, progress: bool = True,
                 body_model: BodyModel | None = None,
-                init: str | Path | None = None) -> Trainer:
+                init: str | Path | None = None,
+                stream_scores: StreamScores | None = None) -> Trainer:
     """Train (or continue training) the prior; returns the :class:`Trainer` after ``fit``.
 
     Args:
@@ -158,6 +141,9 @@ def train_prior(out: str | Path, data: str | Path | None, cfg: TrainConfig, *,
             (``gush3r train export`` or a converted Human3R of the same layout) replace the
             fresh ones before the first step; the optimiser, the warm-up and the schedule
             start anew. Recorded in the run's config, so a resume loads the checkpoint instead.
+        stream_scores: with ``val``, also score the prior with the test protocol on the first
+            ``task.val_frames`` frames of the validation sequences (``gush3r train prior``
+            passes :func:`gush3r.eval.video_depth.prior_stream_scores`).
     """
     from gush3r.body import AnnyBody
     from gush3r.foundation import Human3R
@@ -207,7 +193,7 @@ def train_prior(out: str | Path, data: str | Path | None, cfg: TrainConfig, *,
         for s in vseqs:
             n = min(len(s), task_cfg.clip_max)
             vclips.append(clip_targets(s, list(range(n)), spec, bm))
-        val_fn = _val_fn(task, vclips, vseqs, task_cfg.val_frames)
+        val_fn = _val_fn(task, vclips, vseqs, task_cfg.val_frames, stream_scores)
     trainer = Trainer(task, PriorLoss(task), clips, cfg, out, device=device,
                       collate=collate_clips, val_fn=val_fn, resume=resume, progress=progress,
                       find_unused_parameters=True)
