@@ -34,6 +34,7 @@ import statistics
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import torch
@@ -154,14 +155,8 @@ def main(argv=None) -> int:
     from gush3r.body import AnnyBody
     from gush3r.data.sequence import Sequence
     from gush3r.data.synth import generate_sequence
-    from gush3r.decoders import (
-        HumanDecoderConfig,
-        HumanGaussianDecoder,
-        SceneDecoderConfig,
-        SceneGaussianDecoder,
-    )
-    from gush3r.foundation import Human3R, StreamConfig
-    from gush3r.stream import OraclePrior, ReconstructorConfig, StreamingReconstructor
+    from gush3r.stream import StreamingReconstructor
+    from gush3r.stream.model import DECODERS_FRESH, ModelSpec, load_model
 
     body = AnnyBody()
     tmp = tempfile.TemporaryDirectory(prefix="gush3r_bench_stream_")
@@ -171,33 +166,27 @@ def main(argv=None) -> int:
                                      scene_kind="room"))
     print(f"sequence: {args.frames} frames {W}x{H}, {args.people} people "
           f"({time.perf_counter() - t0:.1f} s to generate); {torch.get_num_threads()} threads")
-    torch.manual_seed(0)
-    stream = StreamConfig(image_size=max(W, H))
-    from gush3r.decoders.weights import load_decoders, shipped_decoders_path
+    from gush3r.decoders.weights import shipped_decoders_path
 
     trained = args.weights == "trained" and shipped_decoders_path("tiny").is_file()
     if args.weights == "trained" and not trained:
         print("no shipped decoders in this checkout: random weights")
-    conf = 1.5
-    if trained:
-        model = (Human3R.from_pretrained("tiny", stream, body_model=body)
-                 if args.prior_weights is None else
-                 Human3R.from_official(args.prior_weights, stream, body_model=body))
-        sd, hd, meta = load_decoders(shipped_decoders_path("tiny"))
-        conf = meta["reconstructor"].get("conf_threshold", conf)
-    else:
-        model = Human3R.from_preset("tiny", stream, body_model=body)
-        sd = SceneGaussianDecoder(SceneDecoderConfig.for_foundation(model.cfg))
-        hd = HumanGaussianDecoder(HumanDecoderConfig.for_foundation(model.cfg))
+    # trained: the shipped prior (or the given one) and tiny's decoders; random: the tiny
+    # preset's seeded weights and fresh decoders (seed 0)
+    spec = ModelSpec(prior=(args.prior_weights or "tiny") if trained else "tiny",
+                     oracle=args.prior == "oracle",
+                     image_size=max(W, H), pretrained=trained, seed=0,
+                     decoders=str(shipped_decoders_path("tiny")) if trained else DECODERS_FRESH)
+    model = load_model(spec, body_model=body)
+    sd = model.scene_decoder
     print(f"weights: {'trained (shipped)' if trained else 'random'}"
           f"{'' if args.prior_weights is None else f', prior {args.prior_weights}'}; "
           f"prior: {args.prior}")
-    prior = OraclePrior(seq, model, body) if args.prior == "oracle" else model
+    prior = model.prior_for(seq)
     out_dir = Path(tmp.name) / "result" if args.save_every else None
-    rec = StreamingReconstructor(prior, sd, hd,
-                                 ReconstructorConfig(voxel_size=args.voxel, conf_threshold=conf),
-                                 out=out_dir, save_every=args.save_every,
-                                 body_model=body)
+    rec = StreamingReconstructor.from_model(
+        model, prior, config=replace(model.config, voxel_size=args.voxel), out=out_dir,
+        save_every=args.save_every)
     st = StageTimer()
     wrap_stream_stages(st, rec)
     per_frame: list[dict[str, float]] = []
@@ -249,7 +238,7 @@ def main(argv=None) -> int:
     print("|---|---|---|---|---|---|")
     for f, n, mb, rb, rss, k in rows:
         print(f"| {f} | {n} | {mb:.2f} | {rb:.2f} | {rss:.0f} | {k} |")
-    human_sweep(hd, body, model.cfg.dec_dim)
+    human_sweep(model.human_decoder, body, model.prior.cfg.dec_dim)
     plot = Path(__file__).resolve().parent / "results" / "stream_memory.png"
     plot_memory(memory, plot)
     print(f"\nmemory against the frame index: {plot}"
