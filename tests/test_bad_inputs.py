@@ -341,7 +341,7 @@ def test_a_previous_result_is_replaced_only_with_overwrite(result, tmp_path, cap
     assert set(summary["files"]) >= {"summary.json", "cameras.json", "transforms.json"}
     # every file of the folder is listed by a ledger: a later --overwrite may remove it
     from gush3r.io.outputs import foreign_entries, owned_files
-    from gush3r.stream.reconstruction import result_files
+    from gush3r.stream.result_files import result_files
 
     assert foreign_entries(R, owned_files(R, result_files(R))) == []
     code, err = _reconstruct(capsys, other, "--out", R, "--overwrite", "--resume")
@@ -372,7 +372,7 @@ def test_a_failed_replacement_keeps_the_previous_result_whole(result, tmp_path, 
     `--resume` agree on what the folder is."""
     import errno
 
-    import gush3r.stream.reconstruction as recon
+    import gush3r.stream.result_files as recon
 
     R, frames = result
     before = _tree(R)

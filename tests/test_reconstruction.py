@@ -25,7 +25,7 @@ from gush3r.stream import (
     ReconstructorConfig,
     StreamingReconstructor,
 )
-from gush3r.stream.reconstruction import Y_DOWN
+from gush3r.stream.result_files import Y_DOWN
 
 
 @pytest.fixture(scope="module")

@@ -57,7 +57,7 @@ def demo_files(out: Path) -> set[str]:
     generated sequence's files under ``input/`` (in folders whose ``meta.json`` is a gush3r
     sequence) and the reconstruction's (:func:`gush3r.io.outputs.owned_files`)."""
     from gush3r.io.outputs import owned_files, read_ledger
-    from gush3r.stream.reconstruction import PARTIAL_MARK, result_files
+    from gush3r.stream.result_files import PARTIAL_MARK, result_files
 
     owned = {"demo.json", "demo.png"}
     for seq in sorted((out / "input").glob("seq_*")):

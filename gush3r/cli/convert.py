@@ -71,7 +71,7 @@ def convert(
         raise FileNotFoundError(f"{s} does not exist")
     if s.is_dir():
         from gush3r.app.convert import export_frames, parse_frame_range
-        from gush3r.stream.reconstruction import read_manifest
+        from gush3r.stream.result_files import read_manifest
 
         if target is None:
             raise ValueError("give the folder to write the frames into: gush3r convert "

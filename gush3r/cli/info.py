@@ -29,7 +29,7 @@ def _sequence_info(path: Path) -> None:
 
 def _reconstruction_info(path: Path) -> None:
     from gush3r.app.reconstruct import result_state, summary_line
-    from gush3r.stream.reconstruction import reconstruction_info
+    from gush3r.stream.result_files import reconstruction_info
 
     r = reconstruction_info(path)
     state, summary = result_state(path)

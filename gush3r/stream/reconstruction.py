@@ -1,4 +1,4 @@
-"""The result of a stream: a :class:`Reconstruction`, its queries and its files.
+"""The result of a stream: a :class:`Reconstruction` and its queries.
 
 A reconstruction holds the scene (the metric voxel map), each track's canonical Gaussians (one
 per body-model vertex, in the body model's canonical frame), and per frame the camera and the
@@ -7,22 +7,8 @@ camera-frame body parameters of the people seen. People are posed on demand
 poses). The same class serves a live stream (:class:`~gush3r.stream.StreamingReconstructor`
 fills it) and a saved one (:meth:`Reconstruction.load`).
 
-Files (a folder; ``docs/formats.md``)::
-
-    manifest.json            format, version, frames, complete, tracks, settings, file list
-    scene.ply                the scene, INRIA 3DGS layout
-    scene_map.safetensors    the voxel map's running sums (exact; what a resumed stream uses)
-    frames/000000-000049.npz cameras and body parameters of frames [0, 50), appended per save
-    humans/track_3.ply       canonical Gaussians of track 3, Y-down (OpenCV-like) frame
-    humans/track_3.safetensors   the same, exact, in the body model's frame, + memory token
-    humans/posed/frame_000012_track_3.ply   posed people per frame (only with posed_ply)
-    state/                   what resuming the stream needs (prior and tracker state)
-
-Saving writes into a folder it owns only: a new folder, or one holding a previous gush3r
-reconstruction (its ``manifest.json`` says so), which is replaced atomically (the new result is
-built in ``.NAME.partial`` beside it and swapped in with two renames; files that did not change,
-such as earlier frame chunks, are hard-linked, not copied). An existing file, or a folder with
-anything else in it, is refused naming it, and nothing is touched.
+Its files (a folder, written by :meth:`Reconstruction.save`, read by :meth:`Reconstruction.load`)
+are :mod:`gush3r.stream.result_files`'s.
 
 Memory: frames already saved are dropped from memory and read back from their chunk when asked
 for; a track unseen for a while can be *retired*: its canonical Gaussians, saved, are dropped
@@ -31,11 +17,7 @@ from memory and read back from the folder when needed.
 
 from __future__ import annotations
 
-import io
-import json
 import os
-import re
-import shutil
 from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
@@ -43,41 +25,40 @@ from typing import Any
 
 import numpy as np
 import torch
-from safetensors import SafetensorError, safe_open
-from safetensors.torch import load_file, save
 from torch import Tensor
 
-from gush3r import __version__
 from gush3r.body.anny import AnnyBody
 from gush3r.body.base import BodyParams
 from gush3r.body.skinning import skin_gaussians
 from gush3r.camera import Camera
 from gush3r.gaussians import Gaussians
-from gush3r.io.atomic import atomic_write_bytes
-from gush3r.io.jsonfile import read_json
-from gush3r.io.outputs import (
-    describe_entries,
-    foreign_entries,
-    os_cause,
-    output_lock,
-    owned_files,
-    read_ledger,
-)
-from gush3r.io.ply import save_ply
-from gush3r.io.state import save_state, state_files
+from gush3r.io.outputs import output_lock
 from gush3r.render import rasterize
+from gush3r.stream.result_files import (  # noqa: F401
+    # moved there, kept here for one release: MANIFEST_FORMAT, PARTIAL_MARK, check_writable,
+    # describe_result, read_manifest, reconstruction_info, recover, result_files
+    MANIFEST_FORMAT,
+    PARTIAL_MARK,
+    Chunk,
+    check_writable,
+    describe_result,
+    load_tensors,
+    read_chunk,
+    read_manifest,
+    read_result,
+    reconstruction_info,
+    recover,
+    resolved,
+    result_files,
+    write_result,
+)
 from gush3r.stream.scene_map import SceneMap, SceneMapConfig
 
 __all__ = ["FrameHuman", "FrameRecord", "MANIFEST_FORMAT", "Reconstruction", "pose_track",
            "reconstruction_info"]
 
-MANIFEST_FORMAT = "gush3r-reconstruction"
 #: retired tracks kept in memory once read back (least recently used go first)
 READ_BACK_TRACKS = 4
-MANIFEST_VERSION = 2
-
-#: canonical (body model, Y-up, facing +Z) -> the Y-down frame of the canonical PLYs
-Y_DOWN = torch.diag(torch.tensor([1.0, -1.0, -1.0, 1.0], dtype=torch.float64))
 
 
 @dataclass
@@ -116,163 +97,6 @@ def pose_track(body_model, canonical: Gaussians, body: BodyParams, c2w: Tensor) 
     return skin_gaussians(g, world.to(g.means))
 
 
-def _gaussian_tensors(g: Gaussians, prefix: str = "") -> dict[str, Tensor]:
-    return {prefix + k: getattr(g, k).detach().cpu().contiguous()
-            for k in ("means", "quats", "scales", "opacities", "sh")}
-
-
-def _npz(**arrays: np.ndarray) -> bytes:
-    buf = io.BytesIO()
-    np.savez(buf, **arrays)
-    return buf.getvalue()
-
-
-def _resolved(folder: str | os.PathLike) -> Path:
-    """The folder with symbolic links resolved (a link to scratch space is written through)."""
-    return Path(folder).expanduser().resolve()
-
-
-def _partial(folder: Path) -> Path:
-    return folder.with_name(f".{folder.name}.partial")
-
-
-def _old(folder: Path) -> Path:
-    return folder.with_name(f".{folder.name}.old")
-
-
-def _is_result(folder: Path) -> bool:
-    mf = folder / "manifest.json"
-    if not mf.is_file():
-        return False
-    try:
-        m = read_json(mf)
-    except ValueError:
-        return False
-    return isinstance(m, dict) and m.get("format") == MANIFEST_FORMAT
-
-
-#: written first into every ``.NAME.partial`` folder: only a folder with it is ever promoted
-#: to a result or removed as a leftover
-PARTIAL_MARK = ".gush3r-partial"
-
-
-def _is_our_partial(folder: Path) -> bool:
-    return folder.is_dir() and (folder / PARTIAL_MARK).is_file()
-
-
-def recover(folder: str | os.PathLike) -> None:
-    """Finish or undo a save that was interrupted between its two renames (see the module
-    docstring), and remove our stale ``.NAME.old``; folders that are not gush3r's are never
-    touched."""
-    out = Path(folder)
-    partial, old = _partial(out), _old(out)
-    if not out.exists():
-        if _is_our_partial(partial) and _is_result(partial):
-            os.replace(partial, out)
-            (out / PARTIAL_MARK).unlink(missing_ok=True)
-        elif old.is_dir() and _is_result(old):
-            os.replace(old, out)
-    if out.exists() and old.is_dir() and _is_result(old):
-        shutil.rmtree(old)
-
-
-def result_files(folder: str | os.PathLike, manifest: dict | None = None) -> set[str]:
-    """The files of the reconstruction saved in ``folder`` (relative paths): those its
-    manifest lists, or, for a manifest written before it listed them, those its chunks,
-    tracks, posed PLYs and states name. Nothing else in the folder is the reconstruction's."""
-    out = Path(folder)
-    m = manifest if manifest is not None else read_ledger(out / "manifest.json")
-    if not isinstance(m, dict) or m.get("format") != MANIFEST_FORMAT:
-        return set()
-    if isinstance(m.get("files"), list):
-        return {str(f) for f in m["files"]} | {"manifest.json"}
-    files = {"manifest.json", "scene.ply", "scene_map.safetensors"}
-    files |= {str(c[2]) for c in m.get("chunks") or [] if isinstance(c, list) and len(c) == 3}
-    for v in (m.get("tracks") or {}).values():
-        if isinstance(v, dict):
-            files |= {str(v.get("ply")), str(v.get("exact"))}
-    if m.get("posed_ply") and (out / "humans" / "posed").is_dir():
-        files |= {f"humans/posed/{p.name}" for p in (out / "humans" / "posed").iterdir()
-                  if _POSED_NAME.fullmatch(p.name)}
-    for name in m.get("state") or []:
-        files |= {f"state/{p.name}" for p in state_files(Path("state") / str(name))}
-    return files - {"None"}
-
-
-_POSED_NAME = re.compile(r"frame_\d{6}_track_\d+\.ply")
-
-
-def describe_result(manifest: dict) -> str:
-    """``"a gush3r reconstruction (24 frames, complete, of INPUT)"``, from its manifest."""
-    m = manifest
-    src = (m.get("meta") or {}).get("input")
-    state = "complete" if m.get("complete", True) else "incomplete"
-    return (f"a gush3r reconstruction ({m.get('frames')} frames, {state}"
-            + (f", of {src}" if src else "") + ")")
-
-
-def check_writable(folder: str | os.PathLike, *, overwrite: bool = False,
-                   own: bool = False) -> Path:
-    """``folder`` (resolved) if a reconstruction may be saved there, else an error naming what
-    is in the way; nothing is touched.
-
-    A new folder or an empty one may always be written; a previous result only with
-    ``overwrite`` (or ``own``: it is this writer's own, e.g. the folder a stream saves into
-    every few frames), and only if everything in it is gush3r's (:func:`gush3r.io.outputs.
-    owned_files`: the reconstruction's files and those the ledgers beside it list, such as
-    ``summary.json``'s); anything else, or a folder that is not a result, is refused.
-    """
-    out = _resolved(folder)
-    if out.exists() and not out.is_dir():
-        raise FileExistsError(f"{out} is an existing file, not a reconstruction folder: "
-                              "choose another output")
-    if not out.parent.is_dir():
-        raise FileNotFoundError(f"cannot write {out}: folder {out.parent} does not exist")
-    if not out.is_dir() or not any(out.iterdir()):
-        return out
-    m = read_ledger(out / "manifest.json")
-    if m is None or m.get("format") != MANIFEST_FORMAT:
-        names = sorted(p.name for p in out.iterdir())
-        raise FileExistsError(f"{out} holds files that are not a gush3r reconstruction "
-                              f"({describe_entries(names)}); nothing was written: choose an "
-                              "empty or new folder")
-    if not (overwrite or own):
-        raise FileExistsError(f"{out} holds {describe_result(m)}: give --overwrite "
-                              "(overwrite=True) to replace it, or --resume to continue it; "
-                              "nothing was written")
-    foreign = foreign_entries(out, owned_files(out, result_files(out, m) | {PARTIAL_MARK}))
-    if foreign:
-        raise FileExistsError(f"{out} holds {describe_result(m)} and also files gush3r did "
-                              f"not write ({describe_entries(foreign)}): replacing the result "
-                              "would delete them; move them out or choose another folder; "
-                              "nothing was written")
-    return out
-
-
-def _load_tensors(path: Path) -> dict[str, Tensor]:
-    """A safetensors file of a result, errors naming it."""
-    if not path.is_file():
-        raise FileNotFoundError(f"{path} is missing from the reconstruction")
-    try:
-        return load_file(str(path))
-    except (SafetensorError, OSError) as exc:
-        raise ValueError(f"{path}: not a readable safetensors file ({exc})") from None
-
-
-def _link_or_copy(src: Path, dst: Path) -> None:
-    try:
-        os.link(src, dst)
-    except OSError:
-        shutil.copy2(src, dst)
-
-
-@dataclass
-class _Chunk:
-    start: int
-    end: int
-    file: str  # relative to the folder
-
-
 class Reconstruction:
     """Scene, people and cameras of a stream (see the module docstring).
 
@@ -299,7 +123,7 @@ class Reconstruction:
         self.complete = True
         self._frames: list[FrameRecord] = []  # frames [self._first, len(self)) in memory
         self._first = 0
-        self._chunks: list[_Chunk] = []
+        self._chunks: list[Chunk] = []
         self._chunk_cache: tuple[int, dict] | None = None
         self._canonical: dict[int, Gaussians] = {}
         self._memory: dict[int, Tensor] = {}
@@ -409,7 +233,7 @@ class Reconstruction:
         return self._memory.get(track_id)
 
     def _read_track(self, track_id: int) -> tuple[Gaussians, Tensor | None]:
-        t = _load_tensors(self.folder / "humans" / f"track_{track_id}.safetensors")
+        t = load_tensors(self.folder / "humans" / f"track_{track_id}.safetensors")
         g = Gaussians(**{k: t[k] for k in ("means", "quats", "scales", "opacities", "sh")})
         return g.to(self.scene_map.center.device), t.get("memory")
 
@@ -422,8 +246,8 @@ class Reconstruction:
         for i, c in enumerate(self._chunks):
             if c.start <= t < c.end:
                 if self._chunk_cache is None or self._chunk_cache[0] != i:
-                    self._chunk_cache = (i, _read_chunk(self.folder / c.file))
-                return _record(self._chunk_cache[1], t - c.start, t, self.body_model_name)
+                    self._chunk_cache = (i, read_chunk(self.folder / c.file))
+                return _frame_record(self._chunk_cache[1], t - c.start, t, self.body_model_name)
         raise IndexError(f"frame {t}: no saved chunk holds it")
 
     def camera(self, t: int) -> Camera:
@@ -468,8 +292,8 @@ class Reconstruction:
     def save(self, folder: str | os.PathLike, *, posed_ply: bool = False,
              complete: bool = True, state: dict[str, Any] | None = None,
              bind: bool | None = None, overwrite: bool = False) -> Path:
-        """Write the reconstruction to ``folder`` (see the module docstring), holding its
-        one-writer lock (:func:`gush3r.io.outputs.output_lock`) while it does.
+        """Write the reconstruction to ``folder`` (:mod:`gush3r.stream.result_files`), holding
+        its one-writer lock (:func:`gush3r.io.outputs.output_lock`) while it does.
 
         Args:
             posed_ply: also write every frame's posed people as PLY files.
@@ -490,127 +314,21 @@ class Reconstruction:
             OSError: the disk refused (full, read-only, ...): the message names the cause;
                 ``folder`` is as it was before the call.
         """
-        out = _resolved(folder)
+        out = resolved(folder)
         with output_lock(out, "Reconstruction.save"):
-            return self._save(out, posed_ply, complete, state, bind, overwrite)
-
-    def _save(self, out: Path, posed_ply: bool, complete: bool, state: dict[str, Any] | None,
-              bind: bool | None, overwrite: bool) -> Path:
-        recover(out)
-        same = self.folder is not None and self.folder == out
-        check_writable(out, overwrite=overwrite, own=same)
-        binds = (self.folder is None or same) if bind is None else bind
-        tmp, old = _partial(out), _old(out)
-        if old.exists() and not _is_result(old):
-            raise FileExistsError(f"{old} is in the way and is not a gush3r result: move it "
-                                  "away")
-        if tmp.exists():
-            if not _is_our_partial(tmp):
-                raise FileExistsError(f"{tmp} is in the way and is not a gush3r partial save: "
-                                      "move it away")
-            shutil.rmtree(tmp)
-        try:
-            tmp.mkdir()
-            (tmp / PARTIAL_MARK).write_text("an unfinished gush3r save\n")
-            for sub in ("frames", "humans", "state"):
-                (tmp / sub).mkdir()
-            if state is None and same:
-                for f in sorted((out / "state").glob("*")):
-                    _link_or_copy(f, tmp / "state" / f.name)
-            kept_state = sorted({f.name.split(".")[0] for f in (tmp / "state").iterdir()}) \
-                if state is None and same else []
-            chunks = self._write_frames(tmp)
-            self._write_scene(tmp)
-            tracks = self._write_tracks(tmp)
-            if posed_ply:
-                self._write_posed(tmp)
-            for name, obj in (state or {}).items():
-                save_state(tmp / "state" / name, obj)
-            files = sorted([p.relative_to(tmp).as_posix() for p in tmp.rglob("*")
-                            if p.is_file() and p.name != PARTIAL_MARK] + ["manifest.json"])
-            manifest = {
-                "format": MANIFEST_FORMAT, "version": MANIFEST_VERSION, "frames": len(self),
-                "complete": bool(complete), "sh_degree": self.sh_degree,
-                "voxel_size": self.scene_map.voxel_size, "body_model": self.body_model_name,
-                "scene_gaussians": len(self.scene_map),
-                "tracks": {str(t): v for t, v in tracks.items()},
-                "chunks": [[c.start, c.end, c.file] for c in chunks],
-                "posed_ply": bool(posed_ply), "state": sorted(state or {}) or kept_state,
-                "canonical_ply_frame": "Y-down: the body model's canonical frame turned 180 "
-                                       "degrees about x, (x, y, z) -> (x, -y, -z)",
-                "config": self.config,
-                "meta": self.meta,
-                "files": files,
-            }
-            manifest["gush3r"] = __version__
-            atomic_write_bytes(tmp / "manifest.json", [json.dumps(manifest, indent=1).encode()])
-        except BaseException as exc:
-            shutil.rmtree(tmp, ignore_errors=True)
-            if isinstance(exc, OSError) and not isinstance(exc, FileExistsError):
-                kept = "it is as it was" if out.exists() else "nothing was written"
-                raise OSError(exc.errno, f"cannot save the reconstruction in {out}: "
-                                         f"{os_cause(exc)} ({kept})") from None
-            raise
-        if old.exists():  # ours (checked above): a stale copy
-            shutil.rmtree(old)
-        moved = out.exists()
-        if moved:
-            os.replace(out, old)
-        os.replace(tmp, out)
-        (out / PARTIAL_MARK).unlink()
-        if moved:
-            shutil.rmtree(old)
-        self.complete = bool(complete)
-        if binds:
-            self.folder = out
-            self._chunks = chunks
-            self._chunk_cache = None
-            self._first = len(self)
-            self._frames = []
-            self._saved_tracks = set(self._last_seen)
-        return out
-
-    def _write_frames(self, tmp: Path) -> list[_Chunk]:
-        chunks = []
-        for c in self._chunks:
-            _link_or_copy(self.folder / c.file, tmp / c.file)
-            chunks.append(c)
-        if self._frames:
-            start, end = self._first, len(self)
-            name = f"frames/{start:06d}-{end:06d}.npz"
-            atomic_write_bytes(tmp / name, [_npz(**_chunk_arrays(self._frames, start))])
-            chunks.append(_Chunk(start, end, name))
-        return chunks
-
-    def _write_scene(self, tmp: Path) -> None:
-        save_ply(tmp / "scene.ply", self.scene_gaussians())
-        sd = {k: v.detach().cpu().contiguous() for k, v in self.scene_map.state_dict().items()}
-        atomic_write_bytes(tmp / "scene_map.safetensors", [save(sd)])
-
-    def _write_tracks(self, tmp: Path) -> dict[int, dict]:
-        info = {}
-        for tid in self.tracks:
-            exact = f"humans/track_{tid}.safetensors"
-            ply = f"humans/track_{tid}.ply"
-            if tid in self._saved_tracks and self.folder is not None:
-                for f in (exact, ply):
-                    _link_or_copy(self.folder / f, tmp / f)
-            else:
-                g = self.canonical(tid)
-                tensors = _gaussian_tensors(g)
-                if tid in self._memory:
-                    tensors["memory"] = self._memory[tid].contiguous()
-                atomic_write_bytes(tmp / exact, [save(tensors)])
-                save_ply(tmp / ply, g.detach().to("cpu").transform(Y_DOWN))
-            info[tid] = {"last_seen": self._last_seen[tid], "ply": ply, "exact": exact}
-        return info
-
-    def _write_posed(self, tmp: Path) -> None:
-        (tmp / "humans" / "posed").mkdir()
-        for t in range(len(self)):
-            for tid, g in self.humans_at(t).items():
-                save_ply(tmp / "humans" / "posed" / f"frame_{t:06d}_track_{tid}.ply",
-                         g.detach().to("cpu"))
+            same = self.folder is not None and self.folder == out
+            binds = (self.folder is None or same) if bind is None else bind
+            chunks = write_result(self, out, posed_ply=posed_ply, complete=complete,
+                                  state=state, overwrite=overwrite, own=same)
+            self.complete = bool(complete)
+            if binds:
+                self.folder = out
+                self._chunks = chunks
+                self._chunk_cache = None
+                self._first = len(self)
+                self._frames = []
+                self._saved_tracks = set(self._last_seen)
+            return out
 
     @classmethod
     def load(cls, folder: str | os.PathLike, body_model=None, *,
@@ -618,113 +336,10 @@ class Reconstruction:
         """Read a folder written by :meth:`save` (a save cut between its two renames is
         finished or undone first). ``body_model`` must be the result's (its ``name``); an
         Anny result builds its own when needed. ``device``: where the scene map goes."""
-        out = _resolved(folder)
-        if not out.exists():
-            recover(out)
-        if not out.is_dir():
-            raise FileNotFoundError(f"{out} does not exist (no reconstruction there)")
-        manifest = read_manifest(out)
-        name = manifest.get("body_model")
-        if body_model is not None and getattr(body_model, "name", None) != name:
-            raise ValueError(f"{out} was reconstructed with the {name!r} body model, not "
-                             f"{getattr(body_model, 'name', None)!r}")
-        rec = cls(int(manifest["sh_degree"]), float(manifest["voxel_size"]), body_model,
-                  device=device, config=manifest.get("config"))
-        rec.body_model_name = name
-        rec.complete = bool(manifest.get("complete", True))
-        rec.meta = dict(manifest.get("meta") or {})
-        sd = _load_tensors(out / "scene_map.safetensors")
-        rec.scene_map = SceneMap.from_state_dict({k: v.to(device) for k, v in sd.items()})
-        rec.folder = out
-        rec._first = int(manifest["frames"])
-        rec._chunks = _checked_chunks(manifest["chunks"], rec._first, out / "manifest.json")
-        for tid, v in manifest["tracks"].items():
-            seen = int(v["last_seen"])
-            if not 0 <= seen < max(rec._first, 1):
-                raise ValueError(f"{out / 'manifest.json'}: track {tid} last seen at frame "
-                                 f"{seen} of {rec._first}")
-            rec._last_seen[int(tid)] = seen
-        rec._saved_tracks = set(rec._last_seen)
-        for tid in rec._last_seen:
-            path = out / "humans" / f"track_{tid}.safetensors"
-            if path.is_file():
-                try:
-                    with safe_open(str(path), framework="pt") as f:
-                        if "memory" in f.keys():
-                            rec._memory[tid] = f.get_tensor("memory")
-                except (SafetensorError, OSError) as exc:
-                    raise ValueError(f"{path}: not a readable safetensors file ({exc})") \
-                        from None
-        return rec
+        return read_result(cls, folder, body_model, device=device)
 
 
-_CHUNK_NAME = re.compile(r"frames/(\d{6})-(\d{6})\.npz")
-
-
-def _checked_chunks(rows: list, frames: int, where: Path) -> list[_Chunk]:
-    """The manifest's chunk list: names ``frames/SSSSSS-EEEEEE.npz`` (never outside the
-    folder), contiguous from frame 0 to ``frames``."""
-    chunks, start = [], 0
-    for row in rows:
-        try:
-            a, b, f = int(row[0]), int(row[1]), str(row[2])
-        except (TypeError, ValueError, IndexError):
-            raise ValueError(f"{where}: malformed chunk entry {row!r}") from None
-        m = _CHUNK_NAME.fullmatch(f)
-        if m is None or (int(m[1]), int(m[2])) != (a, b) or a != start or b <= a:
-            raise ValueError(f"{where}: chunk {row!r} is not frames/{start:06d}-EEEEEE.npz")
-        chunks.append(_Chunk(a, b, f))
-        start = b
-    if start != frames:
-        raise ValueError(f"{where}: chunks end at frame {start}, but it says {frames} frames")
-    return chunks
-
-
-def read_manifest(folder: Path) -> dict:
-    """The manifest of a saved reconstruction, checked; errors name the file."""
-    mf = folder / "manifest.json"
-    if not mf.is_file():
-        raise FileNotFoundError(f"{folder}: no manifest.json, not a gush3r reconstruction")
-    m = read_json(mf)
-    if not isinstance(m, dict) or m.get("format") != MANIFEST_FORMAT:
-        raise ValueError(f"{mf}: not a gush3r reconstruction manifest")
-    if int(m.get("version", 0)) > MANIFEST_VERSION:
-        raise ValueError(f"{mf}: version {m.get('version')}, written by a newer gush3r")
-    if int(m.get("version", 0)) < MANIFEST_VERSION:
-        raise ValueError(f"{mf}: version {m.get('version')} of an older gush3r; reconstruct "
-                         "again")
-    for key in ("frames", "sh_degree", "voxel_size", "chunks", "tracks"):
-        if key not in m:
-            raise ValueError(f"{mf}: missing {key!r}")
-    return m
-
-
-def _read_chunk(path: Path) -> dict[str, np.ndarray]:
-    if not path.is_file():
-        raise FileNotFoundError(f"{path} is missing from the reconstruction")
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            return {k: z[k] for k in z.files}
-    except (OSError, ValueError, EOFError) as exc:
-        raise ValueError(f"{path}: not a readable frame chunk ({exc})") from None
-
-
-def _chunk_arrays(frames: list[FrameRecord], start: int) -> dict[str, np.ndarray]:
-    """The npz arrays of consecutive frames: cameras, and one row per person and frame."""
-    K = np.stack([f.camera.K.numpy() for f in frames])
-    c2w = np.stack([f.camera.c2w.numpy() for f in frames])
-    size = np.array([[f.camera.width, f.camera.height] for f in frames], dtype=np.int64)
-    rows = [(start + i, h) for i, f in enumerate(frames) for h in f.humans]
-    out = {"K": K, "c2w": c2w, "size": size,
-           "frame": np.array([t for t, _ in rows], dtype=np.int64),
-           "track": np.array([h.track_id for _, h in rows], dtype=np.int64)}
-    if rows:
-        for k in ("rotations", "shape", "expression", "translation"):
-            out[k] = np.stack([getattr(h.body, k)[0].numpy() for _, h in rows])
-    return out
-
-
-def _record(z: dict, i: int, t: int, model: str | None) -> FrameRecord:
+def _frame_record(z: dict, i: int, t: int, model: str | None) -> FrameRecord:
     cam = Camera(torch.from_numpy(z["K"][i]), torch.from_numpy(z["c2w"][i]),
                  int(z["size"][i, 0]), int(z["size"][i, 1]))
     humans = []
@@ -734,15 +349,3 @@ def _record(z: dict, i: int, t: int, model: str | None) -> FrameRecord:
                           model=model or "")
         humans.append(FrameHuman(int(z["track"][r]), body))
     return FrameRecord(cam, humans)
-
-
-def reconstruction_info(folder: str | os.PathLike) -> dict:
-    """What ``gush3r info DIR`` prints of a saved reconstruction: frames, tracks, Gaussians,
-    size on disk, completeness."""
-    out = Path(folder)
-    m = read_manifest(out)
-    size = sum(p.stat().st_size for p in out.rglob("*") if p.is_file())
-    return {"folder": str(out), "frames": m["frames"], "complete": m.get("complete", True),
-            "tracks": len(m["tracks"]), "scene_gaussians": m.get("scene_gaussians"),
-            "body_model": m.get("body_model"), "sh_degree": m["sh_degree"],
-            "bytes": size, "posed_ply": m.get("posed_ply", False), "gush3r": m.get("gush3r")}
