@@ -78,10 +78,11 @@ def export_frames(folder: str | os.PathLike, dst: str | os.PathLike,
     (unless ``scene=False``) and the people seen in that frame, posed, in the world frame.
 
     ``dst`` must be new or empty, or hold a previous export (its ledger ``frames.json``
-    lists what it wrote) and ``overwrite`` be given: then only that export's files are
-    removed first, and anything else inside makes it refuse, naming it. The folder's
-    one-writer lock is held throughout; ``frames.json`` lists the files before they are
-    written and says ``complete`` at the end."""
+    lists what it wrote) and ``overwrite`` be given; anything else inside makes it refuse,
+    naming it. The folder's one-writer lock is held throughout, and the export is written
+    beside ``dst`` and swapped in whole (:func:`gush3r.io.transaction.replace_folder`): a
+    failure leaves ``dst`` as it was, and a replacement removes only the previous export's
+    files. ``frames.json``, written last, lists the files and says ``complete``."""
     from gush3r.io.outputs import output_lock
 
     dst = Path(dst)
@@ -90,7 +91,7 @@ def export_frames(folder: str | os.PathLike, dst: str | os.PathLike,
 
 
 def _check_frames_folder(dst: Path, overwrite: bool) -> None:
-    from gush3r.io.outputs import describe_entries, owned_files, read_ledger, replace_owned
+    from gush3r.io.outputs import describe_entries, read_ledger
 
     if dst.exists() and not dst.is_dir():
         raise FileExistsError(f"{dst} is an existing file: give a folder for the frames")
@@ -105,7 +106,13 @@ def _check_frames_folder(dst: Path, overwrite: bool) -> None:
         raise FileExistsError(f"{dst} holds the frames of an earlier export (of "
                               f"{ledger.get('source')}): give --overwrite to replace them, or "
                               "another folder")
-    replace_owned(dst, owned_files(dst), what="an earlier export of frames")
+
+
+def _is_export(folder: Path) -> bool:
+    """Whether ``folder`` holds a finished export of frames (its ledger)."""
+    from gush3r.io.outputs import read_ledger
+
+    return (read_ledger(folder / "frames.json") or {}).get("format") == FRAMES_FORMAT
 
 
 def _export_frames(folder: Path, dst: Path, frames: range | None, scene: bool,
@@ -113,29 +120,29 @@ def _export_frames(folder: Path, dst: Path, frames: range | None, scene: bool,
     from gush3r.io.jsonfile import write_json
     from gush3r.io.outputs import check_can_write
     from gush3r.io.ply import save_ply
+    from gush3r.io.transaction import replace_folder
     from gush3r.stream import Reconstruction
 
     rec = Reconstruction.load(folder)
     frames = range(len(rec)) if frames is None else frames
     _check_frames_folder(dst, overwrite)
     check_can_write(dst, what="the frames")
-    dst.mkdir(parents=True, exist_ok=True)
     names = [f"frame_{t:06d}.ply" for t in frames]
-    ledger = {"format": FRAMES_FORMAT, "source": str(Path(folder).resolve()),
-              "frames": list(frames), "scene": scene, "complete": False,
-              "files": ["frames.json", *names]}
-    write_json(dst / "frames.json", ledger)
     it = frames
     if progress:
         from tqdm import tqdm
         it = tqdm(frames, desc="frames", unit="frame")
-    written = []
-    for t in it:
-        if scene:
-            g = rec.gaussians_at(t)
-        else:
-            people = [p.detach().to("cpu") for p in rec.humans_at(t).values()]
-            g = Gaussians.cat(people) if people else Gaussians.empty(rec.sh_degree)
-        written.append(save_ply(dst / f"frame_{t:06d}.ply", g.detach().to("cpu")))
-    write_json(dst / "frames.json", {**ledger, "complete": True})
-    return written
+    with replace_folder(dst, is_ours=_is_export, command="gush3r convert",
+                        what="export of frames") as tmp:
+        for t in it:
+            if scene:
+                g = rec.gaussians_at(t)
+            else:
+                people = [p.detach().to("cpu") for p in rec.humans_at(t).values()]
+                g = Gaussians.cat(people) if people else Gaussians.empty(rec.sh_degree)
+            save_ply(tmp / f"frame_{t:06d}.ply", g.detach().to("cpu"))
+        write_json(tmp / "frames.json", {
+            "format": FRAMES_FORMAT, "source": str(Path(folder).resolve()),
+            "frames": list(frames), "scene": scene, "complete": True,
+            "files": ["frames.json", *names]})
+    return [dst / name for name in names]
