@@ -329,7 +329,7 @@ class Human3R(Human3RNet):
             human_tokens=r.human_tokens_out, pts_world=pts_world, conf_world=dense.conf_world,
             pts_self=dense.pts3d_self, conf_self=dense.conf_self, rgb=dense.rgb * 0.5 + 0.5,
             c2w=c2w[None], K=K, humans=humans, human_mask=mask,
-            detection_scores=r.det_scores[..., 0], reset_after=reset)
+            detection_scores=r.det_scores[..., 0], reset_after=reset, crop=prep.crop)
 
     def _humans(self, r: NetOutputs, ids: Tensor, c2w: Tensor, H: int, W: int) -> HumanPriors:
         cfg = self.cfg

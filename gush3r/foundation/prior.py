@@ -9,6 +9,7 @@ import torch
 from torch import Tensor
 
 from gush3r.body.base import BodyModel, BodyParams
+from gush3r.foundation.preprocess import NetworkCrop
 from gush3r.typing import Float, Int, Shaped
 
 
@@ -94,6 +95,7 @@ class PriorFrame:
         human_mask: ``(1, H, W)`` probability that a pixel shows a person.
         detection_scores: ``(1, n, n)`` DINOv2-cell scores after NMS.
         reset_after: True when the model's state was reset after this frame.
+        crop: how the frame given to the prior became the network image (None: not known).
     """
 
     index: int
@@ -114,6 +116,7 @@ class PriorFrame:
     human_mask: Float[Tensor, "1 H W"]
     detection_scores: Float[Tensor, "1 n n"]
     reset_after: bool = False
+    crop: NetworkCrop | None = None
 
     @property
     def size(self) -> tuple[int, int]:

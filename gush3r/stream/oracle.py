@@ -135,7 +135,8 @@ class OraclePrior:
             human_tokens=humans.tokens[None], pts_world=pts_world.float()[None],
             conf_world=conf[None], pts_self=pts_self.float()[None], conf_self=conf[None],
             rgb=rgb[None], c2w=c2w.float()[None], K=K.float()[None], humans=humans,
-            human_mask=(mask > 0).float()[None], detection_scores=fprior.detection_scores)
+            human_mask=(mask > 0).float()[None], detection_scores=fprior.detection_scores,
+            crop=crop)
         return prior, OracleState(fstate, i + 1, world_from_seq)
 
     def _humans(self, fr, mask: Tensor, tokens: Tensor, c2w: Tensor, size, p: int
