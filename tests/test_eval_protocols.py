@@ -48,8 +48,8 @@ def test_windows_and_input_frames_rule():
         input_frames(0, 3, 4)
     with pytest.raises(ValueError, match="must exceed views"):
         NVSConfig(views=4, span=4)
-    with pytest.raises(ValueError, match="body"):
-        NVSConfig(body="smpl")
+    with pytest.raises(ValueError, match="body_source must be"):
+        NVSConfig(body_source="smpl")
 
 
 def _random_poses(n: int, gen: torch.Generator, line: bool = False) -> torch.Tensor:
@@ -186,7 +186,7 @@ def test_nvs_with_a_colour_copy_decoder(synth, oracle_model, monkeypatch):
     import gush3r.eval.nvs as nvs_module
 
     _, seq = synth
-    r = nvs(oracle_model, [seq], NVSConfig(views=4, span=9, body="gt"))
+    r = nvs(oracle_model, [seq], NVSConfig(views=4, span=9, body_source="gt"))
     (w,) = r["windows"]
     assert w["inputs"] == [0, 3, 5, 8] and abs(w["scale"] - 1) < 1e-6
     assert w["matched_people"] == 1 and w["tracks"] == 1
@@ -218,18 +218,18 @@ def test_nvs_with_a_colour_copy_decoder(synth, oracle_model, monkeypatch):
         return s, Rz @ R, t
 
     monkeypatch.setattr(nvs_module, "align_cameras", off)
-    bad = nvs(oracle_model, [seq], NVSConfig(views=4, span=9, body="gt"))
+    bad = nvs(oracle_model, [seq], NVSConfig(views=4, span=9, body_source="gt"))
     assert bad["target"]["scene"]["ssim"] < r["target"]["scene"]["ssim"] - 0.1
     monkeypatch.setattr(nvs_module, "align_cameras", real)
     # the oracle's bodies are the ground truth: both body settings give the same renders
-    r2 = nvs(oracle_model, [seq], NVSConfig(views=4, span=9, body="prior"))
+    r2 = nvs(oracle_model, [seq], NVSConfig(views=4, span=9, body_source="prior"))
     assert abs(r2["target"]["human"]["psnr"] - r["target"]["human"]["psnr"]) < 1e-3
 
 
 def test_nvs_with_the_model_prior_runs(synth):
     _, seq = synth
     m = load_model(image_size=96)
-    r = nvs(m, [seq], NVSConfig(views=3, span=6, body="prior"))
+    r = nvs(m, [seq], NVSConfig(views=3, span=6, body_source="prior"))
     assert r["target"]["full"]["frames"] == 3
     assert 0 < r["target"]["full"]["psnr"] < 60 and 0 <= r["target"]["full"]["lpips"] <= 2
 

@@ -16,8 +16,9 @@ import importlib.util
 from pathlib import Path
 
 #: DESIGN.md's floors, by the name under ``gush3r``; a module imports only from its own floor or
-#: below (the viewer above the application's library, the command line above everything). The package root re-exports ``Camera`` and ``Gaussians`` (floor 1); ``__main__`` runs
-#: the command line.
+#: below (the viewer above the application's library, the command line above everything). The
+#: package root re-exports ``Camera`` and ``Gaussians`` (floor 1); ``__main__`` runs the command
+#: line.
 FLOORS: dict[str, int] = {
     **dict.fromkeys(("gaussians", "camera", "io", "render", "sh", "rotation", "cache", "precision",
                      "allocator", "procedural", "profiling", "typing"), 1),

@@ -199,3 +199,32 @@ def test_skin_gaussians_errors():
         skin_gaussians(g, T, torch.zeros(4))
     out = skin_gaussians(g, T, torch.tensor([0, 0, 1, 3], dtype=torch.int32))
     torch.testing.assert_close(out.means, g.means)
+
+
+def test_pose_gaussians_puts_canonical_gaussians_on_the_posed_body_in_the_world(body):
+    """Each Gaussian of a person's canonical set lands on its vertex of the body posed with
+    the frame's parameters, moved by the camera's c2w; opacities and colours stay."""
+    from gush3r.body import BodyParams
+    from gush3r.body.skinning import pose_gaussians
+
+    g = torch.Generator().manual_seed(21)
+    J = len(body.joint_names)
+    rot = quat_to_rotmat(normalize_quat(torch.cat([torch.ones(1, J, 1),
+                                                   0.2 * torch.randn(1, J, 3, generator=g)],
+                                                  -1)))
+    params = BodyParams(rotations=rot, shape=torch.rand(1, 6, generator=g),
+                        expression=torch.zeros(1, 0), translation=torch.randn(1, 3, generator=g),
+                        model="anny")
+    V = body.num_vertices
+    canonical = Gaussians(means=torch.zeros(V, 3), quats=normalize_quat(torch.randn(V, 4,
+                                                                                    generator=g)),
+                          scales=torch.rand(V, 3, generator=g) * 0.01 + 0.001,
+                          opacities=torch.rand(V, generator=g),
+                          sh=torch.randn(V, 1, 3, generator=g))
+    c2w = rigid(random_rotations(1, 22)[0], torch.randn(3, dtype=f64)).float()
+    posed = pose_gaussians(body, canonical, params, c2w)
+    verts = body(params).vertices[0]
+    world = verts @ c2w[:3, :3].T + c2w[:3, 3]
+    torch.testing.assert_close(posed.means, world, rtol=0, atol=1e-4)
+    torch.testing.assert_close(posed.opacities, canonical.opacities)
+    torch.testing.assert_close(posed.sh, canonical.sh)

@@ -2,7 +2,7 @@
 
 from gush3r.body.anny import AnnyBody
 from gush3r.body.base import BodyModel, BodyOutput, BodyParams, CanonicalBody
-from gush3r.body.skinning import skin_gaussians
+from gush3r.body.skinning import pose_gaussians, skin_gaussians
 from gush3r.body.smpl import SMPLBody
 from gush3r.body.smplx import SMPLXBody
 
@@ -14,5 +14,6 @@ __all__ = [
     "CanonicalBody",
     "SMPLBody",
     "SMPLXBody",
+    "pose_gaussians",
     "skin_gaussians",
 ]

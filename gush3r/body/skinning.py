@@ -4,6 +4,7 @@ skinning of Gaussians placed on a body's canonical vertices."""
 from __future__ import annotations
 
 import functools
+from typing import TYPE_CHECKING
 
 import torch
 from torch import Tensor
@@ -12,6 +13,9 @@ from torch.autograd.function import once_differentiable
 from gush3r.gaussians import Gaussians
 from gush3r.rotation import normalize_quat, quat_multiply, rotmat_to_quat
 from gush3r.typing import Float, Int
+
+if TYPE_CHECKING:
+    from gush3r.body.base import BodyModel, BodyParams
 
 
 def rigid(R: Float[Tensor, "*B 3 3"], t: Float[Tensor, "*B 3"]) -> Float[Tensor, "*B 4 4"]:
@@ -207,3 +211,17 @@ def skin_gaussians(gaussians: Gaussians, transforms: Float[Tensor, "V 4 4"],
     R = closest_rotation(T[:, :3, :3])
     quats = normalize_quat(quat_multiply(rotmat_to_quat(R), gaussians.quats))
     return gaussians.replace(means=means, quats=quats)
+
+
+def pose_gaussians(body_model: BodyModel, canonical: Gaussians, body: BodyParams,
+                   c2w: Float[Tensor, "4 4"]) -> Gaussians:
+    """A person's canonical Gaussians (one per body-model vertex) posed in the world with
+    camera-frame ``body`` (batch 1) and the camera's ``c2w``: the Gaussians are first moved
+    onto the canonical vertices of ``body``'s own shape (a body model's transforms depend on
+    its shape), then skinned (:func:`skin_gaussians`). Differentiable."""
+    canon = body_model.canonical(body.shape, body.expression).vertices[0]
+    g = Gaussians(means=canon.to(canonical.means), quats=canonical.quats, scales=canonical.scales,
+                  opacities=canonical.opacities, sh=canonical.sh)
+    T = body_model(body).vertex_transforms[0]
+    world = c2w.to(T) @ T
+    return skin_gaussians(g, world.to(g.means))

@@ -132,7 +132,7 @@ def evaluate(
         which = PriorRows(prior).value
         oracles = {"model": [False], "oracle": [True], "both": [False, True]}[which]
         cfg = NVSConfig(views=views, span=span, max_windows=windows or None,
-                        body=BodySource(body).value) if proto == "nvs" else None
+                        body_source=BodySource(body).value) if proto == "nvs" else None
         rows = []
         t0 = time.perf_counter()
         for oracle in oracles:

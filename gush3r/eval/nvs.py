@@ -43,12 +43,12 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from gush3r.body.skinning import pose_gaussians
 from gush3r.camera import Camera, sim3_to_matrix, umeyama_sim3
 from gush3r.eval.metrics import LPIPS, masked_lpips, psnr, ssim
 from gush3r.gaussians import Gaussians
 from gush3r.render import rasterize
 from gush3r.stream.model import Gush3rModel
-from gush3r.stream.reconstruction import pose_track
 from gush3r.stream.reconstructor import StreamingReconstructor
 from gush3r.stream.tracking import hungarian
 
@@ -73,14 +73,15 @@ class NVSConfig:
         views: input frames per window (the paper: 4, 8 or 16).
         span: frames per window.
         max_windows: windows per sequence (None: all).
-        body: ``"prior"`` or ``"gt"``: whose body parameters pose the people.
+        body_source: ``"prior"`` or ``"gt"``: whose body parameters pose the people (the
+            command line's ``--body``).
         lpips_net: ``"alex"`` or ``"vgg"``.
     """
 
     views: int = 4
     span: int = 32
     max_windows: int | None = 1
-    body: str = "prior"
+    body_source: str = "prior"
     lpips_net: str = "alex"
 
     def __post_init__(self) -> None:
@@ -91,8 +92,8 @@ class NVSConfig:
                              f"needs a target frame")
         if self.max_windows is not None and self.max_windows < 1:
             raise ValueError(f"max_windows must be >= 1 or None, got {self.max_windows}")
-        if self.body not in ("prior", "gt"):
-            raise ValueError(f"body must be 'prior' or 'gt', got {self.body!r}")
+        if self.body_source not in ("prior", "gt"):
+            raise ValueError(f"body_source must be 'prior' or 'gt', got {self.body_source!r}")
 
 
 def windows(num_frames: int, span: int, max_windows: int | None = None
@@ -267,7 +268,7 @@ def nvs_window(model: Gush3rModel, seq, start: int, length: int, cfg: NVSConfig,
         for k, c in _identify(moved, frames[i].camera, frames[i].instance_mask).items():
             votes.setdefault(k, Counter()).update(c)
     track_of_slot = {slot: k for k, slot in _assign(votes).items()}
-    if cfg.body == "prior" and track_of_slot:
+    if cfg.body_source == "prior" and track_of_slot:
         full = _prior_pass(model, seq, list(range(start, start + length)), bm)
         gt_all = seq.poses()[start:start + length].double()
         sf, Rf, tf = align_cameras(full["c2w"], gt_all)
@@ -277,10 +278,10 @@ def nvs_window(model: Gush3rModel, seq, start: int, length: int, cfg: NVSConfig,
         fr = frames.get(f) or seq.frame(f)
         cam = Camera(fr.K.float(), fr.c2w.float(), seq.meta.width, seq.meta.height)
         people: list[Gaussians] = []
-        if track_of_slot and cfg.body == "gt":
+        if track_of_slot and cfg.body_source == "gt":
             for slot, (params, m2w) in _gt_people(seq, fr, bm).items():
                 if slot in track_of_slot:
-                    people.append(pose_track(bm, canon(track_of_slot[slot]), params,
+                    people.append(pose_gaussians(bm, canon(track_of_slot[slot]), params,
                                              m2w.double()))
         elif track_of_slot:
             dets = full["people"][f - start]
@@ -293,7 +294,7 @@ def nvs_window(model: Gush3rModel, seq, start: int, length: int, cfg: NVSConfig,
             for k, body, _ in dets:
                 slot = slot_of_det.get(k)
                 if slot in track_of_slot:
-                    g = pose_track(bm, canon(track_of_slot[slot]), body, c2w_f)
+                    g = pose_gaussians(bm, canon(track_of_slot[slot]), body, c2w_f)
                     people.append(g.transform(Tf))
         g_all = Gaussians.cat([scene] + [p.to(scene.means.device, scene.dtype) for p in people])
         with torch.no_grad():

@@ -29,6 +29,7 @@ import torch
 from torch import Tensor, nn
 
 from gush3r.body.base import BodyModel, BodyParams
+from gush3r.body.skinning import pose_gaussians
 from gush3r.camera import Camera
 from gush3r.decoders.human import HumanGaussianDecoder
 from gush3r.decoders.scene import PixelGaussians, SceneGaussianDecoder
@@ -36,7 +37,6 @@ from gush3r.foundation.prior import PriorFrame
 from gush3r.gaussians import Gaussians
 from gush3r.precision import autocast
 from gush3r.stream.config import ReconstructorConfig
-from gush3r.stream.reconstruction import pose_track
 
 __all__ = ["MAX_COORD_VOXELS", "DecodedFrame", "FrameDecoder", "prior_camera"]
 
@@ -94,7 +94,7 @@ class DecodedFrame:
         out = []
         for k, g in enumerate(self.canonical):
             b = bodies[k] if bodies is not None else self.body.select(k)
-            out.append(pose_track(body_model, g, b, c2w))
+            out.append(pose_gaussians(body_model, g, b, c2w))
         return out
 
 

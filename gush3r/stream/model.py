@@ -251,10 +251,12 @@ def load_model(spec: ModelSpec | None = None, *, body_model: BodyModel | None = 
 
     spec = replace(spec or ModelSpec(), **fields)
     torch.manual_seed(spec.seed)  # what follows the load draws reproducibly
+    path = _decoders_path(spec)  # before anything is built: a missing file fails at once
+    if path is not None and not path.is_file():
+        raise FileNotFoundError(f"{path}: no such decoder weights file")
     bm = body_model if body_model is not None else load_body_model(spec.body_model_name,
                                                                    spec.smplx)
     prior, label = _load_prior(spec, bm)
-    path = _decoders_path(spec)
     config = ReconstructorConfig()
     if path is not None:
         sd, hd, meta = load_decoders(path, spec.device)

@@ -29,7 +29,7 @@ from torch import Tensor
 
 from gush3r.body.anny import AnnyBody
 from gush3r.body.base import BodyParams
-from gush3r.body.skinning import skin_gaussians
+from gush3r.body.skinning import pose_gaussians
 from gush3r.camera import Camera
 from gush3r.gaussians import Gaussians
 from gush3r.io.outputs import output_lock
@@ -85,16 +85,8 @@ class FrameRecord:
         return n
 
 
-def pose_track(body_model, canonical: Gaussians, body: BodyParams, c2w: Tensor) -> Gaussians:
-    """A track's canonical Gaussians (one per vertex) posed with camera-frame ``body`` and the
-    camera's ``c2w``: the Gaussians are first moved onto the canonical vertices of ``body``'s
-    own shape (a body model's transforms depend on its shape), then skinned. Differentiable."""
-    canon = body_model.canonical(body.shape, body.expression).vertices[0]
-    g = Gaussians(means=canon.to(canonical.means), quats=canonical.quats, scales=canonical.scales,
-                  opacities=canonical.opacities, sh=canonical.sh)
-    T = body_model(body).vertex_transforms[0]
-    world = c2w.to(T) @ T
-    return skin_gaussians(g, world.to(g.means))
+#: moved to :func:`gush3r.body.skinning.pose_gaussians`; kept for one release
+pose_track = pose_gaussians
 
 
 class Reconstruction:
@@ -269,7 +261,7 @@ class Reconstruction:
         if not rec.humans:
             return {}
         bm = self.body_model
-        return {h.track_id: pose_track(bm, self.canonical(h.track_id),
+        return {h.track_id: pose_gaussians(bm, self.canonical(h.track_id),
                                        (body_params or {}).get(h.track_id, h.body),
                                        rec.camera.c2w)
                 for h in rec.humans}

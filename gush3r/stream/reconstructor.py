@@ -34,6 +34,7 @@ import torch
 from torch import Tensor
 
 from gush3r.body.base import BodyModel, BodyParams
+from gush3r.body.skinning import pose_gaussians
 from gush3r.camera import Camera
 from gush3r.decoders.human import HumanGaussianDecoder
 from gush3r.decoders.scene import SceneGaussianDecoder
@@ -48,7 +49,6 @@ from gush3r.stream.reconstruction import (
     FrameHuman,
     Reconstruction,
     check_writable,
-    pose_track,
 )
 from gush3r.stream.tracking import Observation, Tracker
 
@@ -314,7 +314,7 @@ class StreamingReconstructor:
         Gaussians, default the tracks' current ones)."""
         canon = canonical if canonical is not None else {
             h.track_id: self.reconstruction.canonical(h.track_id) for h in humans}
-        return {h.track_id: pose_track(self.body_model, canon[h.track_id], h.body, c2w)
+        return {h.track_id: pose_gaussians(self.body_model, canon[h.track_id], h.body, c2w)
                 for h in humans}
 
     @torch.no_grad()

@@ -35,6 +35,7 @@ from dataclasses import dataclass, replace
 import torch
 from torch import Tensor, nn
 
+from gush3r.body.skinning import pose_gaussians
 from gush3r.camera import Camera
 from gush3r.data.sequence import Sequence
 from gush3r.eval.lpips import LPIPS
@@ -45,7 +46,6 @@ from gush3r.gaussians import Gaussians
 from gush3r.render import rasterize
 from gush3r.stream.decode import prior_camera
 from gush3r.stream.model import DECODERS_FRESH, Gush3rModel, ModelSpec, load_model
-from gush3r.stream.reconstruction import pose_track
 from gush3r.train.config import check_loss_weights
 from gush3r.train.decoder_losses import (
     depth_l1,
@@ -359,7 +359,7 @@ class DecoderTask(nn.Module):
                         continue
                     body = (d.body.select(k) if v == i
                             else fv.prior.humans.body.select(fv.slots.index(slot)))
-                    posed = pose_track(bm, d.canonical[k], body, fv.camera.c2w)
+                    posed = pose_gaussians(bm, d.canonical[k], body, fv.camera.c2w)
                     out = rasterize(posed, fv.camera, background=torch.zeros(3, device=self.device),
                                     sh_degree=self.sh_degree, check_inputs=False)
                     m = fv.instance == slot
