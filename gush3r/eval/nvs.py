@@ -43,6 +43,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from gush3r.body.base import BodyModel
 from gush3r.body.skinning import pose_gaussians
 from gush3r.camera import Camera, sim3_to_matrix, umeyama_sim3
 from gush3r.eval.metrics import LPIPS, masked_lpips, psnr, ssim
@@ -205,7 +206,7 @@ def _mean_scores(rows: list[dict]) -> dict:
     return out
 
 
-def _prior_pass(model: Gush3rModel, seq, frames: list[int], body_model) -> dict:
+def _prior_pass(model: Gush3rModel, seq, frames: list[int], body_model: BodyModel) -> dict:
     """The prior alone over ``frames`` in order: its cameras and, per frame, each detection's
     camera-frame body parameters and world vertices."""
     prior = model.prior_for(seq)
@@ -229,7 +230,7 @@ def _prior_pass(model: Gush3rModel, seq, frames: list[int], body_model) -> dict:
     return {"c2w": torch.stack(c2w), "people": people}
 
 
-def _gt_people(seq, frame, rec_body_model) -> dict[int, tuple]:
+def _gt_people(seq, frame, rec_body_model: BodyModel) -> dict[int, tuple]:
     """Slot (1-based) -> (params, model_to_world) of the ground-truth people in ``frame``."""
     if seq.meta.body_model != getattr(rec_body_model, "name", None):
         raise ValueError(f"{seq.path}: ground-truth bodies are {seq.meta.body_model!r}, the "

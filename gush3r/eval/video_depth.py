@@ -28,13 +28,15 @@ from gush3r.eval.depth import (
 )
 from gush3r.eval.people import detection_metrics, head_radius, match_people, mpjpe, pa_mpjpe, pve
 from gush3r.eval.trajectory import trajectory_metrics
+from gush3r.foundation.preprocess import NetworkCrop
+from gush3r.foundation.prior import PriorFrame
 from gush3r.stream.model import Gush3rModel
 from gush3r.stream.reconstructor import StreamingReconstructor
 
 __all__ = ["prior_stream_scores", "video_depth"]
 
 
-def _gt_people_in_camera(frame, body_model, crop) -> dict | None:
+def _gt_people_in_camera(frame, body_model: BodyModel, crop: NetworkCrop) -> dict | None:
     """The visible ground-truth people of ``frame`` whose head is in front of the camera and
     inside the network image (what the network could see): joints ``(G, J, 3)``, vertices
     ``(G, V, 3)`` in its camera and head pixels ``(G, 2)`` in the network's pixels."""
@@ -191,7 +193,8 @@ def video_depth(model: Gush3rModel, sequences: Iterable, *, align: str = "scale"
     return out
 
 
-def _people_errors(pf, gt: dict, bm, crop, det: dict, errs: dict) -> None:
+def _people_errors(pf: PriorFrame, gt: dict, bm: BodyModel, crop: NetworkCrop, det: dict,
+                   errs: dict) -> None:
     """Collect one frame's detections and, for matched people, their 3D errors (mm)."""
     h = pf.humans
     pred_uv = h.head_uv.double().cpu() if len(h) else torch.zeros(0, 2, dtype=torch.float64)

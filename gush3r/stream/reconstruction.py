@@ -28,7 +28,7 @@ import torch
 from torch import Tensor
 
 from gush3r.body.anny import AnnyBody
-from gush3r.body.base import BodyParams
+from gush3r.body.base import BodyModel, BodyParams
 from gush3r.body.skinning import pose_gaussians
 from gush3r.camera import Camera
 from gush3r.gaussians import Gaussians
@@ -103,7 +103,8 @@ class Reconstruction:
     result (``gush3r reconstruct`` records its input and settings there, to resume).
     """
 
-    def __init__(self, sh_degree: int, voxel_size: float = 0.02, body_model=None, *,
+    def __init__(self, sh_degree: int, voxel_size: float = 0.02,
+                 body_model: BodyModel | None = None, *,
                  device: torch.device | str = "cpu", config: dict | None = None) -> None:
         self.sh_degree = int(sh_degree)
         self.scene_map = SceneMap(SceneMapConfig(voxel_size), self.sh_degree, device=device)
@@ -323,7 +324,7 @@ class Reconstruction:
             return out
 
     @classmethod
-    def load(cls, folder: str | os.PathLike, body_model=None, *,
+    def load(cls, folder: str | os.PathLike, body_model: BodyModel | None = None, *,
              device: torch.device | str = "cpu") -> Reconstruction:
         """Read a folder written by :meth:`save` (a save cut between its two renames is
         finished or undone first). ``body_model`` must be the result's (its ``name``); an

@@ -38,6 +38,7 @@ from safetensors.torch import load_file, save
 from torch import Tensor
 
 from gush3r import __version__
+from gush3r.body.base import BodyModel
 from gush3r.gaussians import Gaussians
 from gush3r.io import transaction
 from gush3r.io.atomic import atomic_write_bytes
@@ -376,7 +377,7 @@ def _write_posed(rec: Any, tmp: Path) -> None:
 
 
 # -- load ---------------------------------------------------------------------------------------
-def read_result(cls: type, folder: str | os.PathLike, body_model=None, *,
+def read_result(cls: type, folder: str | os.PathLike, body_model: BodyModel | None = None, *,
                 device: torch.device | str = "cpu") -> Any:
     """The reconstruction (a ``cls``, :class:`Reconstruction`) saved in ``folder``, bound to
     it, as :meth:`Reconstruction.load` documents."""

@@ -35,6 +35,7 @@ from dataclasses import dataclass, replace
 import torch
 from torch import Tensor, nn
 
+from gush3r.body.base import BodyModel
 from gush3r.body.skinning import pose_gaussians
 from gush3r.camera import Camera
 from gush3r.data.sequence import Sequence
@@ -399,8 +400,8 @@ class DecoderTask(nn.Module):
         return total / wsum, logs, renders
 
 
-def task_model(cfg: DecoderTaskConfig, body_model=None, device: str = "cpu", seed: int = 0,
-               init: str | None = None) -> Gush3rModel:
+def task_model(cfg: DecoderTaskConfig, body_model: BodyModel | None = None, device: str = "cpu",
+               seed: int = 0, init: str | None = None) -> Gush3rModel:
     """The model a task trains (:func:`~gush3r.stream.model.load_model`): the prior of
     ``cfg.prior``, fresh decoders (with ``cfg``'s memory and cross-attention switches; or
     those of a decoders file ``init``), the reconstructor with ``cfg.conf_threshold``."""
