@@ -167,7 +167,8 @@ def test_an_interrupted_run_keeps_its_frames_and_resumes(demo_frames, tmp_path, 
 
 
 def test_convert_between_ply_splat_and_frames(demo_dir, tmp_path, capsys):
-    from gush3r.io.ply import load_ply, load_splat
+    from gush3r.io.ply import load_ply
+    from gush3r.io.splat import load_splat
     from gush3r.stream import Reconstruction
 
     rec_dir = demo_dir / "reconstruction"

@@ -8,15 +8,9 @@ import torch
 import gush3r.io.atomic as atomic_mod
 from gush3r import Gaussians
 from gush3r.io.atomic import atomic_write_bytes
-from gush3r.io.ply import (
-    OPACITY_MAX,
-    OPACITY_MIN,
-    load_ply,
-    load_splat,
-    read_ply_vertices,
-    save_ply,
-    save_splat,
-)
+from gush3r.io.gaussian_arrays import gaussian_arrays
+from gush3r.io.ply import OPACITY_MAX, OPACITY_MIN, load_ply, read_ply_vertices, save_ply
+from gush3r.io.splat import load_splat, save_splat
 from gush3r.rotation import normalize_quat, quat_to_rotmat
 from gush3r.sh import SH_C0, num_sh_bases
 
@@ -508,7 +502,29 @@ def test_save_ply_failure_leaves_no_partial_file(tmp_path, monkeypatch):
     assert os.stat(target).st_mode & 0o777 == 0o644
 
 
+# ---------------------------------------------------------------------- float64 arrays
+
+
+def test_gaussian_arrays_are_the_fields_in_float64_on_the_cpu():
+    g = make(7, 2, seed=30).requires_grad_(True)
+    a = gaussian_arrays(g, "here")
+    assert list(a) == list(Gaussians.FIELDS)
+    for name in Gaussians.FIELDS:
+        x = getattr(g, name)
+        assert a[name].dtype == np.float64 and a[name].shape == tuple(x.shape), name
+        np.testing.assert_array_equal(a[name], x.detach().double().numpy())
+    with pytest.raises(TypeError, match="here: expected Gaussians, got dict"):
+        gaussian_arrays({}, "here")
+
+
 # ---------------------------------------------------------------------- .splat
+
+
+def test_splat_functions_are_still_importable_from_io_ply():
+    import gush3r.io.ply as ply
+    import gush3r.io.splat as splat
+
+    assert ply.load_splat is splat.load_splat and ply.save_splat is splat.save_splat
 
 
 def test_splat_layout_known_values(tmp_path):

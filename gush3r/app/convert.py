@@ -28,7 +28,8 @@ def convert_gaussians(src: str | os.PathLike, dst: str | os.PathLike, *,
     degree 0 and 8-bit colour and opacity (its layout), so PLY -> splat -> PLY loses the
     view-dependent colour. An existing ``dst`` is replaced only with ``overwrite``."""
     from gush3r.io.outputs import check_new_file
-    from gush3r.io.ply import load_ply, load_splat, save_ply, save_splat
+    from gush3r.io.ply import load_ply, save_ply
+    from gush3r.io.splat import load_splat, save_splat
 
     src, dst = Path(src), Path(dst)
     readers = {".ply": load_ply, ".splat": load_splat}
