@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from gush3r.body.smpl import SMPL
-from gush3r.body.smpl_family import ModelKind
+from gush3r.body.smpl_files import ModelKind
 from gush3r.body.smplx import SMPLX
 
 __all__ = ["write_synthetic_model", "write_synthetic_smpl", "write_synthetic_smplx"]
@@ -30,7 +30,7 @@ def write_synthetic_model(kind: ModelKind, path: str | os.PathLike, *, num_verti
     tests and benchmarks where the licensed file is not available. It is not a body: a blob
     of vertices, joints regressed from 8 random vertices each, 1 to 3 skinning joints per
     vertex (some one-hot), small random shape/pose directions, the real kinematic tree
-    (:attr:`~gush3r.body.smpl_family.ModelKind.parents`).
+    (:attr:`~gush3r.body.smpl_files.ModelKind.parents`).
 
     Args:
         kind: the model.

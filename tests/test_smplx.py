@@ -13,8 +13,11 @@ from synthetic_smpl import write_synthetic_smplx  # benchmarks/, see conftest.py
 
 from gush3r.body import BodyModel, BodyParams, SMPLXBody, skin_gaussians
 from gush3r.body.skinning import apply_transforms
+from gush3r.body.smpl_files import load_model_arrays
 from gush3r.body.smplx import (
+    SMPLX,
     SMPLX_JOINT_NAMES,
+    SMPLX_PARENTS,
     human3r_to_smplx_rotations,
     smplx_to_human3r_rotations,
 )
@@ -230,6 +233,38 @@ def test_rest_params_is_the_canonical_a_pose(small64, small_path):
                                                    dtype=torch.float64))
     others = [j for j in range(55) if j not in (ls, rs)]
     assert (R[others] == torch.eye(3, dtype=torch.float64)).all()
+
+
+def test_load_model_arrays_puts_the_file_in_our_layouts(tmp_path):
+    V, P = 40, SMPLX.num_pose_features
+    path = write_synthetic_smplx(tmp_path / "m.npz", num_vertices=V, layout="v1.1", seed=5)
+    raw = dict(np.load(path))
+    a = load_model_arrays(SMPLX, path, num_betas=4, num_expression=3)
+    assert {k: v.dtype for k, v in a.items()} == {
+        "v_template": np.float64, "shape_basis": np.float64, "pose_basis": np.float64,
+        "J_regressor": np.float64, "weights": np.float64, "parents": np.int64,
+        "faces": np.int64}
+    for key in ("v_template", "J_regressor", "weights"):
+        np.testing.assert_array_equal(a[key], raw[key].astype(np.float64))
+    # the first 4 of the 300 shape directions, then the first 3 of the 100 expression ones
+    dirs = raw["shapedirs"].astype(np.float64)
+    want = np.concatenate([dirs[:, :, :4], dirs[:, :, 300:303]], axis=2)  # (V, 3, 7)
+    assert a["shape_basis"].shape == (7, 3 * V)
+    for k in range(7):
+        np.testing.assert_array_equal(a["shape_basis"][k], want[:, :, k].reshape(-1))
+    assert a["pose_basis"].shape == (P, 3 * V)
+    for k in (0, 17, P - 1):
+        np.testing.assert_array_equal(a["pose_basis"][k],
+                                      raw["posedirs"][:, :, k].astype(np.float64).reshape(-1))
+    assert a["parents"].tolist() == SMPLX_PARENTS  # the root's 4294967295 read as -1
+    np.testing.assert_array_equal(a["faces"], raw["f"])
+    # posedirs stored as (9 (J - 1), 3V) reads the same
+    raw["posedirs"] = raw["posedirs"].reshape(3 * V, P).T
+    np.savez(tmp_path / "t.npz", **raw)
+    b = load_model_arrays(SMPLX, tmp_path / "t.npz", num_betas=4, num_expression=3)
+    np.testing.assert_array_equal(b["pose_basis"], a["pose_basis"])
+    with pytest.raises(ValueError, match="num_expression=101, but the file has 100"):
+        load_model_arrays(SMPLX, path, num_betas=4, num_expression=101)
 
 
 def test_a_pose_lowers_arms_on_a_t_pose_skeleton(tmp_path):

@@ -34,12 +34,8 @@ from pathlib import Path
 
 import torch
 
-from gush3r.body.smpl_family import (
-    ModelKind,
-    SMPLFamilyBody,
-    default_model_paths,
-    find_model_file,
-)
+from gush3r.body.smpl_family import SMPLFamilyBody
+from gush3r.body.smpl_files import ModelKind, default_model_paths, find_model_file
 from gush3r.body.smplx import A_POSE_DEGREES, SMPLX_JOINT_NAMES, SMPLX_PARENTS
 
 __all__ = [

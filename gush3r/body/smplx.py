@@ -37,12 +37,8 @@ import torch
 from torch import Tensor
 
 from gush3r.body.base import BodyParams, check_params
-from gush3r.body.smpl_family import (
-    ModelKind,
-    SMPLFamilyBody,
-    default_model_paths,
-    find_model_file,
-)
+from gush3r.body.smpl_family import SMPLFamilyBody
+from gush3r.body.smpl_files import ModelKind, default_model_paths, find_model_file
 
 __all__ = [
     "A_POSE_DEGREES",
