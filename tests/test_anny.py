@@ -16,7 +16,8 @@ import pytest
 import torch
 
 from gush3r.body import BodyModel, BodyParams, skin_gaussians
-from gush3r.body.anny import ANNY_PHENOTYPES, ANNY_TO_MODEL, anny_cache_dir
+from gush3r.body.anny import ANNY_NUM_BONES, ANNY_PHENOTYPES, ANNY_TO_MODEL
+from gush3r.body.anny_data import anny_cache_dir, load_anny_model
 from gush3r.body.skinning import apply_transforms
 from gush3r.gaussians import Gaussians
 from gush3r.rotation import quat_to_rotmat
@@ -71,6 +72,16 @@ def body(anny):
     model = AnnyBody()
     assert anny.paths.get_anny_cache_path() == before  # anny's global setting restored
     return model
+
+
+def test_load_anny_model_reads_the_built_cache_and_restores_annys_setting(anny, body):
+    before = anny.paths.get_anny_cache_path()
+    model = load_anny_model(body.cache_dir)  # built by the fixture: a load, not a build
+    assert anny.paths.get_anny_cache_path() == before
+    assert isinstance(model, anny.Anny)
+    assert tuple(model.phenotype_labels) == ANNY_PHENOTYPES
+    assert model.bone_count == ANNY_NUM_BONES
+    assert any(body.cache_dir.glob("*/build_compact_model_data_*.safetensors"))
 
 
 def random_rotations(B: int, J: int, gen: torch.Generator, max_angle: float | None = None):

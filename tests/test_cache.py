@@ -1,6 +1,6 @@
 from pathlib import Path
 
-from gush3r.body.anny import anny_cache_dir
+from gush3r.body.anny_data import anny_cache_dir
 from gush3r.cache import cache_root
 from gush3r.render._extension import cache_dir as extension_cache_dir
 

@@ -7,7 +7,7 @@ is Apache-2.0 and its data (MakeHuman assets) CC0, so it ships and runs offline.
 
 What is taken from ``anny`` and what is ours:
 
-- ``anny`` builds the model data once (about a minute, cached on disk, see :func:`anny_cache_dir`)
+- ``anny`` builds the model data once (about a minute, cached on disk: :mod:`gush3r.body.anny_data`)
   and computes, at every call, the blend-shape coefficients of the phenotype values
   (``anny.models.phenotype.phenotype_blendshape_weights`` and the compact-basis projection);
 - everything else is plain torch on buffers extracted here: the rest mesh and rest joints of a
@@ -46,13 +46,13 @@ degrees below horizontal and the elbows nearly straight.
 
 from __future__ import annotations
 
-import contextlib
 import os
 from pathlib import Path
 
 import torch
 from torch import Tensor
 
+from gush3r.body.anny_data import anny_cache_dir, import_anny, load_anny_model
 from gush3r.body.base import BodyOutput, BodyParams, CanonicalBody, check_params
 from gush3r.body.skinning import (
     apply_transforms,
@@ -61,9 +61,8 @@ from gush3r.body.skinning import (
     relative_transforms,
     rigid,
 )
-from gush3r.cache import cache_root
 
-__all__ = ["ANNY_NUM_BONES", "ANNY_PHENOTYPES", "ANNY_TO_MODEL", "AnnyBody", "anny_cache_dir"]
+__all__ = ["ANNY_NUM_BONES", "ANNY_PHENOTYPES", "ANNY_TO_MODEL", "AnnyBody"]
 
 #: Names and order of the phenotype values in ``BodyParams.shape`` (Anny's "default" set).
 ANNY_NUM_BONES = 104  # bones of the "anny" rig (checked against the built model in tests)
@@ -74,100 +73,6 @@ ANNY_TO_MODEL = torch.tensor([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]
                              dtype=torch.float64)
 
 _A_POSE_ARM_ANGLE_DEG = 45.0
-_ANNY_CONFIG = dict(rig="anny", topology="anny", phenotypes="default", local_changes="none",
-                    facial_actions="none", pose_parameterization="local-ref",
-                    skinning_method="lbs")
-
-
-def anny_cache_dir(cache_dir: str | os.PathLike | None = None) -> Path:
-    """Folder where ``anny`` keeps its built model data: ``cache_dir`` if given, else
-    ``$GUSH3R_CACHE_DIR/anny``, else ``~/.cache/gush3r/anny``. (``anny``'s own default,
-    ``$ANNY_CACHE_DIR`` or ``~/.cache/anny``, is not used; pass it as ``cache_dir`` to reuse
-    an existing ``anny`` cache.)"""
-    if cache_dir is not None:
-        return Path(cache_dir).expanduser()
-    return cache_root() / "anny"
-
-
-def _import_anny():
-    try:
-        import anny
-        import anny.models.phenotype
-        import anny.paths
-    except ImportError as err:
-        raise ImportError(
-            "AnnyBody needs the optional package 'anny' (Apache-2.0 code, CC0 data): "
-            "pip install anny   (or: pip install 'gush3r[body]')"
-        ) from err
-    return anny
-
-
-@contextlib.contextmanager
-def _build_lock(folder: Path):
-    """Serialises the first build between processes (e.g. torchrun ranks) that share a cache:
-    ``anny`` writes its cache files in place, so a second process could read half a file."""
-    folder.mkdir(parents=True, exist_ok=True)
-    try:
-        import fcntl
-    except ImportError:  # not POSIX: no lock
-        yield
-        return
-    with open(folder / ".gush3r-build.lock", "a+") as fh:
-        fcntl.flock(fh, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(fh, fcntl.LOCK_UN)
-
-
-#: what anny's cache keeps after a build that our configuration reads again; the other files
-#: (``build_model_data_*``, ``load_data_*``: about 0.78 GB) are intermediates of that build
-_COMPACT = "build_compact_model_data_*.safetensors"
-_INTERMEDIATE = ("build_model_data_*.safetensors", "load_data_*.safetensors")
-
-
-def _drop_intermediates(cache_dir: Path) -> int:
-    """Remove the build's intermediate files (once the compact model data they make is there;
-    ``$GUSH3R_ANNY_KEEP_BUILD=1`` keeps them); returns the bytes freed."""
-    if os.environ.get("GUSH3R_ANNY_KEEP_BUILD") == "1":
-        return 0
-    freed = 0
-    for folder in (p for p in cache_dir.iterdir() if p.is_dir()):
-        if not any(folder.glob(_COMPACT)):
-            continue
-        for pattern in _INTERMEDIATE:
-            for f in folder.glob(pattern):
-                freed += f.stat().st_size
-                f.unlink()
-    return freed
-
-
-def _load_anny_model(cache_dir: Path):
-    """``anny.Anny`` with our configuration (float64, CPU), built or loaded from ``cache_dir``.
-    ``anny``'s cache path is a process-wide setting: it is set for the build and restored.
-    The first build says so, and leaves only the 51 MB of model data that later loads read."""
-    import sys
-    import time
-
-    anny = _import_anny()
-    previous = anny.paths.get_anny_cache_path()
-    with _build_lock(cache_dir):
-        fresh = not any(cache_dir.glob(f"*/{_COMPACT}"))
-        if fresh:
-            print(f"gush3r: building the Anny body model's data into {cache_dir} (first use, "
-                  "about a minute; once)", file=sys.stderr, flush=True)
-        t0 = time.perf_counter()
-        anny.paths.set_anny_cache_path(cache_dir)
-        try:
-            model = anny.Anny(**_ANNY_CONFIG)
-        finally:
-            anny.paths.set_anny_cache_path(previous)
-        if fresh:
-            freed = _drop_intermediates(cache_dir)
-            print(f"gush3r: Anny's data built in {time.perf_counter() - t0:.0f} s "
-                  f"({freed / 1e6:.0f} MB of intermediate files removed)", file=sys.stderr,
-                  flush=True)
-        return model
 
 
 def _rotation_between(a: Tensor, b: Tensor) -> Tensor:
@@ -186,7 +91,8 @@ class AnnyBody(torch.nn.Module):
     """Anny (13,718 vertices, 104 bones, 6 phenotype values) as a :class:`BodyModel`.
 
     Args:
-        cache_dir: folder of ``anny``'s built model data (:func:`anny_cache_dir`). The first
+        cache_dir: folder of ``anny``'s built model data
+            (:func:`~gush3r.body.anny_data.anny_cache_dir`). The first
             construction builds it (about 70 s, saying so on stderr; 0.8 GB are written, and
             all but the 51 MB ``v14/build_compact_model_data_*.safetensors`` that later loads
             read are removed after the build); later ones load it in well under a second.
@@ -209,7 +115,7 @@ class AnnyBody(torch.nn.Module):
         super().__init__()
         self._cache_dir = anny_cache_dir(cache_dir)
         self._anny_model = None
-        model = _load_anny_model(self._cache_dir)
+        model = load_anny_model(self._cache_dir)
         labels = list(model.phenotype_labels)
         if tuple(labels) != ANNY_PHENOTYPES:
             raise RuntimeError(f"anny: expected the phenotypes {ANNY_PHENOTYPES}, got {labels}")
@@ -403,7 +309,7 @@ class AnnyBody(torch.nn.Module):
         :meth:`to_anny_inputs`."""
         if self._anny_model is None:
             # Not a submodule: .to() and state_dict() leave it alone.
-            object.__setattr__(self, "_anny_model", _load_anny_model(self._cache_dir))
+            object.__setattr__(self, "_anny_model", load_anny_model(self._cache_dir))
         return self._anny_model
 
     def to_anny_inputs(self, params: BodyParams) -> dict[str, Tensor]:
@@ -464,7 +370,7 @@ class AnnyBody(torch.nn.Module):
     def _blendshape_coefficients(self, shape: Tensor) -> Tensor:
         """``(B, 6)`` phenotypes -> ``(B, K)`` coefficients of the compact blend shapes, by
         ``anny``'s own phenotype interpolation (pure torch)."""
-        phenotype = _import_anny().models.phenotype
+        phenotype = import_anny().models.phenotype
         anchors = phenotype.make_phenotype_anchors(shape.dtype, shape.device)
         w = phenotype.phenotype_blendshape_weights(
             shape, list(ANNY_PHENOTYPES), anchors, self._phenotype_mask,
