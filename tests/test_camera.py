@@ -5,8 +5,9 @@ import pytest
 import torch
 
 from gush3r import Camera, Gaussians
-from gush3r.camera import apply_sim3, sim3_to_matrix, umeyama_sim3, world_to_camera
+from gush3r.camera import world_to_camera
 from gush3r.rotation import normalize_quat, quat_to_rotmat
+from gush3r.sim3 import apply_sim3, sim3_to_matrix, umeyama_sim3
 
 
 def random_rotations(n: int, seed: int, dtype=torch.float64) -> torch.Tensor:
@@ -263,6 +264,14 @@ def test_scaled():
 
 
 # ---------------------------------------------------------------------- sim(3)
+
+
+def test_sim3_helpers_are_still_importable_from_camera():
+    import gush3r.camera as camera
+    import gush3r.sim3 as sim3
+
+    for name in sim3.__all__:
+        assert getattr(camera, name) is getattr(sim3, name), name
 
 
 def test_umeyama_recovers_exact_similarity():

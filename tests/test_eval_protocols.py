@@ -10,7 +10,6 @@ import json
 import pytest
 import torch
 
-from gush3r.camera import sim3_to_matrix
 from gush3r.decoders.scene import PixelGaussians, SceneGaussianDecoder
 from gush3r.eval.metrics import psnr
 from gush3r.eval.nvs import NVSConfig, align_cameras, input_frames, nvs, windows
@@ -19,6 +18,7 @@ from gush3r.eval.video_depth import video_depth
 from gush3r.foundation.preprocess import NetworkCrop
 from gush3r.rotation import quat_to_rotmat
 from gush3r.sh import SH_C0
+from gush3r.sim3 import sim3_to_matrix
 from gush3r.stream.model import load_model
 from gush3r.stream.reconstructor import StreamingReconstructor
 

@@ -4,9 +4,9 @@ import pytest
 import torch
 
 from gush3r import Gaussians
-from gush3r.camera import sim3_to_matrix
 from gush3r.rotation import normalize_quat, quat_to_rotmat
 from gush3r.sh import SH_C0, eval_sh, num_sh_bases, sh_to_rgb
+from gush3r.sim3 import sim3_to_matrix
 
 
 def make(n: int = 20, degree: int = 2, seed: int = 0, dtype=torch.float32) -> Gaussians:

@@ -19,8 +19,8 @@ from pathlib import Path
 #: below (the viewer above the application's library, the command line above everything). The package root re-exports ``Camera`` and ``Gaussians`` (floor 1); ``__main__`` runs
 #: the command line.
 FLOORS: dict[str, int] = {
-    **dict.fromkeys(("gaussians", "camera", "io", "render", "sh", "rotation", "cache", "precision",
-                     "allocator", "procedural", "profiling", "typing"), 1),
+    **dict.fromkeys(("gaussians", "camera", "sim3", "io", "render", "sh", "rotation", "cache",
+                     "precision", "allocator", "procedural", "profiling", "typing"), 1),
     **dict.fromkeys(("body", "data"), 2),
     "foundation": 3,
     "decoders": 4,

@@ -53,8 +53,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from gush3r.camera import apply_sim3, umeyama_sim3
 from gush3r.eval.inputs import as_float64
+from gush3r.sim3 import apply_sim3, umeyama_sim3
 
 __all__ = [
     "HEAD_RADIUS_FRACTION",

@@ -34,8 +34,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from gush3r.camera import ORTHONORMAL_ATOL, apply_sim3, umeyama_sim3
+from gush3r.camera import ORTHONORMAL_ATOL
 from gush3r.eval.inputs import as_tensor
+from gush3r.sim3 import apply_sim3, umeyama_sim3
 
 __all__ = [
     "TrajectoryAlign",
