@@ -47,6 +47,13 @@ def random_trajectory(n: int, seed: int) -> np.ndarray:
 # ====================================================================== depth
 
 
+def test_confidence_metrics_are_still_importable_from_depth():
+    from gush3r.eval import confidence
+
+    assert D.confidence_auroc is confidence.confidence_auroc
+    assert D.confidence_sweep is confidence.confidence_sweep
+
+
 def test_per_pixel_metrics_hand_computed():
     gt = torch.tensor([[1.0, 2.0], [4.0, 0.0]])  # the 0 is missing
     pred = torch.tensor([[1.5, 2.0], [3.0, 7.0]])

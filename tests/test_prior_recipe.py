@@ -13,7 +13,7 @@ from dataclasses import replace
 import pytest
 import torch
 
-from gush3r.eval.depth import confidence_auroc, confidence_sweep
+from gush3r.eval.confidence import confidence_auroc, confidence_sweep
 from gush3r.foundation.detection import detect, nms
 from gush3r.foundation.presets import PRESETS, TINY, preset_name_of
 from gush3r.train.prior_losses import depth_gradient_loss

@@ -4,6 +4,7 @@ paper's protocols.
 - :mod:`gush3r.eval.metrics`: PSNR, SSIM, LPIPS (official weights), region and partial LPIPS;
 - :mod:`gush3r.eval.depth`: AbsRel, SqRel, RMSE, delta and the CUT3R / Human3R video-depth
   protocol (one alignment per sequence, valid-pixel weighted dataset aggregate);
+- :mod:`gush3r.eval.confidence`: how well a per-pixel confidence ranks the pixels by error;
 - :mod:`gush3r.eval.trajectory`: ATE / RPE after sim(3) Umeyama alignment (CUT3R + evo);
 - :mod:`gush3r.eval.people`: detection by head matching, MPJPE / PVE / PA-MPJPE;
 - the protocols, one module each: :mod:`gush3r.eval.nvs` (novel view synthesis),
