@@ -22,7 +22,7 @@ The protocol of CUT3R and Human3R (``CUT3R/CUT3R`` ``eval/relpose/evo_utils.py``
   per-sequence ATE, RPE-trans and RPE-rot.
 
 Poses are camera-to-world ``(F, 4, 4)`` (OpenCV axes, see ``DESIGN.md``); the alignment is
-computed in float64 with :func:`gush3r.camera.umeyama_sim3`. Inputs may be torch tensors or
+computed in float64 with :func:`gush3r.sim3.umeyama_sim3`. Inputs may be torch tensors or
 numpy arrays.
 """
 
