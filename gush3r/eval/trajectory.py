@@ -22,7 +22,7 @@ The protocol of CUT3R and Human3R (``CUT3R/CUT3R`` ``eval/relpose/evo_utils.py``
   per-sequence ATE, RPE-trans and RPE-rot.
 
 Poses are camera-to-world ``(F, 4, 4)`` (OpenCV axes, see ``DESIGN.md``); the alignment is
-computed in float64 with :func:`gush3r.camera.umeyama_sim3`. Inputs may be torch tensors or
+computed in float64 with :func:`gush3r.sim3.umeyama_sim3`. Inputs may be torch tensors or
 numpy arrays.
 """
 
@@ -34,8 +34,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from gush3r.camera import ORTHONORMAL_ATOL, apply_sim3, umeyama_sim3
+from gush3r.camera import ORTHONORMAL_ATOL
 from gush3r.eval.inputs import as_tensor
+from gush3r.sim3 import apply_sim3, umeyama_sim3
 
 __all__ = [
     "TrajectoryAlign",
