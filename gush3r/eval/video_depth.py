@@ -19,13 +19,8 @@ import torch
 from torch import Tensor
 
 from gush3r.body.base import BodyModel
-from gush3r.eval.depth import (
-    aggregate,
-    confidence_auroc,
-    confidence_sweep,
-    valid_depth_mask,
-    video_depth_metrics,
-)
+from gush3r.eval.confidence import confidence_auroc, confidence_sweep
+from gush3r.eval.depth import aggregate, valid_depth_mask, video_depth_metrics
 from gush3r.eval.people import detection_metrics, head_radius, match_people, mpjpe, pa_mpjpe, pve
 from gush3r.eval.trajectory import trajectory_metrics
 from gush3r.foundation.preprocess import NetworkCrop
@@ -92,8 +87,8 @@ def video_depth(model: Gush3rModel, sequences: Iterable, *, align: str = "scale"
     is the prior's; not for the oracle, whose people are the ground truth), and the meaning
     of the prior's confidences (``"confidence"``: the mean per-sequence AUROC of the self and
     world confidence against the per-pixel depth error after the sequence's alignment,
-    :func:`~gush3r.eval.depth.confidence_auroc`, and what world-confidence thresholds keep,
-    :func:`~gush3r.eval.depth.confidence_sweep`, the ``scene`` reconstructor's filter).
+    :func:`~gush3r.eval.confidence.confidence_auroc`, and what world-confidence thresholds keep,
+    :func:`~gush3r.eval.confidence.confidence_sweep`, the ``scene`` reconstructor's filter).
 
     Args:
         align: ``"scale"`` (default: the per-sequence L1 scale CUT3R and Human3R report),
