@@ -46,10 +46,10 @@ from torch import Tensor
 from gush3r.body.base import BodyModel
 from gush3r.body.skinning import pose_gaussians
 from gush3r.camera import Camera
-from gush3r.sim3 import sim3_to_matrix, umeyama_sim3
 from gush3r.eval.metrics import LPIPS, masked_lpips, psnr, ssim
 from gush3r.gaussians import Gaussians
 from gush3r.render import rasterize
+from gush3r.sim3 import sim3_to_matrix, umeyama_sim3
 from gush3r.stream.model import Gush3rModel
 from gush3r.stream.reconstructor import StreamingReconstructor
 from gush3r.stream.tracking import hungarian
