@@ -20,7 +20,7 @@ from pathlib import Path
 #: the command line.
 FLOORS: dict[str, int] = {
     **dict.fromkeys(("gaussians", "camera", "io", "render", "sh", "rotation", "cache", "precision",
-                     "allocator", "procedural", "profiling", "typing"), 1),
+                     "allocator", "procedural", "profiling", "typing", "configs"), 1),
     **dict.fromkeys(("body", "data"), 2),
     "foundation": 3,
     "decoders": 4,

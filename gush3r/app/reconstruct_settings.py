@@ -5,12 +5,13 @@ from __future__ import annotations
 
 import glob
 import warnings
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import torch
 
+from gush3r.configs import config_from_dict
 from gush3r.data.video import FrameSource, open_frames
 from gush3r.precision import PRECISIONS
 
@@ -94,8 +95,9 @@ class ReconstructSettings:
 
     @classmethod
     def from_dict(cls, d: dict) -> ReconstructSettings:
-        names = {f.name for f in fields(cls)}
-        return cls(**{k: v for k, v in d.items() if k in names})
+        """The settings a manifest or summary saved (unknown keys ignored: an older or newer
+        gush3r's; missing ones take their defaults)."""
+        return config_from_dict(cls, d, strict=False)
 
 
 def absolute_settings(settings: ReconstructSettings) -> ReconstructSettings:

@@ -8,7 +8,7 @@ and the records frames and bodies are written and read as (:class:`FrameBody`,
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -16,6 +16,7 @@ from torch import Tensor
 
 from gush3r.body.base import BodyParams
 from gush3r.camera import Camera
+from gush3r.configs import config_from_dict, config_to_dict
 
 __all__ = [
     "BODY_MODELS",
@@ -156,7 +157,7 @@ class SequenceMeta:
 
     def to_dict(self) -> dict[str, Any]:
         """The ``meta.json`` object (``format`` and ``version`` first)."""
-        return {"format": FORMAT, "version": VERSION, **asdict(self)}
+        return {"format": FORMAT, "version": VERSION, **config_to_dict(self)}
 
     @classmethod
     def from_dict(cls, data: dict[str, Any], where: str = "meta.json") -> SequenceMeta:
@@ -179,9 +180,8 @@ class SequenceMeta:
         missing = [k for k in ("num_frames", "width", "height") if k not in data]
         if missing:
             raise ValueError(f"{where}: missing keys {missing}")
-        names = set(cls.__dataclass_fields__)
         try:
-            return cls(**{k: v for k, v in data.items() if k in names})
+            return config_from_dict(cls, data, where=where, strict=False)
         except (TypeError, ValueError) as exc:
             raise ValueError(f"{where}: {exc}") from None
 

@@ -9,7 +9,6 @@ the decoders were trained with, JSON) and free-form ``info`` (JSON: prior, steps
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 from pathlib import Path
@@ -18,7 +17,7 @@ import torch
 from safetensors import SafetensorError, safe_open
 from safetensors.torch import save
 
-from gush3r.decoders.adapter import GaussianRanges
+from gush3r.configs import config_from_dict, config_to_dict  # also named here, as before
 from gush3r.decoders.human import HumanDecoderConfig, HumanGaussianDecoder
 from gush3r.decoders.scene import SceneDecoderConfig, SceneGaussianDecoder
 from gush3r.io.atomic import atomic_write_bytes
@@ -28,28 +27,6 @@ __all__ = ["DECODERS_FORMAT", "config_from_dict", "config_to_dict", "load_decode
 
 DECODERS_FORMAT = "gush3r-decoders"
 DECODERS_VERSION = 1
-
-
-def config_to_dict(cfg) -> dict:
-    """A decoder config as JSON-ready values (tuples become lists)."""
-    return json.loads(json.dumps(dataclasses.asdict(cfg)))
-
-
-def config_from_dict(cls, data: dict):
-    """The inverse of :func:`config_to_dict` for ``cls`` (``SceneDecoderConfig`` or
-    ``HumanDecoderConfig``); unknown fields are refused naming them."""
-    names = {f.name: f for f in dataclasses.fields(cls)}
-    extra = sorted(set(data) - set(names))
-    if extra:
-        raise ValueError(f"{cls.__name__}: unknown settings {extra} (a newer gush3r's file?)")
-    kw = {}
-    for k, v in data.items():
-        if k == "ranges":
-            v = GaussianRanges(**v)
-        elif isinstance(v, list):
-            v = tuple(v)
-        kw[k] = v
-    return cls(**kw)
 
 
 def shipped_decoders_path(name: str) -> Path:
@@ -95,8 +72,10 @@ def load_decoders(path: str | os.PathLike, device: str | torch.device = "cpu"
     if int(meta.get("version", 0)) > DECODERS_VERSION:
         raise ValueError(f"{p}: version {meta.get('version')}, written by a newer gush3r")
     try:
-        scfg = config_from_dict(SceneDecoderConfig, json.loads(meta["scene_config"]))
-        hcfg = config_from_dict(HumanDecoderConfig, json.loads(meta["human_config"]))
+        scfg = config_from_dict(SceneDecoderConfig, json.loads(meta["scene_config"]),
+                                where=f"{p} (scene_config)")
+        hcfg = config_from_dict(HumanDecoderConfig, json.loads(meta["human_config"]),
+                                where=f"{p} (human_config)")
     except (KeyError, json.JSONDecodeError, TypeError) as exc:
         raise ValueError(f"{p}: unreadable decoder settings ({exc})") from None
     scene, human = SceneGaussianDecoder(scfg), HumanGaussianDecoder(hcfg)

@@ -11,6 +11,8 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
+from gush3r.configs import config_from_dict, config_to_dict
+
 #: DINOv2 hub backbones: name -> (width, depth, heads). All use patch 14, a 37x37 position grid
 #: (img_size 518), LayerScale, an MLP FFN and no register tokens.
 DINOV2_BACKBONES: dict[str, tuple[int, int, int]] = {
@@ -154,24 +156,12 @@ class Human3RConfig:
 
     def to_dict(self) -> dict[str, Any]:
         """Plain types (JSON-safe), for checkpoints and model cards."""
-        d = dataclasses.asdict(self)
-        d["img_size"] = list(self.img_size)
-        d["dpt_layer_dims"] = list(self.dpt_layer_dims)
-        return d
+        return config_to_dict(self)
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "Human3RConfig":
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise ValueError(f"unknown Human3RConfig fields: {unknown}")
-        d = dict(d)
-        if "body" in d and isinstance(d["body"], dict):
-            d["body"] = BodyHeadLayout(**d["body"])
-        for key in ("img_size", "dpt_layer_dims"):
-            if key in d:
-                d[key] = tuple(d[key])
-        return cls(**d)
+        """The inverse of :meth:`to_dict`; unknown fields are refused naming them."""
+        return config_from_dict(cls, d)
 
     @classmethod
     def from_official(cls, arcroco: dict[str, Any], dinov2: dict[str, Any] | None = None,

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from gush3r.configs import config_from_dict
 from gush3r.precision import check_precision
 from gush3r.stream.tracking import TrackerConfig
 
@@ -45,12 +46,5 @@ class ReconstructorConfig:
 
 def reconstructor_config_from_dict(d: dict) -> ReconstructorConfig:
     """A :class:`ReconstructorConfig` from its JSON form (a manifest's, a decoders file's;
-    missing keys take their defaults, unknown keys are refused by the dataclass, naming
-    them)."""
-    d = dict(d)
-    tracker = TrackerConfig(**d.pop("tracker", {}))
-    try:
-        return ReconstructorConfig(**d, tracker=tracker)
-    except TypeError as exc:
-        raise ValueError(f"the saved reconstructor config does not fit this gush3r: {exc}"
-                         ) from None
+    missing keys take their defaults, unknown keys are refused naming them)."""
+    return config_from_dict(ReconstructorConfig, d, where="the saved reconstructor config")

@@ -17,6 +17,8 @@ import typing
 from dataclasses import dataclass
 from typing import Any
 
+from gush3r import configs
+
 __all__ = ["TrainConfig", "apply_overrides", "check_loss_weights", "config_from_dict",
            "config_to_dict"]
 
@@ -161,16 +163,14 @@ def _set(obj: Any, path: list[str], value: str, full: str) -> Any:
 
 
 def config_to_dict(cfg: Any) -> dict:
-    """A JSON-ready dict of a config, the task's class recorded by name."""
-    out = {}
+    """A JSON-ready dict of a config (:func:`gush3r.configs.config_to_dict`), the class of each
+    nested dataclass (the task's) recorded by name under ``"__class__"``."""
+    out = configs.config_to_dict(cfg)
     for f in dataclasses.fields(cfg):
         v = getattr(cfg, f.name)
         if dataclasses.is_dataclass(v):
-            v = {"__class__": f"{type(v).__module__}.{type(v).__qualname__}",
-                 **config_to_dict(v)}
-        elif isinstance(v, tuple):
-            v = list(v)
-        out[f.name] = v
+            out[f.name] = {"__class__": f"{type(v).__module__}.{type(v).__qualname__}",
+                           **config_to_dict(v)}
     json.dumps(out)  # refuse what JSON cannot hold, here rather than at save time
     return out
 
@@ -180,14 +180,12 @@ def config_from_dict(data: dict, task_type: type | None = None) -> TrainConfig:
     data = dict(data)
     task = data.pop("task", None)
     if isinstance(task, dict):
-        task = dict(task)
-        task.pop("__class__", None)
+        task = {k: v for k, v in task.items() if k != "__class__"}
         if task_type is None:
             raise ValueError("config_from_dict: the config has task settings; give task_type")
-        task = task_type(**{k: tuple(v) if isinstance(v, list) else v for k, v in task.items()})
-    if "betas" in data:
-        data["betas"] = tuple(data["betas"])
+        task = configs.config_from_dict(task_type, task, where="config_from_dict: task")
     try:
-        return TrainConfig(**data, task=task)
+        return configs.config_from_dict(TrainConfig, {**data, "task": task},
+                                        where="config_from_dict")
     except TypeError as exc:
         raise ValueError(f"config_from_dict: {exc}") from None
