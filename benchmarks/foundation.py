@@ -51,7 +51,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import gush3r.foundation.model as model_module  # noqa: E402
+import gush3r.foundation.network as network_module  # noqa: E402
 from gush3r.allocator import keep_freed_memory  # noqa: E402
 from gush3r.foundation import Human3R, StreamConfig  # noqa: E402
 from gush3r.foundation.presets import PRESET_IMAGE_SIZE  # noqa: E402
@@ -126,7 +126,7 @@ def count_flops(model: Human3R, frame, state) -> float:
 
 def time_model_stages(model: Human3R, device: torch.device) -> StageTimer:
     """A :class:`~gush3r.profiling.StageTimer` on the model's stages (its bound methods and
-    ``run_decoders`` of :mod:`gush3r.foundation.model`), synchronising a CUDA device around
+    ``run_decoders`` of :mod:`gush3r.foundation.network`), synchronising a CUDA device around
     each call and leaving the CUDA peak counter to the caller (``peak MB`` is over the
     whole stream)."""
     timer = StageTimer(cuda=device.type == "cuda", peak_memory=False)
@@ -135,7 +135,7 @@ def time_model_stages(model: Human3R, device: torch.device) -> StageTimer:
     timer.wrap(model.downstream_head, "dense", "dense heads")
     timer.wrap(model.pose_retriever, "write", "pose memory")
     timer.wrap(model.pose_retriever, "read", "pose memory")
-    timer.wrap(model_module, "run_decoders", "decoders")
+    timer.wrap(network_module, "run_decoders", "decoders")
     return timer
 
 

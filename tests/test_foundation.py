@@ -20,7 +20,7 @@ from gush3r.foundation import (
     prepare_frame,
     preset,
 )
-from gush3r.foundation.checkpoint import parse_model_string, save_safetensors
+from gush3r.foundation.official import parse_model_string, save_safetensors
 from gush3r.foundation.detection import (
     TrackMemory,
     assign_ids,
@@ -482,7 +482,7 @@ def test_official_args_of_an_unavailable_class_are_read(tiny, tmp_path, monkeypa
     del sys.modules["fake_cfg_pkg"]
     monkeypatch.syspath_prepend(str(tmp_path / "nowhere"))
     sys.path.remove(str(mod_dir))
-    from gush3r.foundation.checkpoint import read_official
+    from gush3r.foundation.official import read_official
 
     with pytest.warns(UserWarning, match="pickle"):
         sd, found = read_official(pth)
@@ -534,7 +534,7 @@ def test_pickled_container_subclasses_of_missing_modules(tiny, tmp_path, monkeyp
     torch.save({"model": tiny.state_dict(), "args": args}, pth)
     del sys.modules["fake_edict"]
     sys.path.remove(str(mod_dir))
-    from gush3r.foundation.checkpoint import read_official
+    from gush3r.foundation.official import read_official
 
     with pytest.warns(UserWarning):
         sd, found = read_official(pth)
@@ -554,3 +554,16 @@ def test_prepare_accepts_video_frames(tmp_path):
     q = prepare_frame(frames[0].rgb.numpy() if hasattr(frames[0].rgb, "numpy")
                       else frames[0].rgb, 64, 112)
     assert torch.equal(p.img, q.img) and p.img.shape == (1, 3, 48, 64)
+
+
+def test_the_moved_modules_still_import_under_their_old_names():
+    import gush3r.foundation.checkpoint as old_checkpoint
+    import gush3r.foundation.model as old_model
+    import gush3r.foundation.network as network
+    import gush3r.foundation.official as official
+
+    assert old_model.Human3RNet is network.Human3RNet
+    assert old_model.NetOutputs is network.NetOutputs
+    for name in ("CheckpointError", "convert_official", "read_checkpoint", "read_official",
+                 "read_safetensors", "save_safetensors", "materialize", "parse_model_string"):
+        assert getattr(old_checkpoint, name) is getattr(official, name), name

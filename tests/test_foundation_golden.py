@@ -97,7 +97,7 @@ def test_preset_state_dict_matches_official_manifest(name):
 
 
 def test_official_model_string_gives_the_preset():
-    from gush3r.foundation.checkpoint import parse_model_string
+    from gush3r.foundation.official import parse_model_string
 
     s896 = ("ARCroco3DStereo(ARCroco3DStereoConfig(freeze='encoder_and_decoder_and_head', "
             "state_size=768, state_pe='2d', pos_embed='RoPE100', rgb_head=True, pose_head=True, "

@@ -145,9 +145,9 @@ def test_the_scanner_sees_every_kind_of_import():
     edges, _ = _graph()
     targets = {m: {t for t, _ in e} for m, e in edges.items()}
     # module level
-    assert "gush3r.foundation.checkpoint" in targets["gush3r.foundation.human3r"]
+    assert "gush3r.foundation.official" in targets["gush3r.foundation.human3r"]
     # inside a function (save_safetensors imports it lazily)
-    assert "gush3r.io.atomic" in targets["gush3r.foundation.checkpoint"]
+    assert "gush3r.io.atomic" in targets["gush3r.foundation.official"]
     # a package's __init__ re-exporting its modules
     assert "gush3r.foundation.human3r" in targets["gush3r.foundation"]
 

@@ -1,5 +1,5 @@
 """`gush3r convert`: checkpoints and Gaussian files from one format to another (over
-`gush3r.foundation.checkpoint.convert_official` and `gush3r.app.convert`)."""
+`gush3r.foundation.official.convert_official` and `gush3r.app.convert`)."""
 
 from __future__ import annotations
 
@@ -17,7 +17,7 @@ def _checkpoint(src: Path, dst: Path, preset: str | None, overwrite: bool) -> No
     import warnings
 
     from gush3r.app.convert import is_pickle_file
-    from gush3r.foundation.checkpoint import CheckpointError, convert_official
+    from gush3r.foundation.official import CheckpointError, convert_official
     from gush3r.io.outputs import check_new_file
 
     if dst.suffix != ".safetensors":

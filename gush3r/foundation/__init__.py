@@ -4,10 +4,10 @@
 ``step(frame, state) -> (PriorFrame, state)``. See ``docs/foundation.md``.
 """
 
-from gush3r.foundation.checkpoint import CheckpointError, convert_official
 from gush3r.foundation.config import BodyHeadLayout, Human3RConfig
 from gush3r.foundation.human3r import Human3R, Human3RState, StreamConfig, load_official
-from gush3r.foundation.model import Human3RNet, NetOutputs
+from gush3r.foundation.network import Human3RNet, NetOutputs
+from gush3r.foundation.official import CheckpointError, convert_official
 from gush3r.foundation.preprocess import PreparedFrame, prepare_frame
 from gush3r.foundation.presets import PRESETS, preset
 from gush3r.foundation.prior import HumanPriors, PriorFrame

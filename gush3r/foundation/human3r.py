@@ -22,12 +22,12 @@ import torch
 from torch import Tensor
 
 from gush3r.body.base import BodyModel, BodyParams
-from gush3r.foundation.checkpoint import materialize, read_checkpoint
 from gush3r.foundation.config import Human3RConfig
 from gush3r.foundation.detection import TrackMemory, assign_ids, mhmr_to_image
 from gush3r.foundation.focal import estimate_focal, intrinsics
 from gush3r.foundation.heads.activations import pose_to_c2w
-from gush3r.foundation.model import Human3RNet, NetOutputs
+from gush3r.foundation.network import Human3RNet, NetOutputs
+from gush3r.foundation.official import materialize, read_checkpoint
 from gush3r.foundation.preprocess import PreparedFrame, mhmr_mask_to_image, prepare_frame
 from gush3r.foundation.prior import HumanPriors, PriorFrame
 from gush3r.precision import autocast, check_precision, to_float32
@@ -171,7 +171,7 @@ class Human3R(Human3RNet):
                       body_model: BodyModel | None = None, *, preset: str | None = None,
                       map_location: str | torch.device = "cpu") -> "Human3R":
         """Load an official Human3R checkpoint (``.pth``) or our converted ``.safetensors``,
-        every weight strictly (see :mod:`gush3r.foundation.checkpoint`).
+        every weight strictly (see :mod:`gush3r.foundation.official`).
 
         Args:
             path: the checkpoint.

@@ -206,7 +206,7 @@ def export_prior(run: str | Path, dst: str | Path, *, half: bool = True) -> Path
     checkpoint file) to ``dst`` (safetensors with the layout's config; float16 with
     ``half``), readable by :meth:`Human3R.from_official` and ``from_pretrained``."""
     from gush3r.foundation import Human3R
-    from gush3r.foundation.checkpoint import save_safetensors
+    from gush3r.foundation.official import save_safetensors
     from gush3r.foundation.presets import preset
     from gush3r.train.checkpoint import load_checkpoint
 

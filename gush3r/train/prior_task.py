@@ -2,7 +2,7 @@
 Human3R's losses (:mod:`gush3r.train.prior_losses`).
 
 Each clip starts from the model's initial state and runs frame after frame through
-:meth:`~gush3r.foundation.model.Human3RNet.forward_frame`, the very call
+:meth:`~gush3r.foundation.network.Human3RNet.forward_frame`, the very call
 :meth:`~gush3r.foundation.Human3R.step` streams with (fresh first frame, TTT3R gate, pose
 memory), each frame's state feeding the next, and the losses are taken over the whole clip, so
 gradients flow back through the state. One departure, as Human3R trains: the body branch runs

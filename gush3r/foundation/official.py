@@ -1,4 +1,5 @@
-"""Loading official Human3R checkpoints, and converting them to safetensors.
+"""Loading official Human3R checkpoints, and converting them to safetensors (our form of a
+network's weights, which :func:`save_safetensors` also writes for a trained prior).
 
 An official ``.pth`` is a pickled dict with ``model`` (the state dict) and ``args`` (the
 training config; ``args.model`` is the constructor string
@@ -35,7 +36,7 @@ import torch
 from torch import Tensor
 
 from gush3r.foundation.config import Human3RConfig
-from gush3r.foundation.model import Human3RNet
+from gush3r.foundation.network import Human3RNet
 from gush3r.foundation.presets import PRESETS
 from gush3r.foundation.presets import preset as get_preset
 
