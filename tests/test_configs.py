@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from torch import Tensor
 
-from gush3r.app.reconstruct_settings import ReconstructSettings
+from gush3r.app.reconstruct_settings import ReconstructConfig
 from gush3r.configs import config_from_dict, config_to_dict
 from gush3r.data.sequence_schema import SequenceMeta
 from gush3r.decoders.adapter import GaussianRanges
@@ -102,7 +102,7 @@ def _required(cls: type) -> dict[str, Any]:
 
 #: every settings dataclass the package saves or reads as JSON
 CONFIGS = [BodyHeadLayout, DecoderTaskConfig, GaussianRanges, HumanDecoderConfig, Human3RConfig,
-           ModelSpec, NVSConfig, PriorTaskConfig, RasterSettings, ReconstructSettings,
+           ModelSpec, NVSConfig, PriorTaskConfig, RasterSettings, ReconstructConfig,
            ReconstructorConfig, SceneDecoderConfig, SceneMapConfig, SequenceMeta, StreamConfig,
            TrackerConfig, TrainConfig]
 
@@ -131,8 +131,8 @@ def test_each_config_keeps_its_own_names_for_the_converter():
     r = _vary(ReconstructorConfig(), rng)
     assert r.tracker != TrackerConfig()
     assert reconstructor_config_from_dict(json.loads(json.dumps(config_to_dict(r)))) == r
-    s = _vary(ReconstructSettings(), rng)
-    assert ReconstructSettings.from_dict(json.loads(json.dumps(dataclasses.asdict(s)))) == s
+    s = _vary(ReconstructConfig(), rng)
+    assert ReconstructConfig.from_dict(json.loads(json.dumps(dataclasses.asdict(s)))) == s
     m = _vary(SequenceMeta(5, 64, 48), rng)
     text = json.loads(json.dumps(m.to_dict()))
     assert list(text)[:2] == ["format", "version"]
@@ -260,8 +260,8 @@ def test_files_written_before_the_converter_read_the_same():
         SequenceMeta.from_dict({"format": "gush3r-sequence", "version": 1, "num_frames": 3,
                                 "width": 8, "height": 6, "fps": -1}, where="m.json")
     # a summary's settings, from a gush3r that had a setting this one does not
-    assert ReconstructSettings.from_dict({"size": 128, "retired_option": True}) == (
-        ReconstructSettings(size=128))
+    assert ReconstructConfig.from_dict({"size": 128, "retired_option": True}) == (
+        ReconstructConfig(size=128))
 
 
 def test_the_shipped_weights_read_as_before():
@@ -273,3 +273,12 @@ def test_the_shipped_weights_read_as_before():
     assert isinstance(human.cfg.ranges, GaussianRanges)
     assert reconstructor_config_from_dict(meta["reconstructor"]).conf_threshold == (
         meta["reconstructor"].get("conf_threshold", ReconstructorConfig().conf_threshold))
+
+
+def test_reconstruct_settings_is_the_old_name_of_reconstruct_config():
+    import importlib
+
+    # gush3r.app.reconstruct is the function there; the module is the one of that name
+    for module in map(importlib.import_module, ("gush3r.app", "gush3r.app.reconstruct")):
+        assert module.ReconstructSettings is ReconstructConfig
+        assert {"ReconstructConfig", "ReconstructSettings"} <= set(module.__all__)

@@ -6,6 +6,8 @@
 """
 
 from gush3r.app.demo import DemoSettings, run_demo
-from gush3r.app.reconstruct import ReconstructSettings, open_source, reconstruct
+from gush3r.app.reconstruct import ReconstructConfig, ReconstructSettings, open_source, reconstruct
 
-__all__ = ["DemoSettings", "ReconstructSettings", "open_source", "reconstruct", "run_demo"]
+# ReconstructSettings: the old name of ReconstructConfig (deprecated; kept for one release)
+__all__ = ["DemoSettings", "ReconstructConfig", "ReconstructSettings", "open_source",
+           "reconstruct", "run_demo"]

@@ -18,7 +18,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from gush3r.app.reconstruct import ReconstructSettings, reconstruct
+from gush3r.app.reconstruct import ReconstructConfig, reconstruct
 from gush3r.io.jsonfile import write_json
 
 __all__ = ["DemoSettings", "run_demo"]
@@ -94,7 +94,7 @@ def _check_demo_folder(out: Path, overwrite: bool) -> None:
 
 
 def run_demo(out: str | Path = "demo_out", settings: DemoSettings | None = None, *,
-             model: ReconstructSettings | None = None, overwrite: bool = False,
+             model: ReconstructConfig | None = None, overwrite: bool = False,
              progress: bool = True, log=print) -> dict:
     """Generate, reconstruct and picture a sequence (see the module docstring); returns what
     ``demo.json`` holds (the settings, the timings and the reconstruction's summary).
@@ -110,7 +110,7 @@ def run_demo(out: str | Path = "demo_out", settings: DemoSettings | None = None,
         return _run_demo(out, settings, model, overwrite, progress, log)
 
 
-def _run_demo(out: Path, settings: DemoSettings | None, model: ReconstructSettings | None,
+def _run_demo(out: Path, settings: DemoSettings | None, model: ReconstructConfig | None,
               overwrite: bool, progress: bool, log) -> dict:
     from gush3r.app.videos import label_panels, orbit_camera_at, render_frame, scene_depth
     from gush3r.data.synth import generate_sequences
@@ -135,10 +135,10 @@ def _run_demo(out: Path, settings: DemoSettings | None, model: ReconstructSettin
     synth_s = time.perf_counter() - t0
     t1 = time.perf_counter()
     rec_dir = out / "reconstruction"
-    model = model or ReconstructSettings()
+    model = model or ReconstructConfig()
     if not model.images:
         raise ValueError("the demo's picture reads the reconstruction's images/: keep "
-                         "ReconstructSettings.images on")
+                         "ReconstructConfig.images on")
     summary = reconstruct(seq / "rgb", rec_dir, model,
                           progress=progress, log=log)
     rec_s = time.perf_counter() - t1

@@ -28,12 +28,13 @@ from dataclasses import asdict
 from pathlib import Path
 
 # the settings, the folder's state and the outputs live in reconstruct_settings, _state and
-# _outputs; the names users import (ReconstructSettings, estimate_bytes, result_state, ...)
+# _outputs; the names users import (ReconstructConfig, estimate_bytes, result_state, ...)
 # stay importable from here, the face of `gush3r reconstruct`
 from gush3r.app.reconstruct_outputs import progress_bar, write_outputs
 from gush3r.app.reconstruct_settings import (  # noqa: F401
     RESUME_OVERRIDES,
-    ReconstructSettings,
+    ReconstructConfig,
+    ReconstructSettings,  # the old name of ReconstructConfig (deprecated; kept for one release)
     _load_model,
     absolute_settings,
     estimate_bytes,
@@ -53,12 +54,12 @@ from gush3r.app.reconstruct_state import (  # noqa: F401
 from gush3r.data.video import FrameSource
 from gush3r.profiling import StageTimer
 
-__all__ = ["ReconstructSettings", "estimate_bytes", "input_fingerprint", "open_source",
-           "reconstruct", "result_state", "summary_line"]
+__all__ = ["ReconstructConfig", "ReconstructSettings", "estimate_bytes", "input_fingerprint",
+           "open_source", "reconstruct", "result_state", "summary_line"]
 
 
 def reconstruct(source: str | Path | None, out: str | Path,
-                settings: ReconstructSettings | None = None, *, resume: bool = False,
+                settings: ReconstructConfig | None = None, *, resume: bool = False,
                 overwrite: bool = False, overrides: dict | None = None, progress: bool = True,
                 log=print) -> dict:
     """Reconstruct ``source`` into the folder ``out`` (see the module docstring).
@@ -67,7 +68,7 @@ def reconstruct(source: str | Path | None, out: str | Path,
         source: a video file (any FFmpeg format), an image folder, one image or a glob;
             with ``resume`` it may be None (the one recorded in ``out``).
         out: the result folder: new or empty (or, with ``overwrite``, a previous result).
-        settings: how to run (default :class:`ReconstructSettings`); with ``resume`` the
+        settings: how to run (default :class:`ReconstructConfig`); with ``resume`` the
             recorded ones are used, changed by ``overrides`` (only :data:`RESUME_OVERRIDES`).
         resume: continue the interrupted run in ``out`` from its last saved frame (or write
             the outputs of a stream that finished but whose outputs did not).
@@ -101,7 +102,7 @@ def reconstruct(source: str | Path | None, out: str | Path,
                             overrides=overrides, progress=progress, log=log)
 
 
-def _reconstruct(source, out: Path, settings: ReconstructSettings | None, *, resume: bool,
+def _reconstruct(source, out: Path, settings: ReconstructConfig | None, *, resume: bool,
                  overwrite: bool, overrides: dict | None, progress: bool, log) -> dict:
     from gush3r.io.outputs import check_can_write
     from gush3r.stream import StreamingReconstructor
@@ -119,11 +120,11 @@ def _reconstruct(source, out: Path, settings: ReconstructSettings | None, *, res
 
             raise ValueError(f"--resume keeps the recorded settings; it can change only "
                              f"{options(RESUME_OVERRIDES)}, not {options(bad)}")
-        settings = ReconstructSettings.from_dict({**asdict(settings), **(overrides or {})})
+        settings = ReconstructConfig.from_dict({**asdict(settings), **(overrides or {})})
         earlier_notes = list(meta.get("notes") or [])
     elif source is None:
         raise ValueError("reconstruct: give the input video, image folder or glob")
-    settings = absolute_settings(settings or ReconstructSettings())
+    settings = absolute_settings(settings or ReconstructConfig())
     frames = open_source(source, settings)
     if resume:
         check_same_input(out, str(source), frames, meta)
@@ -168,7 +169,7 @@ def _reconstruct(source, out: Path, settings: ReconstructSettings | None, *, res
         stream.close()
 
 
-def _stream(stream, source, out: Path, frames: FrameSource, settings: ReconstructSettings,
+def _stream(stream, source, out: Path, frames: FrameSource, settings: ReconstructConfig,
             notes: list[str], meta: dict, load_s: float, timer, t_start: float, *,
             resume: bool, replacing: bool, progress: bool, log) -> dict:
     from gush3r.data.video import TruncatedVideoWarning

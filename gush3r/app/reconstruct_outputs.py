@@ -13,7 +13,7 @@ from pathlib import Path
 import torch
 
 from gush3r import __version__
-from gush3r.app.reconstruct_settings import ReconstructSettings
+from gush3r.app.reconstruct_settings import ReconstructConfig
 from gush3r.app.reconstruct_state import SUMMARY_FORMAT
 from gush3r.data.video import FrameSource
 from gush3r.foundation.preprocess import NetworkCrop
@@ -72,7 +72,7 @@ def _people_stats(rec) -> dict:
             "mean_per_frame": sum(counts) / max(len(counts), 1)}
 
 
-def write_outputs(stream, out: Path, frames: FrameSource, settings: ReconstructSettings,
+def write_outputs(stream, out: Path, frames: FrameSource, settings: ReconstructConfig,
                    notes: list[str], timing: dict, *, complete: bool, t_start: float,
                    error: BaseException | None, log, progress: bool = False,
                    crop: NetworkCrop | None = None) -> dict:

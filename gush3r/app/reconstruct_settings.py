@@ -18,12 +18,12 @@ from gush3r.precision import PRECISIONS
 if TYPE_CHECKING:
     from gush3r.stream.model import Gush3rModel
 
-__all__ = ["RESUME_OVERRIDES", "ReconstructSettings", "absolute_settings", "estimate_bytes",
-           "input_notes", "input_paths", "open_source"]
+__all__ = ["RESUME_OVERRIDES", "ReconstructConfig", "ReconstructSettings", "absolute_settings",
+           "estimate_bytes", "input_notes", "input_paths", "open_source"]
 
 
 @dataclass
-class ReconstructSettings:
+class ReconstructConfig:
     """How :func:`reconstruct` runs.
 
     Attributes:
@@ -94,13 +94,17 @@ class ReconstructSettings:
         check_video_size(self.video_size)
 
     @classmethod
-    def from_dict(cls, d: dict) -> ReconstructSettings:
+    def from_dict(cls, d: dict) -> ReconstructConfig:
         """The settings a manifest or summary saved (unknown keys ignored: an older or newer
         gush3r's; missing ones take their defaults)."""
         return config_from_dict(cls, d, strict=False)
 
 
-def absolute_settings(settings: ReconstructSettings) -> ReconstructSettings:
+#: the old name of :class:`ReconstructConfig` (deprecated; kept for one release)
+ReconstructSettings = ReconstructConfig
+
+
+def absolute_settings(settings: ReconstructConfig) -> ReconstructConfig:
     """The settings with their file paths made absolute (a resume from another folder reads
     the same files)."""
     d = asdict(settings)
@@ -108,7 +112,7 @@ def absolute_settings(settings: ReconstructSettings) -> ReconstructSettings:
         v = d[key]
         if v is not None and Path(v).is_file():
             d[key] = str(Path(v).resolve())
-    return ReconstructSettings(**d)
+    return ReconstructConfig(**d)
 
 
 #: settings a resumed run may change: where and how fast it computes (bf16 rounds a little
@@ -117,7 +121,7 @@ RESUME_OVERRIDES = ("device", "precision", "videos", "images", "posed_ply", "orb
                     "video_size")
 
 
-def open_source(source: str | Path, settings: ReconstructSettings) -> FrameSource:
+def open_source(source: str | Path, settings: ReconstructConfig) -> FrameSource:
     """The frames of ``source`` (a video file, an image folder, one image, or a glob such as
     ``"frames/*.png"``), every ``settings.every``-th, at most ``settings.max_frames``."""
     text = str(source)
@@ -155,7 +159,7 @@ def input_notes(frames: FrameSource, size: int) -> list[str]:
     return notes
 
 
-def _load_model(settings: ReconstructSettings) -> Gush3rModel:
+def _load_model(settings: ReconstructConfig) -> Gush3rModel:
     """The model the settings name (:func:`gush3r.stream.model.load_model`)."""
     from gush3r.stream.model import ModelSpec, load_model
 
@@ -177,7 +181,7 @@ def _gaussian_bytes(sh_degree: int) -> int:
     return int(ply * 2.2)
 
 
-def estimate_bytes(frames: FrameSource, settings: ReconstructSettings) -> int:
+def estimate_bytes(frames: FrameSource, settings: ReconstructConfig) -> int:
     """A likely size of the result on disk, while it is written (an old and a new scene side
     by side during a save), from the frames and settings: what :func:`reconstruct` checks
     the free space against before the first frame."""

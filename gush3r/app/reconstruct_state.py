@@ -7,7 +7,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from gush3r.app.reconstruct_settings import ReconstructSettings, input_paths
+from gush3r.app.reconstruct_settings import ReconstructConfig, input_paths
 from gush3r.data.video import FrameSource
 from gush3r.io.outputs import is_inside
 
@@ -36,7 +36,7 @@ def input_fingerprint(source: str, frames: FrameSource) -> dict:
     return fp
 
 
-def check_resumable(out: Path, source: str | None) -> tuple[str, ReconstructSettings, dict]:
+def check_resumable(out: Path, source: str | None) -> tuple[str, ReconstructConfig, dict]:
     """The recorded input, settings and meta of the run in ``out``, if ``--resume`` can
     continue it; otherwise an error naming why (nothing is touched)."""
     from gush3r.stream.result_files import check_writable, read_manifest
@@ -53,7 +53,7 @@ def check_resumable(out: Path, source: str | None) -> tuple[str, ReconstructSett
     if source is not None and os.path.abspath(str(source)) != meta["input"]:
         raise ValueError(f"--resume: {out} reconstructs {meta['input']}, not {source}")
     check_writable(out, own=True)  # nothing of the user's inside, or the next save loses it
-    settings = ReconstructSettings.from_dict(meta["settings"])
+    settings = ReconstructConfig.from_dict(meta["settings"])
     for key in ("model", "decoders", "smplx"):
         v = getattr(settings, key)
         if v is not None and os.path.isabs(v) and not Path(v).is_file():

@@ -67,10 +67,10 @@ def reconstruct(
 ) -> int:
     from dataclasses import asdict
 
-    from gush3r.app import ReconstructSettings
+    from gush3r.app import ReconstructConfig
     from gush3r.app import reconstruct as run
 
-    given = ReconstructSettings(
+    given = ReconstructConfig(
         model=model, decoders=decoders, body=BodyModelName(body).value, smplx=smplx,
         device=Device(device).value, size=size, every=every, max_frames=max_frames,
         posed_ply=posed_ply, save_every=save_every, images=images, videos=videos,
@@ -81,7 +81,7 @@ def reconstruct(
             raise ValueError("give --resume (continue the run in --out) or --overwrite "
                              "(replace it), not both")
         # the options given on the command line (those that differ from the defaults)
-        defaults = asdict(ReconstructSettings())
+        defaults = asdict(ReconstructConfig())
         changed = {k: v for k, v in asdict(given).items() if v != defaults[k]}
         run(source, out, resume=True, overrides=changed, progress=progress)
         return 0
