@@ -37,7 +37,7 @@ from gush3r.camera import Camera
 from gush3r.gaussians import Gaussians
 from gush3r.render import rasterize
 from gush3r.render.reference import project_reference
-from gush3r.render.settings import DEFAULT_SETTINGS, TILE_SIZE, RasterSettings
+from gush3r.render.settings import DEFAULT_SETTINGS, TILE_SIZE, RasterConfig
 from gush3r.sh import sh_basis
 
 __all__ = [
@@ -210,7 +210,7 @@ def render_torch_tiles(
     camera: Camera,
     sh_degree: int | None = None,
     *,
-    settings: RasterSettings = DEFAULT_SETTINGS,
+    settings: RasterConfig = DEFAULT_SETTINGS,
     chunk_elements: int = DEFAULT_CHUNK_ELEMENTS,
     mem_budget_bytes: int = DEFAULT_MEM_BUDGET,
     stats: dict | None = None,

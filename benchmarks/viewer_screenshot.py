@@ -119,10 +119,10 @@ class DescendantCPU:
 def measure(folder: Path, n: int, png: Path, *, width: int, height: int, settle_s: float,
             timeout_s: float) -> dict:
     """One screenshot of ``folder`` with its scene thinned to ``n`` (0: all)."""
-    from gush3r.viewer import ReconstructionViewer, ViewerSettings
+    from gush3r.viewer import ReconstructionViewer, ViewerConfig
 
     t0 = time.monotonic()
-    viewer = ReconstructionViewer(folder, ViewerSettings(port=0, max_scene_gaussians=n,
+    viewer = ReconstructionViewer(folder, ViewerConfig(port=0, max_scene_gaussians=n,
                                                          screenshot_max_gaussians=0))
     viewer.start(screenshot=True)
     row = {"n": viewer.scene_count, "serve": time.monotonic() - t0}

@@ -9,7 +9,7 @@ import torch
 from render_scenes import orbit_cameras, random_scene, rotated_camera
 
 from gush3r import Camera, Gaussians
-from gush3r.render import RasterSettings, rasterize
+from gush3r.render import RasterConfig, rasterize
 from gush3r.render.reference import knife_edge_pixels
 from gush3r.render.settings import DEFAULT_SETTINGS
 
@@ -48,7 +48,7 @@ def render_and_grad(g: Gaussians, cam: Camera, backend: str, weights, background
     return out, grads
 
 
-def knife_edges(g: Gaussians, cam: Camera, settings: RasterSettings = DEFAULT_SETTINGS):
+def knife_edges(g: Gaussians, cam: Camera, settings: RasterConfig = DEFAULT_SETTINGS):
     """(C,H,W) or (H,W) bool: the pixels where the float64 oracle takes a decision within
     float32 rounding of a threshold (see reference.knife_edge_pixels)."""
     views = cam.viewmat.reshape(-1, 4, 4)
@@ -251,7 +251,7 @@ def test_float64_inputs_render_on_cpu_backend():
 def test_settings_change_the_rules():
     cam = rotated_camera(32, 32, 15)
     g = random_scene(500, 15, 0, world_c2w=cam.c2w)
-    s = RasterSettings(eps2d=0.1, alpha_max=0.999, near_plane=0.5, transmittance_min=1e-3)
+    s = RasterConfig(eps2d=0.1, alpha_max=0.999, near_plane=0.5, transmittance_min=1e-3)
     a = rasterize(g, cam, backend="cpu", settings=s)
     b = rasterize(g, cam, backend="reference", settings=s)
     assert_images_close(a, b, knife=knife_edges(g, cam, s))
@@ -260,13 +260,13 @@ def test_settings_change_the_rules():
 
 def test_settings_validation():
     with pytest.raises(ValueError, match="near_plane"):
-        RasterSettings(near_plane=0.0)
+        RasterConfig(near_plane=0.0)
     with pytest.raises(ValueError, match="alpha_max"):
-        RasterSettings(alpha_max=1.0)
+        RasterConfig(alpha_max=1.0)
     with pytest.raises(ValueError, match="transmittance_min"):
-        RasterSettings(transmittance_min=0.0)
+        RasterConfig(transmittance_min=0.0)
     with pytest.raises(ValueError, match="eps2d"):
-        RasterSettings(eps2d=-1.0)
+        RasterConfig(eps2d=-1.0)
 
 
 def test_bad_arguments_get_clear_errors():
@@ -362,7 +362,7 @@ def test_gsplat_backend_matches_cpu():
     if not torch.cuda.is_available():
         pytest.skip("no CUDA device: the gsplat backend is checked on GPU machines only")
     pytest.importorskip("gsplat", reason="gsplat is not installed (pip install 'gush3r[gpu]')")
-    s = RasterSettings(alpha_max=0.999)
+    s = RasterConfig(alpha_max=0.999)
     cam = rotated_camera(128, 96, 18)
     g = random_scene(5000, 18, 3, world_c2w=cam.c2w)
     a = rasterize(g, cam, backend="cpu", settings=s)
@@ -405,7 +405,7 @@ def test_lowered_alpha_min_matches_reference():
     cam = rotated_camera(80, 64, 23)
     g = random_scene(600, 23, 1, world_c2w=cam.c2w)
     g = g.replace(opacities=g.opacities.clamp_min(0.5))
-    s = RasterSettings(alpha_min=1e-4)
+    s = RasterConfig(alpha_min=1e-4)
     weights = loss_weights(64, 80, 23)
     knife = knife_edges(g, cam, s)
     weights = off_knife_edges(weights, knife)
@@ -471,7 +471,7 @@ def test_knife_edge_pixels_flag_threshold_decisions():
     off = knife_edge_pixels(means, quats, scales, at_edge * 1.01, view, K, 32, 32, s)
     assert not off.any()
     # transmittance: alpha 1 - T_min at the centre pixel of an opaque splat stops exactly there
-    s2 = RasterSettings(transmittance_min=0.25)
+    s2 = RasterConfig(transmittance_min=0.25)
     c = m2[0].floor().long()
     d = m2[0] - (c.to(f64) + 0.5)
     sigma_c = 0.5 * (conic[0, 0, 0] * d[0] ** 2 + conic[0, 1, 1] * d[1] ** 2) \

@@ -13,7 +13,7 @@ from render_scenes import random_scene, rotated_camera
 
 from gush3r.render import reference as ref
 from gush3r.render._extension import load_extension
-from gush3r.render.settings import DEFAULT_SETTINGS, TILE_SIZE, RasterSettings
+from gush3r.render.settings import DEFAULT_SETTINGS, TILE_SIZE, RasterConfig
 
 F64 = torch.float64
 
@@ -93,7 +93,7 @@ def edge_case_scene(cam, seed: int, sh_degree: int):
 
 
 PROJECTION_CASES = [(0, 0, DEFAULT_SETTINGS), (1, 3, DEFAULT_SETTINGS),
-                    (2, 1, RasterSettings(eps2d=0.0, near_plane=0.5, alpha_min=0.02))]
+                    (2, 1, RasterConfig(eps2d=0.0, near_plane=0.5, alpha_min=0.02))]
 
 
 @pytest.mark.parametrize("seed,sh_degree,settings", PROJECTION_CASES)
@@ -348,8 +348,8 @@ def random_splats(n: int, width: int, height: int, F: int, seed: int, settings):
 
 
 COMPOSITE_CASES = [(3, 0, DEFAULT_SETTINGS), (1, 1, DEFAULT_SETTINGS), (4, 2, DEFAULT_SETTINGS),
-                   (2, 3, RasterSettings(alpha_min=0.02, alpha_max=0.9, transmittance_min=0.05)),
-                   (3, 4, RasterSettings(alpha_min=1e-3))]  # 1e-3: capped radii, whole tiles
+                   (2, 3, RasterConfig(alpha_min=0.02, alpha_max=0.9, transmittance_min=0.05)),
+                   (3, 4, RasterConfig(alpha_min=1e-3))]  # 1e-3: capped radii, whole tiles
 
 
 def kernel_composite(ext, splats, W, H, settings):

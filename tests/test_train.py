@@ -20,8 +20,8 @@ from gush3r.train import (
     TrainConfig,
     Trainer,
     apply_overrides,
-    config_from_dict,
-    config_to_dict,
+    train_config_from_dict,
+    train_config_to_dict,
     warmup_cosine,
 )
 from gush3r.train import checkpoint as ckpt_mod
@@ -66,7 +66,7 @@ def test_config_validation_and_overrides():
         apply_overrides(c, ["steps=0"])
     with pytest.raises(ValueError, match="must look like name=value"):
         apply_overrides(c, ["lr"])
-    back = config_from_dict(json.loads(json.dumps(config_to_dict(d))), _Task)
+    back = train_config_from_dict(json.loads(json.dumps(train_config_to_dict(d))), _Task)
     assert back == d
 
 

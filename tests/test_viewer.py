@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from gush3r.viewer import ReconstructionViewer, ViewerSettings, splat_arrays
+from gush3r.viewer import ReconstructionViewer, ViewerConfig, splat_arrays
 from gush3r.viewer.browser import STEPS, find_chromium, screenshot_page
 from gush3r.viewer.server import SCREENSHOT_MAX_GAUSSIANS, scene_limit
 
@@ -34,7 +34,7 @@ def test_splat_arrays_are_the_gaussians():
 
 
 def test_the_viewer_poses_people_at_the_chosen_frame(demo_dir):
-    viewer = ReconstructionViewer(demo_dir / "reconstruction", ViewerSettings(port=0))
+    viewer = ReconstructionViewer(demo_dir / "reconstruction", ViewerConfig(port=0))
     viewer.start()
     try:
         rec = viewer.rec
@@ -59,7 +59,7 @@ def test_the_viewer_poses_people_at_the_chosen_frame(demo_dir):
         viewer.stop()
     assert viewer.server is None and not viewer._player.is_alive()
     with pytest.raises(ValueError, match="--port"):
-        ViewerSettings(port=70000)
+        ViewerConfig(port=70000)
 
 
 def test_how_many_gaussians_the_browser_gets():
@@ -78,14 +78,14 @@ def test_how_many_gaussians_the_browser_gets():
     with pytest.raises(ValueError, match="--screenshot-max-gaussians"):
         scene_limit(10, 0, -1)
     with pytest.raises(ValueError, match="--screenshot-max-gaussians"):
-        ViewerSettings(screenshot_max_gaussians=-1)
+        ViewerConfig(screenshot_max_gaussians=-1)
     # the command's default is the library's (written out there to keep the CLI light)
     import inspect
 
     from gush3r.cli import view as view_cli
 
     default = inspect.signature(view_cli.view).parameters["screenshot_max_gaussians"].default
-    assert default == SCREENSHOT_MAX_GAUSSIANS == ViewerSettings().screenshot_max_gaussians
+    assert default == SCREENSHOT_MAX_GAUSSIANS == ViewerConfig().screenshot_max_gaussians
 
 
 @needs_chromium
@@ -134,7 +134,7 @@ def test_the_command_says_what_it_thinned_and_what_ran_out_of_time(demo_dir, tmp
 @needs_chromium
 def test_the_page_shows_the_scene_in_a_browser(demo_dir, tmp_path):
     viewer = ReconstructionViewer(demo_dir / "reconstruction",
-                                  ViewerSettings(port=0, screenshot_max_gaussians=60_000))
+                                  ViewerConfig(port=0, screenshot_max_gaussians=60_000))
     assert viewer.scene_total > 60_000
     viewer.start(screenshot=True)
     report: dict = {}

@@ -5,7 +5,9 @@
 - :func:`run_demo`: a synthetic sequence generated, reconstructed and pictured.
 """
 
-from gush3r.app.demo import DemoSettings, run_demo
-from gush3r.app.reconstruct import ReconstructSettings, open_source, reconstruct
+from gush3r.app.demo import DemoConfig, DemoSettings, run_demo
+from gush3r.app.reconstruct import ReconstructConfig, ReconstructSettings, open_source, reconstruct
 
-__all__ = ["DemoSettings", "ReconstructSettings", "open_source", "reconstruct", "run_demo"]
+# ReconstructSettings: the old name of ReconstructConfig (deprecated; kept for one release)
+__all__ = ["DemoConfig", "DemoSettings", "ReconstructConfig", "ReconstructSettings", "open_source",
+           "reconstruct", "run_demo"]

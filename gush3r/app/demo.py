@@ -18,16 +18,16 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from gush3r.app.reconstruct import ReconstructSettings, reconstruct
+from gush3r.app.reconstruct import ReconstructConfig, reconstruct
 from gush3r.io.jsonfile import write_json
 
-__all__ = ["DemoSettings", "run_demo"]
+__all__ = ["DemoConfig", "DemoSettings", "run_demo"]
 
 DEMO_FORMAT = "gush3r-demo"
 
 
 @dataclass
-class DemoSettings:
+class DemoConfig:
     """The demo's sequence: ``frames`` frames of ``width x height`` with ``people`` people,
     from the test split's seed ``seed`` (never trained on)."""
 
@@ -93,8 +93,8 @@ def _check_demo_folder(out: Path, overwrite: bool) -> None:
     replace_owned(out, demo_files(out), what="a previous gush3r demo")
 
 
-def run_demo(out: str | Path = "demo_out", settings: DemoSettings | None = None, *,
-             model: ReconstructSettings | None = None, overwrite: bool = False,
+def run_demo(out: str | Path = "demo_out", settings: DemoConfig | None = None, *,
+             model: ReconstructConfig | None = None, overwrite: bool = False,
              progress: bool = True, log=print) -> dict:
     """Generate, reconstruct and picture a sequence (see the module docstring); returns what
     ``demo.json`` holds (the settings, the timings and the reconstruction's summary).
@@ -110,7 +110,7 @@ def run_demo(out: str | Path = "demo_out", settings: DemoSettings | None = None,
         return _run_demo(out, settings, model, overwrite, progress, log)
 
 
-def _run_demo(out: Path, settings: DemoSettings | None, model: ReconstructSettings | None,
+def _run_demo(out: Path, settings: DemoConfig | None, model: ReconstructConfig | None,
               overwrite: bool, progress: bool, log) -> dict:
     from gush3r.app.videos import label_panels, orbit_camera_at, render_frame, scene_depth
     from gush3r.data.synth import generate_sequences
@@ -119,7 +119,7 @@ def _run_demo(out: Path, settings: DemoSettings | None, model: ReconstructSettin
     from gush3r.io.video import VideoWriter  # noqa: F401 - fail early without an encoder
     from gush3r.stream import Reconstruction
 
-    settings = settings or DemoSettings()
+    settings = settings or DemoConfig()
     _check_demo_folder(out, overwrite)
     check_can_write(out, 30_000 * settings.frames + int(2e8), what="the demo")
     out.mkdir(parents=True, exist_ok=True)
@@ -135,10 +135,10 @@ def _run_demo(out: Path, settings: DemoSettings | None, model: ReconstructSettin
     synth_s = time.perf_counter() - t0
     t1 = time.perf_counter()
     rec_dir = out / "reconstruction"
-    model = model or ReconstructSettings()
+    model = model or ReconstructConfig()
     if not model.images:
         raise ValueError("the demo's picture reads the reconstruction's images/: keep "
-                         "ReconstructSettings.images on")
+                         "ReconstructConfig.images on")
     summary = reconstruct(seq / "rgb", rec_dir, model,
                           progress=progress, log=log)
     rec_s = time.perf_counter() - t1
@@ -163,3 +163,7 @@ def _run_demo(out: Path, settings: DemoSettings | None, model: ReconstructSettin
         f"{synth_s:.0f} s, reconstruction {rec_s:.0f} s) -> {picture}")
     log(f"  look at it: gush3r view {rec_dir}")
     return result
+
+
+#: the old name of :class:`DemoConfig` (deprecated; kept for one release)
+DemoSettings = DemoConfig

@@ -25,9 +25,9 @@ def demo(
         help="replace a previous demo in --out (only the demo's own files)")] = False,
     progress: Annotated[bool, typer.Option(help="show progress bars")] = True,
 ) -> int:
-    from gush3r.app import DemoSettings, run_demo
+    from gush3r.app import DemoConfig, run_demo
 
     w, h = parse_size(size)
-    run_demo(out, DemoSettings(frames=frames, width=w, height=h, people=people, seed=seed),
+    run_demo(out, DemoConfig(frames=frames, width=w, height=h, people=people, seed=seed),
              overwrite=overwrite, progress=progress)
     return 0

@@ -41,9 +41,9 @@ def view(
     timeout: Annotated[float, typer.Option(
         min=1.0, metavar="S", help="with --screenshot: give up after S seconds")] = 180.0,
 ) -> int:
-    from gush3r.viewer import ReconstructionViewer, ViewerSettings
+    from gush3r.viewer import ReconstructionViewer, ViewerConfig
 
-    viewer = ReconstructionViewer(folder, ViewerSettings(
+    viewer = ReconstructionViewer(folder, ViewerConfig(
         host=host, port=port, max_scene_gaussians=max_gaussians,
         screenshot_max_gaussians=screenshot_max_gaussians, screenshots=screenshots))
     if screenshot is None:

@@ -1,7 +1,7 @@
 """Differentiable rendering of 3D Gaussians.
 
 ``rasterize(gaussians, camera)`` renders colour, expected depth and alpha with one of three
-backends that follow the same rules (see :class:`RasterSettings` and docs/rendering.md):
+backends that follow the same rules (see :class:`RasterConfig` and docs/rendering.md):
 
 - ``"cpu"``: the C++ extension (compiled on first use), tiled, multi-threaded, forward and
   backward in C++;
@@ -18,10 +18,10 @@ from torch import Tensor
 
 from gush3r.camera import Camera
 from gush3r.gaussians import Gaussians
-from gush3r.render.settings import DEFAULT_SETTINGS, TILE_SIZE, RasterSettings
+from gush3r.render.settings import DEFAULT_SETTINGS, TILE_SIZE, RasterConfig, RasterSettings
 from gush3r.typing import Float
 
-__all__ = ["BACKENDS", "RasterSettings", "RenderOutput", "TILE_SIZE", "rasterize"]
+__all__ = ["BACKENDS", "RasterConfig", "RasterSettings", "RenderOutput", "TILE_SIZE", "rasterize"]
 
 BACKENDS = ("auto", "cpu", "gsplat", "reference")
 _MODES = {"rgb": (True, False), "depth": (False, True), "rgb+depth": (True, True),
@@ -104,7 +104,7 @@ def rasterize(
     sh_degree: int | None = None,
     backend: str = "auto",
     mode: str = "rgb+depth",
-    settings: RasterSettings = DEFAULT_SETTINGS,
+    settings: RasterConfig = DEFAULT_SETTINGS,
     check_inputs: bool = True,
 ) -> RenderOutput:
     """Renders Gaussians from one camera or a batch of cameras.

@@ -15,7 +15,7 @@ from torch import Tensor
 from torch.autograd.function import once_differentiable
 
 from gush3r.render._extension import load_extension
-from gush3r.render.settings import RasterSettings
+from gush3r.render.settings import RasterConfig
 
 
 class ProjectGaussians(torch.autograd.Function):
@@ -27,7 +27,7 @@ class ProjectGaussians(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, means, quats, scales, opacities, sh, viewmat, K, width, height, sh_degree,
-                settings: RasterSettings):
+                settings: RasterConfig):
         ext = load_extension()
         means2d, conics, depths, radii, colors = ext.project_forward(
             means, quats, scales, opacities, sh, viewmat, K, width, height, sh_degree,
@@ -63,7 +63,7 @@ class RasterizeSplats(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, means2d, conics, opacities, feats, depths, radii, width, height,
-                settings: RasterSettings):
+                settings: RasterConfig):
         ext = load_extension()
         toff, tlist, psrc, goff = ext.bin_gaussians(means2d, depths, radii, width, height)
         out, t_final, last = ext.rasterize_forward(
@@ -95,7 +95,7 @@ class RasterizeSplats(torch.autograd.Function):
 def render_cpu(
     means: Tensor, quats: Tensor, scales: Tensor, opacities: Tensor, sh: Tensor,
     viewmat: Tensor, K: Tensor, width: int, height: int, sh_degree: int,
-    settings: RasterSettings, want_rgb: bool, want_depth: bool,
+    settings: RasterConfig, want_rgb: bool, want_depth: bool,
 ) -> tuple[Tensor | None, Tensor | None, Tensor]:
     """One camera. Returns accumulated colour (H,W,3) or None, accumulated depth (H,W) or None
     (not yet divided by alpha) and alpha (H,W), all float32."""

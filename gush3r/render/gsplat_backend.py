@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from gush3r.render.settings import DEFAULT_SETTINGS, TILE_SIZE, RasterSettings
+from gush3r.render.settings import DEFAULT_SETTINGS, TILE_SIZE, RasterConfig
 
 # gsplat's compositing constants are compiled in; only these settings can be passed through
 _FIXED = ("alpha_min", "transmittance_min")
@@ -21,7 +21,7 @@ def gsplat_available() -> bool:
 
 def render_gsplat(means: Tensor, quats: Tensor, scales: Tensor, opacities: Tensor, sh: Tensor,
                   viewmats: Tensor, Ks: Tensor, width: int, height: int, sh_degree: int,
-                  settings: RasterSettings, want_rgb: bool, want_depth: bool):
+                  settings: RasterConfig, want_rgb: bool, want_depth: bool):
     """All cameras at once. viewmats (C,4,4), Ks (C,3,3). Returns accumulated colour
     (C,H,W,3) or None, accumulated depth (C,H,W) or None (not divided by alpha), alpha
     (C,H,W). gsplat clamps alpha at 0.999 whatever ``settings.alpha_max`` says, and its
@@ -29,7 +29,7 @@ def render_gsplat(means: Tensor, quats: Tensor, scales: Tensor, opacities: Tenso
     for name in _FIXED:
         if getattr(settings, name) != getattr(DEFAULT_SETTINGS, name):
             raise ValueError(
-                f"backend='gsplat' cannot use RasterSettings.{name}={getattr(settings, name)} "
+                f"backend='gsplat' cannot use RasterConfig.{name}={getattr(settings, name)} "
                 f"(gsplat compiles in {getattr(DEFAULT_SETTINGS, name)}); use backend='cpu'"
             )
     try:

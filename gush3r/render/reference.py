@@ -21,13 +21,13 @@ import math
 import torch
 from torch import Tensor
 
-from gush3r.render.settings import TILE_SIZE, RasterSettings
+from gush3r.render.settings import TILE_SIZE, RasterConfig
 from gush3r.rotation import quat_to_rotmat
 from gush3r.sh import sh_basis
 
 
 def project_reference(means, quats, scales, opacities, viewmat, K, width, height,
-                      settings: RasterSettings):
+                      settings: RasterConfig):
     """Projection in the dtype of the inputs. Returns mean2d (N,2), conic (N,2,2), depth (N,),
     radii (N,2) long and valid (N,) bool."""
     W, w = viewmat[:3, :3], viewmat[:3, 3]
@@ -62,7 +62,7 @@ def project_reference(means, quats, scales, opacities, viewmat, K, width, height
 
 
 @torch.no_grad()
-def screen_radii(cov2: Tensor, opacities: Tensor, settings: RasterSettings) -> Tensor:
+def screen_radii(cov2: Tensor, opacities: Tensor, settings: RasterConfig) -> Tensor:
     """The opacity-aware half-sides (N,2) of each splat's screen box, in whole pixels (float,
     not yet culled): ceil(e sqrt(cov_xx)), ceil(e sqrt(cov_yy)), with e where
     opacity exp(-e^2/2) = alpha_min, at most 3.33. cov2 (N,2,2) includes eps2d."""
@@ -114,7 +114,7 @@ def pixel_centres(width: int, height: int, dtype: torch.dtype, device=None) -> T
 
 
 def splat_alphas(mean2d: Tensor, conic: Tensor, op: Tensor, pix: Tensor,
-                 settings: RasterSettings) -> tuple[Tensor, Tensor]:
+                 settings: RasterConfig) -> tuple[Tensor, Tensor]:
     """Every pixel (P,2) against every splat (mean2d (N,2), conic (N,2,2), opacity (N,)):
     sigma (P,N) = 0.5 d^T conic d (d = mean - pixel; the off-diagonal is read from
     conic[:, 0, 1]) and alpha (P,N) = min(alpha_max, op exp(-sigma))."""
@@ -125,7 +125,7 @@ def splat_alphas(mean2d: Tensor, conic: Tensor, op: Tensor, pix: Tensor,
     return sigma, raw.clamp(max=settings.alpha_max)
 
 
-def composite(alpha: Tensor, ok: Tensor, settings: RasterSettings) -> tuple[Tensor, Tensor]:
+def composite(alpha: Tensor, ok: Tensor, settings: RasterConfig) -> tuple[Tensor, Tensor]:
     """Front-to-back compositing of depth-sorted splats at P pixels: alpha (P,N), ok (P,N)
     where a splat reaches the pixel and is not skipped (alpha >= alpha_min). A pixel stops
     before the splat that would bring its transmittance to transmittance_min or below.
@@ -143,7 +143,7 @@ def composite(alpha: Tensor, ok: Tensor, settings: RasterSettings) -> tuple[Tens
     return a, a * trans
 
 
-def threshold_pixels(alpha: Tensor, reach: Tensor, ok: Tensor, settings: RasterSettings,
+def threshold_pixels(alpha: Tensor, reach: Tensor, ok: Tensor, settings: RasterConfig,
                      rel: float = 1e-5) -> Tensor:
     """Pixels (P,) bool whose compositing takes a decision within ``rel`` (relative) of a
     threshold: a reached splat whose alpha lies within rel * alpha_min of alpha_min, or a
@@ -159,7 +159,7 @@ def threshold_pixels(alpha: Tensor, reach: Tensor, ok: Tensor, settings: RasterS
 
 def render_reference(means: Tensor, quats: Tensor, scales: Tensor, opacities: Tensor,
                      sh: Tensor, viewmat: Tensor, K: Tensor, width: int, height: int,
-                     sh_degree: int, settings: RasterSettings, want_rgb: bool = True,
+                     sh_degree: int, settings: RasterConfig, want_rgb: bool = True,
                      want_depth: bool = True):
     """One camera, float64. Returns accumulated colour (H,W,3) or None, accumulated depth
     (H,W) or None (not divided by alpha) and alpha (H,W)."""
@@ -183,7 +183,7 @@ def render_reference(means: Tensor, quats: Tensor, scales: Tensor, opacities: Te
 
 
 def _pixel_alphas(mean2d: Tensor, conic: Tensor, radii: Tensor, op: Tensor, width: int,
-                  height: int, settings: RasterSettings) -> tuple[Tensor, Tensor, Tensor]:
+                  height: int, settings: RasterConfig) -> tuple[Tensor, Tensor, Tensor]:
     """Every pixel against every (depth-sorted, valid) Gaussian: alpha (P,N) = min(alpha_max,
     op exp(-sigma)), reach (P,N), True where the Gaussian's tiles reach the pixel and
     sigma >= 0, and ok (P,N) = reach and alpha >= alpha_min (not skipped). P = H W in
@@ -202,7 +202,7 @@ def _pixel_alphas(mean2d: Tensor, conic: Tensor, radii: Tensor, op: Tensor, widt
 
 def knife_edge_pixels(means: Tensor, quats: Tensor, scales: Tensor, opacities: Tensor,
                       viewmat: Tensor, K: Tensor, width: int, height: int,
-                      settings: RasterSettings, rel: float = 1e-5) -> Tensor:
+                      settings: RasterConfig, rel: float = 1e-5) -> Tensor:
     """Pixels (H,W) bool whose compositing takes a decision within ``rel`` (relative) of a
     threshold, in float64: a reached Gaussian whose alpha lies within rel * alpha_min of
     alpha_min (skipped or not), or a transmittance step within rel * T_min of T_min (early

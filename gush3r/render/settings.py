@@ -9,7 +9,7 @@ TILE_SIZE = 16
 
 
 @dataclass(frozen=True)
-class RasterSettings:
+class RasterConfig:
     """Constants of projection and compositing.
 
     Attributes:
@@ -34,21 +34,25 @@ class RasterSettings:
 
     def __post_init__(self) -> None:
         if not self.eps2d >= 0:
-            raise ValueError(f"RasterSettings.eps2d must be >= 0, got {self.eps2d}")
+            raise ValueError(f"RasterConfig.eps2d must be >= 0, got {self.eps2d}")
         if not 0 < self.near_plane < self.far_plane:
             raise ValueError(
-                "RasterSettings needs 0 < near_plane < far_plane, got "
+                "RasterConfig needs 0 < near_plane < far_plane, got "
                 f"near_plane={self.near_plane}, far_plane={self.far_plane}"
             )
         if not 0 < self.alpha_min < self.alpha_max < 1:
             raise ValueError(
-                "RasterSettings needs 0 < alpha_min < alpha_max < 1, got "
+                "RasterConfig needs 0 < alpha_min < alpha_max < 1, got "
                 f"alpha_min={self.alpha_min}, alpha_max={self.alpha_max}"
             )
         if not 0 < self.transmittance_min < 1:
             raise ValueError(
-                f"RasterSettings.transmittance_min must be in (0, 1), got {self.transmittance_min}"
+                f"RasterConfig.transmittance_min must be in (0, 1), got {self.transmittance_min}"
             )
 
 
-DEFAULT_SETTINGS = RasterSettings()
+DEFAULT_SETTINGS = RasterConfig()
+
+
+#: the old name of :class:`RasterConfig` (deprecated; kept for one release)
+RasterSettings = RasterConfig

@@ -33,7 +33,7 @@ from torch.utils.data import DataLoader, Dataset, default_collate
 
 from gush3r.io.atomic import atomic_write_bytes
 from gush3r.train.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
-from gush3r.train.config import TrainConfig, config_to_dict
+from gush3r.train.config import TrainConfig, train_config_to_dict
 from gush3r.train.distributed import DistInfo, init_distributed
 
 __all__ = ["LossFn", "Trainer", "decays", "param_groups", "warmup_cosine"]
@@ -287,7 +287,7 @@ class Trainer:
             self._load(ckpt)
         elif self.info.is_main:
             atomic_write_bytes(self.out / "config.json",
-                               [json.dumps(config_to_dict(cfg), indent=1).encode()])
+                               [json.dumps(train_config_to_dict(cfg), indent=1).encode()])
         self.log = _Log(self.out, self.info.is_main)
 
     def _barrier(self) -> None:
@@ -297,7 +297,7 @@ class Trainer:
     # -- checkpoints -----------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:
         return {"format": "gush3r-train-checkpoint", "version": 1,
-                "config": json.dumps(config_to_dict(self.cfg)), "step": self.step,
+                "config": json.dumps(train_config_to_dict(self.cfg)), "step": self.step,
                 "epoch": self.epoch, "batch": self.batch, "model": self.model.state_dict(),
                 "optimizer": self.optimizer.state_dict(),
                 "scheduler": self.scheduler.state_dict(), "rng": rng_state()}
@@ -314,7 +314,7 @@ class Trainer:
     def _load(self, path: Path) -> None:
         s = load_checkpoint(path, map_location=self.info.device)
         saved = {**_LEGACY, **json.loads(s["config"])}
-        now = config_to_dict(self.cfg)
+        now = train_config_to_dict(self.cfg)
         if isinstance(saved.get("task"), dict) and isinstance(now.get("task"), dict):
             # task settings added since the run was made take the values asked for now
             saved["task"] = {**now["task"], **saved["task"]}

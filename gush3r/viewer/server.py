@@ -24,8 +24,8 @@ from gush3r.gaussians import Gaussians
 from gush3r.sh import SH_C0
 from gush3r.stream import Reconstruction
 
-__all__ = ["SCREENSHOT_MAX_GAUSSIANS", "ReconstructionViewer", "ViewerSettings", "scene_limit",
-           "splat_arrays"]
+__all__ = ["SCREENSHOT_MAX_GAUSSIANS", "ReconstructionViewer", "ViewerConfig", "ViewerSettings",
+           "scene_limit", "splat_arrays"]
 
 #: scene Gaussians a headless screenshot (``gush3r view --screenshot``) gives the browser by
 #: default. Headless Chromium draws WebGL on the CPU (SwiftShader): on 2 quiet AMD EPYC cores a
@@ -65,7 +65,7 @@ VIEWER_PAGE_READY = ("document.querySelectorAll('canvas').length > 0 && "
 
 
 @dataclass
-class ViewerSettings:
+class ViewerConfig:
     """Attributes:
         host, port: where the viewer listens (``127.0.0.1``: this machine only; ``0.0.0.0``
             to reach it from elsewhere).
@@ -143,8 +143,8 @@ class ReconstructionViewer:
     the slider calls; ``stop()`` ends it.
     """
 
-    def __init__(self, folder: str | Path, settings: ViewerSettings | None = None) -> None:
-        self.settings = settings or ViewerSettings()
+    def __init__(self, folder: str | Path, settings: ViewerConfig | None = None) -> None:
+        self.settings = settings or ViewerConfig()
         self.folder = Path(folder)
         self.rec = Reconstruction.load(self.folder)
         if len(self.rec) == 0:
@@ -414,3 +414,7 @@ class ReconstructionViewer:
             if self.server is not None:
                 self.server.stop()
                 self.server = None
+
+
+#: the old name of :class:`ViewerConfig` (deprecated; kept for one release)
+ViewerSettings = ViewerConfig
