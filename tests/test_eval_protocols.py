@@ -361,7 +361,7 @@ def test_oracle_prior_without_depth_is_refused(tmp_path):
                         np.zeros((48, 64), dtype=np.int64), K, np.eye(4))
     m = load_model(oracle=True, image_size=64)
     with pytest.raises(ValueError, match="needs ground-truth depth"):
-        m.prior(Sequence(tmp_path / "nodepth"))
+        m.prior_for(Sequence(tmp_path / "nodepth"))
 
 
 def test_oracle_prior_with_another_body_model_is_refused(synth, monkeypatch):

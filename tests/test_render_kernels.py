@@ -96,15 +96,23 @@ PROJECTION_CASES = [(0, 0, DEFAULT_SETTINGS), (1, 3, DEFAULT_SETTINGS),
                     (2, 1, RasterConfig(eps2d=0.0, near_plane=0.5, alpha_min=0.02))]
 
 
-@pytest.mark.parametrize("seed,sh_degree,settings", PROJECTION_CASES)
-def test_projection_forward_matches_twin(ext, seed, sh_degree, settings):
-    W, H = 53, 41
+def _projected(ext, seed: int, sh_degree: int, settings: RasterConfig, W: int = 53, H: int = 41):
+    """The edge-case scene of ``seed`` (its inputs, the index of its first placed Gaussian,
+    the view and intrinsics) and the kernel's projection of it."""
     cam = rotated_camera(W, H, seed)
     means, quats, scales, opac, sh, first = edge_case_scene(cam, seed, sh_degree)
     view, K = cam.viewmat.float(), cam.K.float()
-    m2, con, dep, rad, col = ext.project_forward(
-        means, quats, scales, opac, sh, view, K, W, H, sh_degree, settings.eps2d,
-        settings.near_plane, settings.far_plane, settings.alpha_min)
+    out = ext.project_forward(means, quats, scales, opac, sh, view, K, W, H, sh_degree,
+                              settings.eps2d, settings.near_plane, settings.far_plane,
+                              settings.alpha_min)
+    return (means, quats, scales, opac, sh), first, view, K, out
+
+
+@pytest.mark.parametrize("seed,sh_degree,settings", PROJECTION_CASES)
+def test_projection_forward_matches_twin(ext, seed, sh_degree, settings):
+    W, H = 53, 41
+    (means, quats, scales, opac, sh), first, view, K, (m2, con, dep, rad, col) = _projected(
+        ext, seed, sh_degree, settings, W, H)
     d64 = [x.double() for x in (means, quats, scales, opac, sh, view, K)]
     tm2, tcon, tdep, trad, tcol, valid = project_twin(*d64, W, H, sh_degree, settings)
     knife = projection_knife_edges(d64[0], d64[3], d64[5], tm2, tcon, tdep, W, H, settings)
@@ -145,12 +153,8 @@ def test_projection_forward_matches_twin(ext, seed, sh_degree, settings):
 @pytest.mark.parametrize("seed,sh_degree,settings", PROJECTION_CASES)
 def test_projection_backward_matches_autograd_of_twin(ext, seed, sh_degree, settings):
     W, H = 53, 41
-    cam = rotated_camera(W, H, seed)
-    means, quats, scales, opac, sh, first = edge_case_scene(cam, seed, sh_degree)
-    view, K = cam.viewmat.float(), cam.K.float()
-    _m2, _con, _dep, rad, _col = ext.project_forward(
-        means, quats, scales, opac, sh, view, K, W, H, sh_degree, settings.eps2d,
-        settings.near_plane, settings.far_plane, settings.alpha_min)
+    (means, quats, scales, opac, sh), first, view, K, (_m2, _con, _dep, rad, _col) = \
+        _projected(ext, seed, sh_degree, settings, W, H)
     n = means.shape[0]
     gen = torch.Generator().manual_seed(100 + seed)
     v_m2, v_con, v_dep, v_col = (torch.randn(n, k, generator=gen, dtype=F64).squeeze(-1)
