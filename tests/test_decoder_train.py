@@ -11,6 +11,7 @@ import math
 
 import pytest
 import torch
+from synth_pairs import two_sequences
 
 from gush3r.decoders import (
     HumanDecoderConfig,
@@ -36,14 +37,8 @@ from gush3r.train.decoder_task import DecoderTask, DecoderTaskConfig, psnr_of_ms
 
 @pytest.fixture(scope="module")
 def seq_dir(tmp_path_factory, body):
-    from gush3r.data.synth import generate_sequence
-
-    root = tmp_path_factory.mktemp("decoder_data")
-    generate_sequence(root / "a", num_frames=8, width=64, height=48, seed=41, people=(1, 1),
-                      body=body, scene_kind="room")
-    generate_sequence(root / "b", num_frames=8, width=96, height=64, seed=43, people=(2, 2),
-                      body=body, scene_kind="room")
-    return root
+    return two_sequences(tmp_path_factory.mktemp("decoder_data"), body,
+                         (64, 48, 41, 1, "room"), (96, 64, 43, 2, "room"))
 
 
 def _model(body, oracle: bool, image_size: int = 64, margin: int = 2, **hcfg) -> Gush3rModel:

@@ -10,6 +10,7 @@ from dataclasses import replace
 
 import pytest
 import torch
+from synth_pairs import two_sequences
 
 from gush3r.foundation import Human3R
 from gush3r.foundation.detection import Detections
@@ -20,14 +21,8 @@ from gush3r.train.prior_task import PriorLoss, PriorTask, PriorTaskConfig
 
 @pytest.fixture(scope="module")
 def seq_dir(tmp_path_factory, body):
-    from gush3r.data.synth import generate_sequence
-
-    root = tmp_path_factory.mktemp("prior_data")
-    generate_sequence(root / "a", num_frames=8, width=128, height=96, seed=31, people=(2, 2),
-                      body=body, scene_kind="room")
-    generate_sequence(root / "b", num_frames=8, width=160, height=120, seed=32, people=(1, 1),
-                      body=body, scene_kind="open")
-    return root
+    return two_sequences(tmp_path_factory.mktemp("prior_data"), body,
+                         (128, 96, 31, 2, "room"), (160, 120, 32, 1, "open"))
 
 
 @pytest.fixture(scope="module")
