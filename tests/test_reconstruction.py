@@ -163,6 +163,21 @@ def test_save_refuses_folders_it_does_not_own(tiny, synth, tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".")) == []
 
 
+def test_a_result_without_people_is_replaced_with_overwrite(tmp_path):
+    """Its humans/ folder is empty: an empty folder holds no data and does not block
+    --overwrite (a user's file beside it still does)."""
+    out = tmp_path / "empty"
+    Reconstruction(1).save(out)
+    assert (out / "humans").is_dir() and not any((out / "humans").iterdir())
+    with pytest.raises(FileExistsError, match="overwrite"):
+        Reconstruction(1).save(out)
+    Reconstruction(1).save(out, overwrite=True)
+    (out / "humans" / "notes.txt").write_text("mine")
+    with pytest.raises(FileExistsError, match="notes.txt"):
+        Reconstruction(1).save(out, overwrite=True)
+    assert (out / "humans" / "notes.txt").read_text() == "mine"
+
+
 class _Crash(Exception):
     pass
 

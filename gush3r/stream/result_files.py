@@ -164,7 +164,11 @@ def check_writable(folder: str | os.PathLike, *, overwrite: bool = False,
         raise FileExistsError(f"{out} holds {describe_result(m)}: give --overwrite "
                               "(overwrite=True) to replace it, or --resume to continue it; "
                               "nothing was written")
-    foreign = foreign_entries(out, owned_files(out, result_files(out, m) | {PARTIAL_MARK}))
+    # empty folders hold no data (a result without people has an empty humans/), as the
+    # folder transaction counts them
+    foreign = [rel for rel in foreign_entries(out, owned_files(out, result_files(out, m)
+                                                                | {PARTIAL_MARK}))
+               if not ((out / rel).is_dir() and not (out / rel).is_symlink())]
     if foreign:
         raise FileExistsError(f"{out} holds {describe_result(m)} and also files gush3r did "
                               f"not write ({describe_entries(foreign)}): replacing the result "
