@@ -25,11 +25,13 @@ the frame from its own camera, and the whole frame."""
 
 def wrap_stream_stages(timer: StageTimer, rec) -> None:
     """Time a :class:`~gush3r.stream.StreamingReconstructor`'s stages with ``timer``:
-    ``prior``, ``scene decoder``, ``filter+merge``, ``humans`` (tracking, the HGT, posing)."""
+    ``prior``, ``scene decoder``, ``filter+merge``, ``humans`` (the people's body parameters,
+    tracking, the HGT, posing)."""
     timer.wrap(rec.prior, "step", "prior")
     timer.wrap(rec.scene_decoder, "forward", "scene decoder")
     timer.wrap(rec.decoder, "scene_keep", "filter+merge")
     timer.wrap(rec.reconstruction.scene_map, "merge", "filter+merge")
+    timer.wrap(rec.decoder, "body", "humans")  # once per frame, for the tracker and the HGT
     timer.wrap(rec, "track", "humans")
     timer.wrap(rec.human_decoder, "forward", "humans")
     timer.wrap(rec, "pose", "humans")

@@ -135,7 +135,8 @@ class FrameDecoder(nn.Module):
         return self.scene_decoder.cfg.sh_degree
 
     def forward(self, prior_frame: PriorFrame, memory: Tensor | None = None, *,
-                scene: bool = True, humans: bool = True) -> DecodedFrame:
+                scene: bool = True, humans: bool = True,
+                body: BodyParams | None = None) -> DecodedFrame:
         """Decode one prior frame (nothing is stored; the prior's tensors are inputs).
 
         Args:
@@ -144,6 +145,8 @@ class FrameDecoder(nn.Module):
                 learned initial token for everyone (new tracks; differentiable).
             scene, humans: run the Scene / Human Gaussian Decoder (training one decoder
                 skips the other: its outputs are then None, and an empty list of people).
+            body: the people's body parameters if the caller has them already
+                (:meth:`body`'s; the stream computes them once for its tracker too).
         """
         camera = prior_camera(prior_frame)
         region = autocast(self.config.precision, prior_frame.image.device)
@@ -156,7 +159,8 @@ class FrameDecoder(nn.Module):
             memory = self.human_decoder.initial_memory(K)
         if K == 0:
             return DecodedFrame(pixels, keep, [], memory, None, camera)
-        body = self.body(prior_frame)
+        if body is None:
+            body = self.body(prior_frame)
         canon = self._body_model().canonical(body.shape, body.expression).vertices
         with region:
             out = self.human_decoder(prior_frame.image_tokens, h.tokens, canon.to(memory),
@@ -202,7 +206,9 @@ class FrameDecoder(nn.Module):
             H, W = prior_frame.size
             if camera is None:
                 camera = prior_camera(prior_frame)
-            uv, z = camera.to(verts.device).project(verts.reshape(-1, 3).double())
+            if camera.K.device != verts.device:
+                camera = camera.to(verts.device)
+            uv, z = camera.project(verts.reshape(-1, 3).double())
             ok = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
             occ = torch.zeros(1, 1, H, W, device=keep.device)
             u = uv[ok].floor().long()

@@ -27,7 +27,7 @@ import copy
 import functools
 import os
 from collections.abc import Callable, Iterable
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
@@ -36,6 +36,7 @@ from torch import Tensor
 from gush3r.body.base import BodyModel, BodyParams
 from gush3r.body.skinning import pose_gaussians
 from gush3r.camera import Camera
+from gush3r.configs import config_to_dict
 from gush3r.decoders.human import HumanGaussianDecoder
 from gush3r.decoders.scene import SceneGaussianDecoder
 from gush3r.foundation.prior import Prior, PriorFrame
@@ -98,14 +99,6 @@ class FrameResult:
 def _device_of(module) -> torch.device:
     p = next(module.parameters(), None)
     return p.device if p is not None else torch.device("cpu")
-
-
-def _jsonable(x):
-    if isinstance(x, dict):
-        return {k: _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    return x
 
 
 class StreamingReconstructor:
@@ -246,7 +239,7 @@ class StreamingReconstructor:
         """Forget everything (a new video)."""
         self.reconstruction = Reconstruction(
             self.sh_degree, self.config.voxel_size, self.body_model,
-            device=_device_of(self.scene_decoder), config=_jsonable(asdict(self.config)))
+            device=_device_of(self.scene_decoder), config=config_to_dict(self.config))
         self.tracker = Tracker(self.config.tracker)
         self._prior_state = None
         self._resume_skip = 0
@@ -266,13 +259,16 @@ class StreamingReconstructor:
         return self.decoder(prior, memory, scene=scene, humans=humans)
 
     # -- streaming ----------------------------------------------------------------------------
-    def track(self, prior: PriorFrame, t: int) -> list[int]:
-        """Track ids of the frame's people (detection order), creating tracks as needed."""
+    def track(self, prior: PriorFrame, t: int, body: BodyParams | None = None) -> list[int]:
+        """Track ids of the frame's people (detection order), creating tracks as needed
+        (``body``: their body parameters if already known, :meth:`FrameDecoder.body
+        <gush3r.stream.decode.FrameDecoder.body>`'s)."""
         h = prior.humans
         if len(h) == 0:
             self.tracker.assign(t, [], self.human_decoder.initial_memory)
             return []
-        body = self.decoder.body(prior)
+        if body is None:
+            body = self.decoder.body(prior)
         c2w = prior.c2w[0]
         R, tr = c2w[:3, :3], c2w[:3, 3]
         obs = [Observation(position=R @ h.transl[k].to(R) + tr,
@@ -330,9 +326,11 @@ class StreamingReconstructor:
         try:
             prior, state = self.prior.step(frame, self._prior_state)
             t = len(self.reconstruction)
-            ids = self.track(prior, t)
+            # the people's body parameters, once: the tracker and the decoder both need them
+            body = self.decoder.body(prior) if len(prior.humans) else None
+            ids = self.track(prior, t, body)
             memory = self.tracker.memory(ids) if ids else None
-            result = self.accumulate(prior, self.decode_frame(prior, memory), ids)
+            result = self.accumulate(prior, self.decoder(prior, memory, body=body), ids)
         except BaseException:
             self.reconstruction.restore(snapshot)
             self.tracker = tracker
