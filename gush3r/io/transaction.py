@@ -43,8 +43,8 @@ from gush3r.io.outputs import (
     remove_owned,
 )
 
-__all__ = ["PARTIAL_MARK", "has_ledger", "link_or_copy", "old_path", "partial_path", "recover",
-           "replace_folder"]
+__all__ = ["PARTIAL_MARK", "foreign_files", "has_ledger", "link_or_copy", "old_path",
+           "partial_path", "recover", "replace_folder"]
 
 #: written first into every ``.NAME.partial`` folder: only a folder with it is ever promoted
 #: to ``NAME`` or removed as a leftover
@@ -87,7 +87,7 @@ def _is_our_partial(folder: Path) -> bool:
     return folder.is_dir() and not folder.is_symlink() and (folder / PARTIAL_MARK).is_file()
 
 
-def _foreign_files(folder: Path, owned: Owned) -> list[str]:
+def foreign_files(folder: Path, owned: Owned) -> list[str]:
     """What in ``folder`` is not gush3r's: files and links its ledgers do not list (empty
     folders hold no data and are not counted)."""
     names = owned(folder) | {PARTIAL_MARK}
@@ -150,7 +150,7 @@ def _check_replaceable(out: Path, owned: Owned) -> None:
         raise FileExistsError(f"{out} is an existing file, not a folder: choose another "
                               "output")
     if out.is_dir():
-        foreign = _foreign_files(out, owned)
+        foreign = foreign_files(out, owned)
         if foreign:
             raise FileExistsError(f"{out} holds files gush3r did not write "
                                   f"({describe_entries(foreign)}): replacing it would delete "

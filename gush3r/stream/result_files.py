@@ -43,7 +43,7 @@ from gush3r.gaussians import Gaussians
 from gush3r.io import transaction
 from gush3r.io.atomic import atomic_write_bytes
 from gush3r.io.jsonfile import read_json
-from gush3r.io.outputs import describe_entries, foreign_entries, os_cause, owned_files, read_ledger
+from gush3r.io.outputs import describe_entries, os_cause, owned_files, read_ledger
 from gush3r.io.ply import save_ply
 from gush3r.io.state import save_state, state_files
 from gush3r.io.transaction import PARTIAL_MARK, link_or_copy
@@ -164,11 +164,9 @@ def check_writable(folder: str | os.PathLike, *, overwrite: bool = False,
         raise FileExistsError(f"{out} holds {describe_result(m)}: give --overwrite "
                               "(overwrite=True) to replace it, or --resume to continue it; "
                               "nothing was written")
-    # empty folders hold no data (a result without people has an empty humans/), as the
-    # folder transaction counts them
-    foreign = [rel for rel in foreign_entries(out, owned_files(out, result_files(out, m)
-                                                                | {PARTIAL_MARK}))
-               if not ((out / rel).is_dir() and not (out / rel).is_symlink())]
+    # the folder transaction's rule (empty folders hold no data: a result without people has
+    # an empty humans/)
+    foreign = transaction.foreign_files(out, lambda f: owned_files(f, result_files(f, m)))
     if foreign:
         raise FileExistsError(f"{out} holds {describe_result(m)} and also files gush3r did "
                               f"not write ({describe_entries(foreign)}): replacing the result "
