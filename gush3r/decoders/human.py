@@ -7,10 +7,21 @@ Gaussian Transformer, HGT); then ``F_H`` gives opacity, rotation, scale and colo
 canonical space. The Gaussians sit on the canonical vertices (no offsets), so LBS with the
 body's per-vertex transforms puts them exactly on the posed vertices.
 
-Departure (see docs/architecture.md): the vertex queries do not self-attend (10-14 thousand
-tokens per person); instead the human and memory tokens are appended to the keys and values
-of every layer, so each vertex reads the person-level context and the appearance memory
-through the same cross-attention. The output at the memory query is the updated memory token.
+Departures (see docs/architecture.md):
+
+- the vertex queries do not self-attend (10-14 thousand tokens per person); instead the human
+  and memory tokens are appended to the keys and values of every layer, so each vertex reads
+  the person-level context and the appearance memory through the same cross-attention. The
+  output at the memory query is the updated memory token.
+- **the pixel branch** (``pixels``): the decoder also reads the image where each vertex
+  projects. :meth:`HumanGaussianDecoder.observe` samples the image and a small CNN's feature
+  map bilinearly at the vertices the camera sees (:mod:`gush3r.decoders.visibility`) and folds
+  them into the person's appearance memory (:mod:`gush3r.decoders.appearance`: a running
+  mean per vertex, so a vertex hidden now keeps the colour it had when last seen); the
+  forward pass adds each vertex's remembered colour, features and how well they are known to
+  its query, and predicts its colour as a residual on the remembered colour (as the Scene
+  Gaussian Decoder does per pixel). Through 16-pixel tokens alone the colours stay near a
+  mean (person PSNR 15.3 dB, below a flat colour's 17.6).
 """
 
 from __future__ import annotations
@@ -23,7 +34,10 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from gush3r.decoders.adapter import GaussianAdapter, GaussianRanges, raw_channels
+from gush3r.decoders.appearance import appearance_base, empty_appearance, update_appearance
+from gush3r.decoders.visibility import sample_at
 from gush3r.gaussians import Gaussians
+from gush3r.sh import rgb_to_sh
 from gush3r.typing import Float
 
 
@@ -47,6 +61,22 @@ class HumanDecoderConfig:
             paper's Table 4, keys and values are the human and memory tokens only).
         memory: use the appearance memory token (False: the ablation; no memory query, and
             the memory passed in is handed back unchanged).
+        pixels: the pixel branch (see the module docstring; False: the ablation, the paper's
+            decoder, which sees the image through ``F'_t`` only).
+        cnn_dims: channels of the pixel branch's image encoder (3x3 convolutions, full
+            resolution); its last width is the features sampled per vertex.
+        appearance_cap: the most weight a vertex's appearance memory accumulates
+            (:func:`~gush3r.decoders.appearance.update_appearance`).
+        visibility_tolerance: metres a vertex may lie behind the nearest body vertex in its
+            pixel and still count as seen; visibility_window: the pixels around it where
+            the nearest may be at most 0.15 m nearer
+            (:func:`~gush3r.decoders.visibility.vertex_visibility`).
+        visibility_mask: a seen vertex counts in proportion to the prior's human-mask
+            probability at its pixel (a body the prior misplaces samples less background).
+        residual_damping: the colour residual is scaled by ``1 - residual_damping *
+            min(w, 1)`` (``w`` the vertex's appearance weight; a full sighting is 1): 0
+            leaves it free everywhere; 1 keeps a seen vertex's colour what the camera saw
+            and lets the decoder colour only the vertices not seen.
     """
 
     token_dim: int
@@ -58,9 +88,22 @@ class HumanDecoderConfig:
     mlp_hidden: int = 64
     sh_degree: int = 1
     base_scale: float = 0.01
-    ranges: GaussianRanges = field(default_factory=lambda: GaussianRanges(0.3, 3.0))
+    ranges: GaussianRanges = field(
+        default_factory=lambda: GaussianRanges(0.3, 3.0, opacity_bias=3.0))
     cross_attention: bool = True
     memory: bool = True
+    pixels: bool = True
+    cnn_dims: tuple[int, ...] = (16, 16)
+    appearance_cap: float = 8.0
+    visibility_tolerance: float = 0.08
+    visibility_window: int = 3
+    visibility_mask: bool = True
+    residual_damping: float = 1.0
+
+    @property
+    def appearance_channels(self) -> int:
+        """Channels of an appearance tensor: weight, colour (3) and the features."""
+        return 4 + (self.cnn_dims[-1] if self.pixels else 0)
 
     @classmethod
     def for_foundation(cls, fcfg, **kw) -> "HumanDecoderConfig":
@@ -117,6 +160,45 @@ class HumanGaussianDecoder(nn.Module):
         self.head = nn.Sequential(nn.Linear(d, cfg.mlp_hidden), nn.GELU(),
                                   nn.Linear(cfg.mlp_hidden, raw_channels(cfg.sh_degree)))
         self.adapter = GaussianAdapter(cfg.sh_degree, cfg.ranges)
+        if cfg.pixels:
+            layers: list[nn.Module] = []
+            c = 3
+            for w in cfg.cnn_dims:
+                layers += [nn.Conv2d(c, w, 3, padding=1), nn.GELU()]
+                c = w
+            self.image_encoder = nn.Sequential(*layers)
+            # the A - 1 remembered values (colour, features) and how well they are known
+            self.pixel_embed = nn.Linear(cfg.appearance_channels, d)
+
+    def initial_appearance(self, k: int, vertices: int, device=None
+                           ) -> Float[Tensor, "k V A"]:
+        """``(k, V, A)`` appearance memories of new tracks (nothing seen yet)."""
+        return empty_appearance(k, vertices, self.cfg.appearance_channels - 4, device=device)
+
+    def observe(self, image: Float[Tensor, "1 3 H W"], uv: Float[Tensor, "K V 2"],
+                visible: Float[Tensor, "K V"], previous: Float[Tensor, "K V A"] | None
+                ) -> Float[Tensor, "K V A"]:
+        """Fold what this frame shows of K people into their appearance memories.
+
+        Args:
+            image: ``(1, 3, H, W)`` the frame in [0, 1].
+            uv: ``(K, V, 2)`` where their vertices project (pixel centres at ``+0.5``).
+            visible: ``(K, V)`` in [0, 1], 1 where the camera sees the vertex.
+            previous: ``(K, V, A)`` their memories so far (None: new tracks).
+
+        Returns:
+            ``(K, V, A)`` the updated memories (differentiable in the image encoder).
+        """
+        if not self.cfg.pixels:
+            raise RuntimeError("this Human Gaussian Decoder has no pixel branch (pixels=False)")
+        K, V = uv.shape[:2]
+        if previous is None:
+            previous = self.initial_appearance(K, V, device=uv.device)
+        img = image.to(self.pixel_embed.weight)
+        feats = torch.cat((img, self.image_encoder(img)), dim=1)
+        samples = sample_at(feats, uv)
+        return update_appearance(previous.to(samples), samples, visible.to(samples),
+                                 self.cfg.appearance_cap)
 
     def initial_memory(self, k: int) -> Float[Tensor, "k D"]:
         """``(k, dim)`` memory tokens of new tracks (the learned initial token)."""
@@ -124,7 +206,8 @@ class HumanGaussianDecoder(nn.Module):
 
     def forward(self, image_tokens: Float[Tensor, "1 P C"], human_tokens: Float[Tensor, "K C_h"],
                 canonical_vertices: Float[Tensor, "K V 3"],
-                memory: Float[Tensor, "K D"]) -> HumanDecoderOutput:
+                memory: Float[Tensor, "K D"],
+                appearance: Float[Tensor, "K V A"] | None = None) -> HumanDecoderOutput:
         """Decode K people of one frame.
 
         Args:
@@ -132,6 +215,8 @@ class HumanGaussianDecoder(nn.Module):
             human_tokens: ``(K, human_dim)`` H'_t of each person.
             canonical_vertices: ``(K, V, 3)`` A-pose vertices of each person's shape (metres).
             memory: ``(K, dim)`` each person's memory token.
+            appearance: ``(K, V, A)`` their appearance memories with this frame folded in
+                (:meth:`observe`); needed with the pixel branch, ignored without it.
         """
         K = human_tokens.shape[0]
         if canonical_vertices.ndim != 3 or canonical_vertices.shape[0] != K:
@@ -146,6 +231,15 @@ class HumanGaussianDecoder(nn.Module):
         h = self.human_proj(human_tokens)[:, None]
         verts = self.vertex_embed(fourier_encode(canonical_vertices, self.cfg.fourier_bands))
         c = self.cfg
+        base = None
+        if c.pixels:
+            A = c.appearance_channels
+            if appearance is None or appearance.shape != (K, V, A):
+                got = None if appearance is None else tuple(appearance.shape)
+                raise ValueError(f"the pixel branch needs appearance ({K}, {V}, {A}) "
+                                 f"(HumanGaussianDecoder.observe), got {got}")
+            base, known = appearance_base(appearance.to(verts))
+            verts = verts + self.pixel_embed(torch.cat((base, known[..., None]), dim=-1))
         parts = [h, verts] + ([memory[:, None]] if c.memory else [])
         x = torch.cat(parts, dim=1)
         for layer in self.layers:
@@ -156,6 +250,14 @@ class HumanGaussianDecoder(nn.Module):
         x = self.norm(x)
         raw = self.head(x[:, 1:1 + V])
         op, q, s, sh = self.adapter(raw, c.base_scale)
+        if base is not None:
+            # the colour is a residual on the remembered one, damped where the camera saw
+            # the vertex (weight w, one full sighting is 1): the decoder fills what was not
+            # seen and keeps what was
+            seen = appearance[..., 0].clamp(0, 1).to(sh)
+            gate = 1 - seen * c.residual_damping
+            dc = gate[..., None] * sh[..., 0, :] + rgb_to_sh(base[..., :3].to(sh))
+            sh = torch.cat((dc[..., None, :], sh[..., 1:, :]), dim=-2)
         out = [Gaussians(means=canonical_vertices[k], quats=q[k], scales=s[k], opacities=op[k],
                          sh=sh[k]) for k in range(K)]
         return HumanDecoderOutput(out, x[:, -1] if c.memory else memory)

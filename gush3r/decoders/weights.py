@@ -26,7 +26,8 @@ __all__ = ["DECODERS_FORMAT", "config_from_dict", "config_to_dict", "load_decode
            "save_decoders", "shipped_decoders_path"]
 
 DECODERS_FORMAT = "gush3r-decoders"
-DECODERS_VERSION = 1
+#: 2: the Human Gaussian Decoder's pixel branch (version-1 files are read without it)
+DECODERS_VERSION = 2
 
 
 def shipped_decoders_path(name: str) -> Path:
@@ -74,8 +75,10 @@ def load_decoders(path: str | os.PathLike, device: str | torch.device = "cpu"
     try:
         scfg = config_from_dict(SceneDecoderConfig, json.loads(meta["scene_config"]),
                                 where=f"{p} (scene_config)")
-        hcfg = config_from_dict(HumanDecoderConfig, json.loads(meta["human_config"]),
-                                where=f"{p} (human_config)")
+        hjson = json.loads(meta["human_config"])
+        if int(meta.get("version", 0)) < 2:
+            hjson.setdefault("pixels", False)  # written before the pixel branch
+        hcfg = config_from_dict(HumanDecoderConfig, hjson, where=f"{p} (human_config)")
     except (KeyError, json.JSONDecodeError, TypeError) as exc:
         raise ValueError(f"{p}: unreadable decoder settings ({exc})") from None
     scene, human = SceneGaussianDecoder(scfg), HumanGaussianDecoder(hcfg)
