@@ -204,6 +204,11 @@ def test_a_killed_stream_leaves_a_loadable_result_that_resumes(tiny, synth, tmp_
     again = StreamingReconstructor.resume(out, OraclePrior(seq, tiny, body), sd, hd,
                                           body_model=body, save_every=3)
     assert len(again.reconstruction) == 5
+    # the appearance memories come back with their tracks
+    assert rec.tracker.tracks and set(again.tracker.tracks) == set(rec.tracker.tracks)
+    for tid, t in rec.tracker.tracks.items():
+        assert t.appearance is not None and t.appearance[:, 0].max() > 0
+        assert torch.equal(again.tracker.tracks[tid].appearance, t.appearance)
     again.run(range(8))
     done = Reconstruction.load(out, body_model=body)
     assert len(done) == 8 and done.complete

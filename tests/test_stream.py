@@ -78,7 +78,8 @@ def test_scene_decoder_shapes_and_scale_footprint(tiny):
 
 def test_human_decoder_outputs_and_memory():
     torch.manual_seed(0)
-    cfg = HumanDecoderConfig(token_dim=32, human_dim=24, dim=32, depth=2, heads=4)
+    cfg = HumanDecoderConfig(token_dim=32, human_dim=24, dim=32, depth=2, heads=4,
+                             pixels=False)  # the token path (the pixel branch: test_appearance)
     dec = HumanGaussianDecoder(cfg)
     verts = torch.randn(2, 50, 3)
     out = dec(torch.randn(1, 12, 32), torch.randn(2, 24), verts, dec.initial_memory(2))
@@ -289,6 +290,11 @@ def test_reconstructor_end_to_end(tiny, synth_seq, tmp_path):
     for k, tid in enumerate(r.track_ids):
         g = r.humans[tid]
         assert g.num == body.num_vertices
+        # each track remembers what the camera saw of it (float16, one row per vertex)
+        app = rec.tracker.tracks[tid].appearance
+        assert app.dtype == torch.float16
+        assert app.shape == (body.num_vertices, rec.human_decoder.cfg.appearance_channels)
+        assert 0.05 < float((app[:, 0] > 0).float().mean()) < 0.95  # one side, not all
         # human Gaussian means are the skinned (posed) vertices
         torch.testing.assert_close(g.means, r.prior.humans.vertices[k], atol=2e-4, rtol=0)
     # pixels on people were not merged into the scene
@@ -440,3 +446,22 @@ def test_far_points_are_dropped_not_fatal(tiny):
     prior.pts_world[0, 0, 0] = torch.tensor([1e6, 0.0, 0.0])
     keep = rec.decoder.scene_keep(prior, None)
     assert not keep[0, 0] and keep.sum() > 0
+
+
+def test_vertices_off_the_human_mask_are_not_remembered(tiny, synth_seq):
+    """The pixel branch counts a seen vertex by the prior's human mask at its pixel: with an
+    empty mask nothing is remembered (the person's colours fall back to grey), with the
+    oracle's exact mask about the side the camera sees."""
+    from dataclasses import replace
+
+    seq, body = synth_seq
+    rec = _reconstructor(tiny, seq, body)
+    pf, _ = rec.prior.step(0, rec.prior.init_state())
+    assert len(pf.humans)
+    with torch.no_grad():
+        d = rec.decoder(pf)
+        empty = rec.decoder(replace(pf, human_mask=torch.zeros_like(pf.human_mask)))
+    assert d.visible.shape == (len(pf.humans), body.num_vertices)
+    assert float(d.appearance[..., 0].max()) > 0.5
+    assert float(empty.appearance[..., 0].max()) == 0.0
+    assert (d.appearance[..., 0] > 0).sum() <= d.visible.sum()

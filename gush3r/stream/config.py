@@ -20,7 +20,10 @@ class ReconstructorConfig:
             for Human3R).
         human_mask_threshold: drop scene pixels whose human-mask probability is above this.
         human_vertex_margin: also drop pixels within this many pixels of a projected body
-            vertex (0: off).
+            vertex at that vertex's depth (0: off; a body pixel the mask missed).
+        human_vertex_depth_tolerance: how near (relative to the vertex's depth) a pixel's
+            depth must be to count as the body's (``inf``: every pixel of the margin, the
+            rule of earlier versions, which also dropped the background around people).
         voxel_size: metres.
         tracker: identity matching settings.
         retire_after: with an output folder, a track unseen for this many frames has its
@@ -33,13 +36,17 @@ class ReconstructorConfig:
     conf_threshold: float = 1.5
     human_mask_threshold: float = 0.5
     human_vertex_margin: int = 2
-    voxel_size: float = 0.02
+    human_vertex_depth_tolerance: float = 0.1
+    voxel_size: float = 0.01
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
     retire_after: int = 30
     precision: str = "fp32"
 
     def __post_init__(self) -> None:
         check_precision(self.precision)
+        if not self.human_vertex_depth_tolerance > 0:
+            raise ValueError(f"human_vertex_depth_tolerance must be > 0, got "
+                             f"{self.human_vertex_depth_tolerance}")
         if self.retire_after < 0:
             raise ValueError(f"retire_after must be >= 0, got {self.retire_after}")
 

@@ -33,6 +33,12 @@ from gush3r.body.skinning import pose_gaussians
 from gush3r.camera import Camera
 from gush3r.decoders.human import HumanGaussianDecoder
 from gush3r.decoders.scene import PixelGaussians, SceneGaussianDecoder
+from gush3r.decoders.visibility import (
+    body_margin,
+    sample_at,
+    vertex_normals,
+    vertex_visibility,
+)
 from gush3r.foundation.prior import PriorFrame
 from gush3r.gaussians import Gaussians
 from gush3r.precision import autocast
@@ -66,6 +72,9 @@ class DecodedFrame:
         memory: ``(K, D)`` their new memory tokens.
         body: their camera-frame body parameters (batch K; None when K = 0).
         camera: the frame's camera (intrinsics and pose from the prior, float64).
+        appearance: ``(K, V, A)`` their appearance memories with this frame folded in (None
+            without the Human Gaussian Decoder's pixel branch or people).
+        visible: ``(K, V)`` bool, the vertices the camera saw this frame (None likewise).
     """
 
     pixels: PixelGaussians | None
@@ -74,6 +83,8 @@ class DecodedFrame:
     memory: Tensor
     body: BodyParams | None
     camera: Camera
+    appearance: Tensor | None = None
+    visible: Tensor | None = None
 
     @property
     def humans(self) -> list[Gaussians]:
@@ -136,7 +147,8 @@ class FrameDecoder(nn.Module):
 
     def forward(self, prior_frame: PriorFrame, memory: Tensor | None = None, *,
                 scene: bool = True, humans: bool = True,
-                body: BodyParams | None = None) -> DecodedFrame:
+                body: BodyParams | None = None,
+                appearance: Tensor | None = None) -> DecodedFrame:
         """Decode one prior frame (nothing is stored; the prior's tensors are inputs).
 
         Args:
@@ -147,6 +159,8 @@ class FrameDecoder(nn.Module):
                 skips the other: its outputs are then None, and an empty list of people).
             body: the people's body parameters if the caller has them already
                 (:meth:`body`'s; the stream computes them once for its tracker too).
+            appearance: ``(K, V, A)`` their appearance memories so far (None: nothing seen
+                yet, new tracks); used by the Human Gaussian Decoder's pixel branch.
         """
         camera = prior_camera(prior_frame)
         region = autocast(self.config.precision, prior_frame.image.device)
@@ -161,11 +175,45 @@ class FrameDecoder(nn.Module):
             return DecodedFrame(pixels, keep, [], memory, None, camera)
         if body is None:
             body = self.body(prior_frame)
-        canon = self._body_model().canonical(body.shape, body.expression).vertices
+        bm = self._body_model()
+        canon = bm.canonical(body.shape, body.expression).vertices
+        hd = self.human_decoder
+        visible = None
+        if hd.cfg.pixels:
+            uv, visible = self.vertex_pixels(prior_frame, body, camera)
+            weight = visible.float()
+            if hd.cfg.visibility_mask:  # a vertex off the person's pixels counts for less
+                mask = prior_frame.human_mask[None].float().to(uv.device)
+                weight = weight * sample_at(mask, uv)[..., 0].clamp(0, 1)
+            appearance = hd.observe(prior_frame.image, uv, weight, appearance)
         with region:
-            out = self.human_decoder(prior_frame.image_tokens, h.tokens, canon.to(memory),
-                                     memory)
-        return DecodedFrame(pixels, keep, out.gaussians, out.memory.float(), body, camera)
+            out = hd(prior_frame.image_tokens, h.tokens, canon.to(memory), memory, appearance)
+        return DecodedFrame(pixels, keep, out.gaussians, out.memory.float(), body, camera,
+                            appearance if hd.cfg.pixels else None, visible)
+
+    def camera_vertices(self, prior_frame: PriorFrame, body: BodyParams) -> Tensor:
+        """``(K, V, 3)`` the people's posed vertices in the camera frame (float32): the
+        prior's world vertices moved by its camera, or posed from ``body``."""
+        verts = prior_frame.humans.vertices
+        if verts is None:
+            return self._body_model()(body).vertices.float()
+        w2c = torch.linalg.inv(prior_frame.c2w[0].double())
+        return (verts.double() @ w2c[:3, :3].T + w2c[:3, 3]).float()
+
+    def vertex_pixels(self, prior_frame: PriorFrame, body: BodyParams,
+                      camera: Camera | None = None) -> tuple[Tensor, Tensor]:
+        """Where the people's vertices project, ``uv (K, V, 2)``, and which the camera sees,
+        ``(K, V)`` bool (:func:`~gush3r.decoders.visibility.vertex_visibility` with the
+        Human Gaussian Decoder's tolerance, and the body model's faces for the facing
+        test)."""
+        cfg = self.human_decoder.cfg
+        pts = self.camera_vertices(prior_frame, body)
+        faces = getattr(self.body_model, "faces", None)
+        normals = vertex_normals(pts, faces) if faces is not None else None
+        K = prior_frame.K[0].float().to(pts.device)
+        return vertex_visibility(pts, K, prior_frame.size, normals=normals,
+                                 tolerance=cfg.visibility_tolerance,
+                                 window=cfg.visibility_window)
 
     def _body_model(self) -> BodyModel:
         if self.body_model is None:
@@ -191,9 +239,13 @@ class FrameDecoder(nn.Module):
     def scene_keep(self, prior_frame: PriorFrame, camera: Camera | None = None) -> Tensor:
         """``(H, W)`` bool: the pixels whose Gaussians go to the scene: world confidence at
         least ``conf_threshold``, human-mask probability at most ``human_mask_threshold``,
-        farther than ``human_vertex_margin`` pixels from every projected body vertex, and a
-        finite point the voxel keys can address. ``camera``: the frame's (default: built
-        from the prior frame)."""
+        not a body pixel the mask missed, and a finite point the voxel keys can address.
+        ``camera``: the frame's (default: built from the prior frame).
+
+        A body pixel the mask missed: within ``human_vertex_margin`` pixels of a projected
+        body vertex and at that vertex's depth (the nearest vertex around the pixel), within
+        ``human_vertex_depth_tolerance`` of it (relative); pixels nearer (an occluder) or
+        farther (the background beside a person) stay in the scene."""
         c = self.config
         keep = prior_frame.conf_world[0] >= c.conf_threshold
         keep &= prior_frame.human_mask[0] <= c.human_mask_threshold
@@ -203,17 +255,12 @@ class FrameDecoder(nn.Module):
                                                * c.voxel_size)
         verts = prior_frame.humans.vertices
         if c.human_vertex_margin > 0 and verts is not None and len(prior_frame.humans):
-            H, W = prior_frame.size
             if camera is None:
                 camera = prior_camera(prior_frame)
             if camera.K.device != verts.device:
                 camera = camera.to(verts.device)
             uv, z = camera.project(verts.reshape(-1, 3).double())
-            ok = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
-            occ = torch.zeros(1, 1, H, W, device=keep.device)
-            u = uv[ok].floor().long()
-            occ[0, 0, u[:, 1], u[:, 0]] = 1.0
-            r = c.human_vertex_margin
-            occ = torch.nn.functional.max_pool2d(occ, 2 * r + 1, stride=1, padding=r)
-            keep &= occ[0, 0].to(keep.device) == 0
+            depth = prior_frame.pts_self[0, ..., 2].to(uv)
+            keep &= ~body_margin(uv, z, depth, c.human_vertex_margin,
+                                 c.human_vertex_depth_tolerance).to(keep.device)
         return keep

@@ -71,8 +71,9 @@ class ModelSpec:
         seed: seeds torch's random generator at the start of the load, and again just
             before fresh decoders are made (the same seed gives the same decoders whatever
             the prior).
-        memory, cross_attention: fresh Human Gaussian Decoders' memory token and image
-            cross-attention (False: the ablations of Table 4).
+        memory, cross_attention, pixels: fresh Human Gaussian Decoders' memory token, image
+            cross-attention and pixel branch (False: the ablations of Table 4, and of the
+            pixel branch).
         conf_threshold: the reconstructor's confidence threshold, overriding the decoders
             file's (None: the file's, or the default).
     """
@@ -89,6 +90,7 @@ class ModelSpec:
     seed: int = 0
     memory: bool = True
     cross_attention: bool = True
+    pixels: bool = True
     conf_threshold: float | None = None
 
     def __post_init__(self) -> None:
@@ -266,7 +268,8 @@ def load_model(spec: ModelSpec | None = None, *, body_model: BodyModel | None = 
         torch.manual_seed(spec.seed)
         sd = SceneGaussianDecoder(SceneDecoderConfig.for_foundation(prior.cfg))
         hd = HumanGaussianDecoder(HumanDecoderConfig.for_foundation(
-            prior.cfg, memory=spec.memory, cross_attention=spec.cross_attention))
+            prior.cfg, memory=spec.memory, cross_attention=spec.cross_attention,
+            pixels=spec.pixels))
         sd, hd = sd.to(spec.device).eval(), hd.to(spec.device).eval()
         label += ", random decoders"
     config = replace(config, precision=spec.precision)

@@ -288,7 +288,7 @@ class StreamingReconstructor:
         rec.scene_map.merge(new.detach(), prior.conf_world[0][decoded.keep])
         humans = []
         if track_ids:
-            self.tracker.update_memory(track_ids, decoded.memory)
+            self.tracker.update_memory(track_ids, decoded.memory, decoded.appearance)
             for k, tid in enumerate(track_ids):
                 rec.set_track(tid, decoded.canonical[k], decoded.memory[k], t)
                 humans.append(FrameHuman(tid, decoded.body.select(k).detach()))
@@ -313,6 +313,13 @@ class StreamingReconstructor:
         return {h.track_id: pose_gaussians(self.body_model, canon[h.track_id], h.body, c2w)
                 for h in humans}
 
+    def _appearance(self, ids: list[int]) -> Tensor | None:
+        """The tracks' appearance memories for the decoder's pixel branch (None: none yet)."""
+        cfg = self.human_decoder.cfg
+        if not ids or not cfg.pixels or self.body_model is None:
+            return None
+        return self.tracker.appearance(ids, self.body_model.num_vertices, cfg.appearance_channels)
+
     @torch.no_grad()
     def step(self, frame) -> FrameResult:
         """Process the next frame (whatever the prior's ``step`` takes); saves into ``out``
@@ -330,7 +337,9 @@ class StreamingReconstructor:
             body = self.decoder.body(prior) if len(prior.humans) else None
             ids = self.track(prior, t, body)
             memory = self.tracker.memory(ids) if ids else None
-            result = self.accumulate(prior, self.decoder(prior, memory, body=body), ids)
+            appearance = self._appearance(ids)
+            result = self.accumulate(prior, self.decoder(prior, memory, body=body,
+                                                         appearance=appearance), ids)
         except BaseException:
             self.reconstruction.restore(snapshot)
             self.tracker = tracker

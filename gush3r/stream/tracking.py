@@ -85,7 +85,10 @@ class TrackerConfig:
 
 @dataclass
 class Track:
-    """One person: id, memory token ``(D,)``, last body summary and when last seen."""
+    """One person: id, memory token ``(D,)``, last body summary and when last seen, and the
+    appearance memory ``(V, A)`` of the Human Gaussian Decoder's pixel branch (None until
+    the decoder has seen them, or without the pixel branch; float16, a fixed size per
+    person: :mod:`gush3r.decoders.appearance`)."""
 
     id: int
     memory: Tensor
@@ -94,6 +97,7 @@ class Track:
     rotation: Tensor
     shape: Tensor
     prior_id: int | None = None
+    appearance: Tensor | None = None
 
 
 @dataclass
@@ -185,9 +189,26 @@ class Tracker:
         """``(len(ids), D)`` memory tokens of tracks."""
         return torch.stack([self.tracks[i].memory for i in ids])
 
-    def update_memory(self, ids: list[int], memory: Tensor) -> None:
-        for i, m in zip(ids, memory, strict=True):
+    def appearance(self, ids: list[int], vertices: int, channels: int) -> Tensor | None:
+        """``(len(ids), V, A)`` float32 appearance memories of tracks (zeros, nothing seen,
+        for a track without one); None when no track has one."""
+        mems = [getattr(self.tracks[i], "appearance", None) for i in ids]
+        if all(m is None for m in mems):
+            return None
+        like = next(m for m in mems if m is not None)
+        return torch.stack([m.float() if m is not None and m.shape == (vertices, channels)
+                            else like.new_zeros(vertices, channels, dtype=torch.float32)
+                            for m in mems])
+
+    def update_memory(self, ids: list[int], memory: Tensor,
+                      appearance: Tensor | None = None) -> None:
+        """Store the tracks' new memory tokens ``(len(ids), D)`` and appearance memories
+        ``(len(ids), V, A)`` (kept in float16: weights up to the cap and colours in [0, 1]
+        lose nothing that shows)."""
+        for k, (i, m) in enumerate(zip(ids, memory, strict=True)):
             self.tracks[i].memory = m.detach().clone()
+            if appearance is not None:
+                self.tracks[i].appearance = appearance[k].detach().to(torch.float16).clone()
 
     def _expire(self, frame: int) -> None:
         limit = self.config.max_missing
