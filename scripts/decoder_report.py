@@ -5,9 +5,11 @@
 held-out view PSNR (train, smoothed; validation points).
 
 ``nvs``: the [eval] novel-view protocol (``gush3r.eval.nvs.nvs``) on test sequences for
-rows ``LABEL=DECODERS[:oracle][:VIEWS]`` (a decoders file from ``gush3r train export``; the
-shipped tiny prior, or the oracle prior over the ground truth; input views per window), written
-to ``--out`` as JSON and markdown (input-view and held-out-view tables).
+rows ``LABEL=DECODERS[:oracle][:VIEWS][:NAME=VALUE,...]`` (a decoders file from ``gush3r
+train export``; the shipped tiny prior, or the oracle prior over the ground truth; input views
+per window; reconstructor settings overriding the file's, e.g. ``voxel_size=0.02`` or
+``human_vertex_depth_tolerance=inf``), written to ``--out`` as JSON and markdown (input-view
+and held-out-view tables, and the mean number of scene Gaussians per window).
 
     python scripts/decoder_report.py curves --runs runs/scene runs/human --out runs/report
     python scripts/decoder_report.py nvs --test data/test --limit 10 --out runs/report/nvs \\
@@ -78,16 +80,23 @@ def curves(runs: list[Path], every: int, out: Path) -> str:
     return "\n\n".join(text)
 
 
-def _row(spec: str) -> tuple[str, str, bool, int]:
+def _row(spec: str) -> tuple[str, str, bool, int, dict[str, float]]:
     label, _, rest = spec.partition("=")
     parts = rest.split(":")
     path = parts[0]
     oracle = len(parts) > 1 and parts[1] == "oracle"
-    views = int(parts[2]) if len(parts) > 2 else 4
-    return label, path, oracle, views
+    views = int(parts[2]) if len(parts) > 2 and parts[2] else 4
+    settings = {}
+    if len(parts) > 3 and parts[3]:
+        for item in parts[3].split(","):
+            name, _, value = item.partition("=")
+            settings[name] = float(value)
+    return label, path, oracle, views, settings
 
 
 def nvs_rows(specs: list[str], test: Path, limit: int | None, out: Path) -> dict:
+    from dataclasses import replace
+
     import torch
 
     from gush3r.data.open import open_dataset
@@ -100,20 +109,28 @@ def nvs_rows(specs: list[str], test: Path, limit: int | None, out: Path) -> dict
     lp = LPIPS("alex")
     rows = []
     for spec in specs:
-        label, path, oracle, views = _row(spec)
+        label, path, oracle, views, settings = _row(spec)
         t0 = time.perf_counter()
         m = load_model(oracle=oracle, decoders=path)
         m.name = label
+        if settings:
+            m.config = replace(m.config, **{k: (int(v) if isinstance(getattr(m.config, k), int)
+                                                else v) for k, v in settings.items()})
         with torch.no_grad():
             r = nvs(m, seqs, NVSConfig(views=views), lpips=lp)
         r["seconds"] = time.perf_counter() - t0
         r["views"] = views
+        r["settings_override"] = settings
+        r["scene_gaussians"] = sum(w["scene_gaussians"] for w in r["windows"]) / len(r["windows"])
         r.pop("windows")
         rows.append(r)
         print(f"{label}: input PSNR {r['input']['full']['psnr']:.2f}, held-out "
-              f"{r['target']['full']['psnr']:.2f} ({r['seconds']:.0f} s)", flush=True)
+              f"{r['target']['full']['psnr']:.2f}, {r['scene_gaussians']:.0f} scene Gaussians "
+              f"({r['seconds']:.0f} s)", flush=True)
+    sizes = "\n".join(f"| {r['model']} | {r['scene_gaussians']:.0f} |" for r in rows)
     md = ("### Input views\n\n" + nvs_table(rows, "input") + "\n\n### Held-out views\n\n"
-          + nvs_table(rows, "target") + "\n")
+          + nvs_table(rows, "target") + "\n\n### Scene Gaussians per window\n\n"
+          "| Method | Gaussians |\n|---|---|\n" + sizes + "\n")
     out.parent.mkdir(parents=True, exist_ok=True)
     out.with_suffix(".json").write_text(json.dumps({"sequences": [str(s.path) for s in seqs],
                                                     "rows": rows}, indent=1, default=float))

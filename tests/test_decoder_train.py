@@ -180,7 +180,64 @@ def test_human_task_trains_the_human_decoder_with_its_memory(seq_dir, body):
     loss.backward()
     hd = task.human_decoder
     assert hd.memory_init.grad is not None and hd.memory_init.grad.abs().sum() > 0
+    assert hd.image_encoder[0].weight.grad.abs().sum() > 0  # the pixel branch trains
     assert all(p.grad is None for p in task.scene_decoder.parameters())
+
+
+def test_the_second_input_remembers_what_the_first_saw(seq_dir, body):
+    """The task hands each person's appearance memory from one input to the next, as the
+    stream's tracker does: the second input's memory has the first's sightings in it."""
+    em = _model(body, oracle=True)
+    task = DecoderTask(em, DecoderTaskConfig(decoder="human"))
+    sample = _sample(seq_dir, "a", [0, 4], [2])
+    frames = task.stream_clip(sample)
+    seen = []
+    orig = task.decoder.forward
+
+    def spy(*a, **kw):
+        d = orig(*a, **kw)
+        seen.append((kw.get("appearance"), d.appearance))
+        return d
+
+    task.decoder.forward = spy
+    task.human_clip(sample, frames)
+    (first_in, first_out), (second_in, second_out) = seen
+    assert first_in is None and second_in is not None
+    torch.testing.assert_close(second_in, first_out)
+    assert (second_out[..., 0] >= first_out[..., 0]).all()
+
+
+def test_the_scene_loss_renders_the_merged_map(seq_dir, body):
+    from gush3r.stream.scene_map import SceneMap, SceneMapConfig
+    from gush3r.train.decoder_task import merged_scene
+
+    g = torch.Generator().manual_seed(9)
+    n = 400
+    means = (torch.rand(n, 3, generator=g, dtype=torch.float64) * 0.1).requires_grad_()
+    sh = torch.randn(n, 4, 3, generator=g, dtype=torch.float64).requires_grad_()
+    from gush3r.gaussians import Gaussians
+
+    gs = Gaussians(means=means, quats=torch.randn(n, 4, generator=g, dtype=torch.float64),
+                   scales=torch.rand(n, 3, generator=g, dtype=torch.float64) + 0.01,
+                   opacities=torch.rand(n, generator=g, dtype=torch.float64), sh=sh)
+    conf = torch.rand(n, generator=g, dtype=torch.float64) + 0.5
+    got = merged_scene(gs, conf, 0.02, 1)
+    m = SceneMap(SceneMapConfig(0.02), 1, dtype=torch.float64)
+    m.merge(gs.detach(), conf)
+    want = m.gaussians()
+    assert got.num == want.num < n
+    torch.testing.assert_close(got.sh, want.sh)
+    torch.testing.assert_close(got.means, want.means)
+    got.sh.sum().backward()  # each Gaussian's share of its voxel's average
+    assert sh.grad.abs().min() > 0
+    em = _model(body, oracle=False, image_size=96)
+    a = DecoderTask(em, DecoderTaskConfig(decoder="scene"))
+    b = DecoderTask(em, DecoderTaskConfig(decoder="scene", merge=False))
+    sample = _sample(seq_dir, "b", [0, 4], [2])
+    frames = a.stream_clip(sample)
+    la, lga, _ = a.scene_clip(sample, frames)
+    lb, lgb, _ = b.scene_clip(sample, frames)
+    assert lga["gaussians"] < lgb["gaussians"]
 
 
 def test_overfitting_one_clip_passes_30_db_on_the_input_view(seq_dir, body):
@@ -234,21 +291,28 @@ def test_human_decoder_ablation_switches():
     K, V, P, C = 2, 30, 12, 32
     img, hum = torch.randn(1, P, C), torch.randn(K, C)
     verts, mem = torch.randn(K, V, 3) * 0.5, torch.randn(K, 64)
-    full = HumanGaussianDecoder(HumanDecoderConfig(token_dim=C, human_dim=C))
+    full = HumanGaussianDecoder(HumanDecoderConfig(token_dim=C, human_dim=C, pixels=False))
     out = full(img, hum, verts, mem)
     assert not torch.equal(out.memory, mem)
-    no_mem = HumanGaussianDecoder(HumanDecoderConfig(token_dim=C, human_dim=C, memory=False))
+    no_mem = HumanGaussianDecoder(HumanDecoderConfig(token_dim=C, human_dim=C, memory=False,
+                                                     pixels=False))
     a = no_mem(img, hum, verts, mem)
     b = no_mem(img, hum, verts, torch.randn(K, 64))
     assert torch.equal(a.memory, mem)
     assert torch.equal(a.gaussians[0].sh, b.gaussians[0].sh)  # the memory is not read
     no_x = HumanGaussianDecoder(HumanDecoderConfig(token_dim=C, human_dim=C,
-                                                   cross_attention=False))
+                                                   cross_attention=False, pixels=False))
     a = no_x(img, hum, verts, mem)
     b = no_x(torch.randn(1, P, C), hum, verts, mem)
     assert torch.equal(a.gaussians[1].opacities, b.gaussians[1].opacities)
     c = full(torch.randn(1, P, C), hum, verts, mem)
     assert not torch.equal(out.gaussians[1].opacities, c.gaussians[1].opacities)
+    # the pixel branch: another image under the vertices gives other colours
+    pix = HumanGaussianDecoder(HumanDecoderConfig(token_dim=C, human_dim=C))
+    uv, seen = torch.rand(K, V, 2) * 8, torch.ones(K, V)
+    a = pix(img, hum, verts, mem, pix.observe(torch.rand(1, 3, 8, 8), uv, seen, None))
+    b = pix(img, hum, verts, mem, pix.observe(torch.rand(1, 3, 8, 8), uv, seen, None))
+    assert not torch.allclose(a.gaussians[0].sh, b.gaussians[0].sh)
 
 
 def test_decoders_file_round_trip(tmp_path):
@@ -273,6 +337,30 @@ def test_decoders_file_round_trip(tmp_path):
         load_decoders(tmp_path / "bad.safetensors")
     with pytest.raises(FileNotFoundError, match="missing.safetensors"):
         load_decoders(tmp_path / "missing.safetensors")
+
+
+def test_a_version_1_decoders_file_loads_without_the_pixel_branch(tmp_path):
+    """Files written before the pixel branch (version 1, no ``pixels`` in the human
+    settings) load as the decoders they were; a current file keeps its pixel branch."""
+    from safetensors import safe_open
+    from safetensors.torch import save_file
+
+    torch.manual_seed(6)
+    sd = SceneGaussianDecoder(SceneDecoderConfig(token_dims=(32, 48, 48, 48)))
+    old = HumanGaussianDecoder(HumanDecoderConfig(token_dim=48, human_dim=48, pixels=False))
+    path = save_decoders(sd, old, tmp_path / "v2.safetensors", half=False)
+    with safe_open(str(path), framework="pt") as f:
+        meta, tensors = f.metadata(), {k: f.get_tensor(k) for k in f.keys()}
+    human = json.loads(meta["human_config"])
+    del human["pixels"]
+    meta.update(version="1", human_config=json.dumps(human))
+    save_file(tensors, str(tmp_path / "v1.safetensors"), metadata=meta)
+    _, hd1, _ = load_decoders(tmp_path / "v1.safetensors")
+    assert not hd1.cfg.pixels and not hasattr(hd1, "image_encoder")
+    now = save_decoders(sd, HumanGaussianDecoder(HumanDecoderConfig(token_dim=48, human_dim=48)),
+                        tmp_path / "now.safetensors")
+    _, hd2, _ = load_decoders(now)
+    assert hd2.cfg.pixels and hd2.image_encoder[0].weight.shape == (16, 3, 3, 3)
 
 
 # ------------------------------------------------------------------------ command line
@@ -339,3 +427,28 @@ def test_shipped_model_builds_from_the_package_and_streams(seq_dir):
         r = rec.step(seq.frame(i).rgb)
     assert r.new_scene_gaussians > 0 and len(rec.scene_gaussians()) > 0
     assert shipped_decoders_path("tiny").stat().st_size < 8e6
+
+
+def test_the_warm_start_file_keeps_the_scene_weights_under_the_current_settings(tmp_path):
+    import importlib.util
+    from pathlib import Path
+
+    from gush3r.decoders.adapter import GaussianRanges
+
+    spec = importlib.util.spec_from_file_location(
+        "decoder_warm_start", Path(__file__).parents[1] / "scripts" / "decoder_warm_start.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    torch.manual_seed(7)
+    old_ranges = GaussianRanges(0.5, 3.0, opacity_bias=2.0, scale_init=0.15)
+    sd = SceneGaussianDecoder(SceneDecoderConfig(token_dims=(32, 48, 48, 48), ranges=old_ranges))
+    hd = HumanGaussianDecoder(HumanDecoderConfig(token_dim=48, human_dim=48, pixels=False))
+    src = save_decoders(sd, hd, tmp_path / "before.safetensors", half=False)
+    out = mod.warm_start(src, tmp_path / "warm.safetensors", human={"memory": False})
+    sd2, hd2, meta = load_decoders(out)
+    assert sd2.cfg.ranges == SceneDecoderConfig(token_dims=(32, 48, 48, 48)).ranges != old_ranges
+    for k, v in sd.state_dict().items():
+        assert torch.equal(sd2.state_dict()[k], v)
+    assert hd2.cfg.pixels and not hd2.cfg.memory
+    assert not hd2.head[-1].weight.any() and not hd2.head[-1].bias.any()
+    assert meta["info"]["warm_start"]["from"] == "before.safetensors"

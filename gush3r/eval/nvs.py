@@ -307,6 +307,7 @@ def nvs_window(model: Gush3rModel, seq, start: int, length: int, cfg: NVSConfig,
         rows["input" if f in inputs else "target"].append(row)
     return {"sequence": str(seq.path), "window": [start, length], "inputs": inputs,
             "scale": s, "tracks": len(rec.reconstruction.tracks),
+            "scene_gaussians": scene.num,
             "matched_people": len(track_of_slot),
             "stream_fps": len(inputs) / stream_s if stream_s > 0 else math.inf,
             "input": _mean_scores(rows["input"]), "target": _mean_scores(rows["target"]),

@@ -171,7 +171,9 @@ def export_decoders(runs: list[str | Path], dst: str | Path, *, half: bool = Tru
                if k.startswith("scene_decoder." if which == "scene" else "human_decoder.")}
         if which == "human":
             hc = replace(human.cfg, memory=bool(task.get("memory", True)),
-                         cross_attention=bool(task.get("cross_attention", True)))
+                         cross_attention=bool(task.get("cross_attention", True)),
+                         # a run of earlier versions trained no pixel branch
+                         pixels=bool(task.get("pixels", False)))
             human = mod = HumanGaussianDecoder(hc)
         mod.load_state_dict(own)
         info[which] = {k: v for k, v in task.items() if k != "__class__"}

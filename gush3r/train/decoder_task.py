@@ -7,19 +7,21 @@ are rendered by :func:`~gush3r.render.rasterize` and compared with the frames by
 of :mod:`~gush3r.train.decoder_losses` with :class:`~gush3r.eval.LPIPS`
 (AlexNet, the official weights):
 
-- **scene** (eq. 8): the input frames' kept Gaussians together are rendered into every frame
-  of the clip, each with the prior's camera of that frame (the Gaussians live in the prior's
-  world): ``w_mse MSE + w_lpips LPIPS + w_depth |s D - D_gt| + w_reg L_reg`` on the
-  ground-truth background pixels; ``D`` is the rendered depth where the render is opaque
+- **scene** (eq. 8): the input frames' kept Gaussians, merged in the voxel map as the stream
+  merges them (eq. 5, ``merge``), are rendered into every frame of the clip, each with the
+  prior's camera of that frame (the Gaussians live in the prior's world):
+  ``w_mse MSE + w_lpips LPIPS + w_depth |s D - D_gt| + w_reg L_reg`` on the ground-truth
+  background pixels; ``D`` is the rendered depth where the render is opaque
   (alpha > 0.5) and ``s`` brings the prior's depth to metres (the median ratio of ground-truth
   to prior depth over the clip's input frames, 1 for the oracle prior); L_reg is eq. 9 over
   the Gaussians.
 - **human** (eq. 10-11): each person of each input frame, decoded with their memory token
-  (the previous input's output for the same person; the learned initial token at first
-  sight), is posed and rendered alone, on black, into their own frame with that frame's body
-  parameters and into each held-out frame where they are seen with that frame's body
-  parameters: ``w_mse MSE + w_part L_part + w_sil BCE + w_reg L_reg`` against the frame
-  masked to that person (other people's pixels do not count); L_part is the full image plus
+  and appearance memory (the previous input's outputs for the same person; the learned
+  initial token and an empty memory at first sight), is posed and rendered alone, on black,
+  into their own frame with that frame's body parameters and into each held-out frame where
+  they are seen with that frame's body parameters:
+  ``w_mse MSE + w_part L_part + w_sil BCE + w_reg L_reg`` against the frame masked to that
+  person (other people's pixels do not count); L_part is the full image plus
   the upper-body and face crops from the projected joints (eq. 11).
 
 Held-out views are weighted by ``w_heldout``. With Human3R as the prior the body branch runs
@@ -47,6 +49,7 @@ from gush3r.gaussians import Gaussians
 from gush3r.render import rasterize
 from gush3r.stream.decode import prior_camera
 from gush3r.stream.model import DECODERS_FRESH, Gush3rModel, ModelSpec, load_model
+from gush3r.stream.scene_map import SceneMap, SceneMapConfig
 from gush3r.train.config import check_loss_weights
 from gush3r.train.decoder_losses import (
     depth_l1,
@@ -81,11 +84,15 @@ class DecoderTaskConfig:
         w_heldout: weight of the held-out views against the input views.
         depth_align: scale the prior's rendered depth to the ground truth's per clip (the
             tiny prior is not metric enough for a metre-valued L1; the oracle's scale is 1).
-        memory, cross_attention: the Human Gaussian Decoder's memory token and image
-            cross-attention (False: the ablations of Table 4).
+        memory, cross_attention, pixels: the Human Gaussian Decoder's memory token, image
+            cross-attention and pixel branch (False: the ablations of Table 4, and of the
+            pixel branch).
         conf_threshold: the reconstructor's confidence threshold for scene pixels (1.0 keeps
             every pixel of the tiny prior, whose confidences stay near 1).
         lpips_net: the LPIPS network of the losses.
+        merge: the scene loss renders the input frames' Gaussians merged in the voxel map
+            (eq. 5, the reconstructor's voxel size; gradients flow through the averages), as
+            the stream and the evaluation hold them (False: concatenated, earlier versions).
     """
 
     decoder: str = "scene"
@@ -108,8 +115,10 @@ class DecoderTaskConfig:
     depth_align: bool = True
     memory: bool = True
     cross_attention: bool = True
+    pixels: bool = True
     conf_threshold: float = 1.0
     lpips_net: str = "alex"
+    merge: bool = True
 
     def __post_init__(self) -> None:
         if self.decoder not in ("scene", "human"):
@@ -295,6 +304,10 @@ class DecoderTask(nn.Module):
         c = self.cfg
         decoded = [self.decoder(frames[i].prior, humans=False) for i in sample["inputs"]]
         scene = Gaussians.cat([d.scene() for d in decoded])
+        if c.merge:  # as the stream holds them: merged in the voxel map (eq. 5)
+            conf = torch.cat([frames[i].prior.conf_world[0][d.keep]
+                              for i, d in zip(sample["inputs"], decoded, strict=True)])
+            scene = merged_scene(scene, conf, self.decoder.config.voxel_size, self.sh_degree)
         s = self._depth_scale(frames, sample["inputs"])
         sums = {k: [] for k in SCENE_TERMS}
         total = scene.means.new_zeros(())
@@ -337,6 +350,7 @@ class DecoderTask(nn.Module):
         hd = self.human_decoder
         bm = self.model.body_model
         memory: dict[int, Tensor] = {}
+        appearance: dict[int, Tensor] = {}
         total = None
         sums = {k: 0.0 for k in HUMAN_TERMS}
         psnr = {"input": [], "heldout": []}
@@ -349,9 +363,15 @@ class DecoderTask(nn.Module):
                 continue
             init = hd.initial_memory(1)[0]
             mem = torch.stack([memory.get(s, init) for s in f.slots])
-            d = self.decoder(f.prior, mem, scene=False)
+            app = None
+            if hd.cfg.pixels and any(s in appearance for s in f.slots):
+                empty = hd.initial_appearance(1, bm.num_vertices, device=self.device)[0]
+                app = torch.stack([appearance.get(s, empty) for s in f.slots])
+            d = self.decoder(f.prior, mem, scene=False, appearance=app)
             for k, slot in enumerate(f.slots):
                 memory[slot] = d.memory[k]
+                if d.appearance is not None:
+                    appearance[slot] = d.appearance[k]
             for k, slot in enumerate(f.slots):
                 reg = scale_ratio_reg(d.canonical[k].scales, c.human_tau)
                 for v in [i] + list(sample["heldout"]):
@@ -400,6 +420,17 @@ class DecoderTask(nn.Module):
         return total / wsum, logs, renders
 
 
+def merged_scene(gaussians: Gaussians, confidence: Tensor, voxel_size: float,
+                 sh_degree: int) -> Gaussians:
+    """``gaussians`` merged as the stream's voxel map merges them (eq. 5,
+    :class:`~gush3r.stream.scene_map.SceneMap`, in the Gaussians' dtype), differentiable
+    with respect to the attributes (each voxel's centre is its most confident member's)."""
+    m = SceneMap(SceneMapConfig(voxel_size), sh_degree, device=gaussians.means.device,
+                 dtype=gaussians.means.dtype)
+    m.merge(gaussians, confidence.to(gaussians.means))
+    return m.gaussians()
+
+
 def task_model(cfg: DecoderTaskConfig, body_model: BodyModel | None = None, device: str = "cpu",
                seed: int = 0, init: str | None = None) -> Gush3rModel:
     """The model a task trains (:func:`~gush3r.stream.model.load_model`): the prior of
@@ -407,7 +438,8 @@ def task_model(cfg: DecoderTaskConfig, body_model: BodyModel | None = None, devi
     those of a decoders file ``init``), the reconstructor with ``cfg.conf_threshold``."""
     spec = replace(prior_spec(cfg.prior), decoders=DECODERS_FRESH if init is None else init,
                    device=str(device), seed=seed, memory=cfg.memory,
-                   cross_attention=cfg.cross_attention, conf_threshold=cfg.conf_threshold)
+                   cross_attention=cfg.cross_attention, pixels=cfg.pixels,
+                   conf_threshold=cfg.conf_threshold)
     model = load_model(spec, body_model=body_model)
     model.name = f"gush3r {cfg.prior}"
     return model
