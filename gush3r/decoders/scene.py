@@ -45,7 +45,7 @@ class SceneDecoderConfig:
     mlp_hidden: int = 64
     sh_degree: int = 1
     ranges: GaussianRanges = field(
-        default_factory=lambda: GaussianRanges(0.5, 3.0, opacity_bias=2.0, scale_init=0.15))
+        default_factory=lambda: GaussianRanges(0.15, 3.0, opacity_bias=3.0, scale_init=0.28))
     color_residual: bool = True
 
     @classmethod
