@@ -316,3 +316,18 @@ def test_a_seen_vertex_keeps_its_colour_and_the_decoder_colours_the_rest():
     rgb_free = sh_to_rgb(free(*args, free.initial_memory(1), app).gaussians[0].sh[:, 0])
     assert (rgb_free[:25] - sampled[:25]).abs().max() > 0.05
     torch.testing.assert_close(rgb_free[25:], rgb[25:])
+
+
+def test_both_decoders_share_the_image_encoder_layout():
+    from gush3r.decoders.scene import image_encoder
+
+    enc = image_encoder((4, 6))
+    x = torch.rand(1, 3, 9, 11)
+    assert enc(x).shape == (1, 6, 9, 11)
+    assert [type(m).__name__ for m in enc] == ["Conv2d", "GELU", "Conv2d", "GELU"]
+    ref = torch.nn.functional.gelu(enc[2](torch.nn.functional.gelu(enc[0](x))))
+    torch.testing.assert_close(enc(x), ref)
+    assert torch.equal(image_encoder(())(x), x)  # no layers: the image itself
+    dec = _decoder(cnn_dims=(4, 6))
+    assert [tuple(m.weight.shape) for m in dec.image_encoder if hasattr(m, "weight")] == \
+        [(4, 3, 3, 3), (6, 4, 3, 3)]

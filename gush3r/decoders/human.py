@@ -35,6 +35,7 @@ from torch import Tensor, nn
 
 from gush3r.decoders.adapter import GaussianAdapter, GaussianRanges, raw_channels
 from gush3r.decoders.appearance import appearance_base, empty_appearance, update_appearance
+from gush3r.decoders.scene import image_encoder
 from gush3r.decoders.visibility import sample_at
 from gush3r.gaussians import Gaussians
 from gush3r.sh import rgb_to_sh
@@ -161,12 +162,7 @@ class HumanGaussianDecoder(nn.Module):
                                   nn.Linear(cfg.mlp_hidden, raw_channels(cfg.sh_degree)))
         self.adapter = GaussianAdapter(cfg.sh_degree, cfg.ranges)
         if cfg.pixels:
-            layers: list[nn.Module] = []
-            c = 3
-            for w in cfg.cnn_dims:
-                layers += [nn.Conv2d(c, w, 3, padding=1), nn.GELU()]
-                c = w
-            self.image_encoder = nn.Sequential(*layers)
+            self.image_encoder = image_encoder(cfg.cnn_dims)
             # the A - 1 remembered values (colour, features) and how well they are known
             self.pixel_embed = nn.Linear(cfg.appearance_channels, d)
 

@@ -76,18 +76,25 @@ class PixelGaussians:
                          sh=self.sh[keep])
 
 
+def image_encoder(dims: tuple[int, ...]) -> nn.Sequential:
+    """The full-resolution image encoder ``C^I`` of both decoders: 3x3 convolutions of
+    ``dims`` channels, each followed by a GELU, ``(1, 3, H, W) -> (1, dims[-1], H, W)``."""
+    layers: list[nn.Module] = []
+    c = 3
+    for d in dims:
+        layers += [nn.Conv2d(c, d, 3, padding=1), nn.GELU()]
+        c = d
+    return nn.Sequential(*layers)
+
+
 class SceneGaussianDecoder(nn.Module):
     def __init__(self, cfg: SceneDecoderConfig) -> None:
         super().__init__()
         self.cfg = cfg
         self.dpt = DPTFeatureDecoder(cfg.token_dims, cfg.dpt_out, cfg.dpt_feature_dim,
                                      cfg.dpt_layer_dims, cfg.patch_size)
-        layers: list[nn.Module] = []
-        c = 3
-        for d in cfg.cnn_dims:
-            layers += [nn.Conv2d(c, d, 3, padding=1), nn.GELU()]
-            c = d
-        self.image_encoder = nn.Sequential(*layers)
+        self.image_encoder = image_encoder(cfg.cnn_dims)
+        c = cfg.cnn_dims[-1] if cfg.cnn_dims else 3
         self.adapter = GaussianAdapter(cfg.sh_degree, cfg.ranges)
         self.head = nn.Sequential(
             nn.Conv2d(cfg.dpt_out + c, cfg.mlp_hidden, 1), nn.GELU(),
