@@ -266,8 +266,8 @@ def test_overfitting_one_clip_passes_30_db_on_the_input_view(seq_dir, body):
     assert hist[-1] > 30, hist[::50]
 
 
-def test_overfitting_one_person_lowers_their_loss(seq_dir, body):
-    em = _model(body, oracle=True)
+def _overfit_person(seq_dir, body, **hcfg) -> list[dict]:
+    em = _model(body, oracle=True, **hcfg)
     task = DecoderTask(em, DecoderTaskConfig(decoder="human", w_part=0.0))
     sample = _sample(seq_dir, "a", [3])
     frames = task.stream_clip(sample)
@@ -275,12 +275,25 @@ def test_overfitting_one_person_lowers_their_loss(seq_dir, body):
     hist = []
     for _ in range(40):
         loss, logs, _ = task.human_clip(sample, frames)
-        hist.append(logs)
+        hist.append(dict(logs, loss=float(loss.detach())))
         opt.zero_grad()
         loss.backward()
         opt.step()
-    assert hist[-1]["psnr_input"] > hist[0]["psnr_input"] + 3, (hist[0], hist[-1])
-    assert hist[-1]["sil"] < hist[0]["sil"]
+    return hist
+
+
+def test_overfitting_one_person_lowers_their_loss(seq_dir, body):
+    """The human loss and its gradients through the frame decoder and the rasterizer. The
+    paper's decoder (no pixel branch) starts from a near-mean colour and gains more than 3 dB
+    on the person; with the pixel branch the person starts at the colours under their
+    vertices (23 dB here), and the loss falls by what spills past their silhouette."""
+    paper = _overfit_person(seq_dir, body, pixels=False)
+    assert paper[-1]["psnr_input"] > paper[0]["psnr_input"] + 3, (paper[0], paper[-1])
+    assert paper[-1]["sil"] < paper[0]["sil"]
+    ours = _overfit_person(seq_dir, body)
+    assert ours[0]["psnr_input"] > paper[0]["psnr_input"] + 5  # the colours it was shown
+    assert ours[-1]["loss"] < 0.7 * ours[0]["loss"], (ours[0], ours[-1])
+    assert ours[-1]["sil"] < ours[0]["sil"] and ours[-1]["mse"] < ours[0]["mse"]
 
 
 # --------------------------------------------------------------------- the decoders
