@@ -14,7 +14,6 @@ from gush3r.decoders.appearance import appearance_base, empty_appearance, update
 from gush3r.decoders.visibility import (
     body_margin,
     point_zbuffer,
-    project_camera_points,
     sample_at,
     vertex_normals,
     vertex_visibility,
@@ -50,21 +49,6 @@ def _sphere(n_lat=24, n_lon=48, radius=1.0, centre=(0.0, 0.0, 0.0), dtype=torch.
 
 
 # -- geometry ----------------------------------------------------------------------------------
-def test_projection_matches_the_camera():
-    g = torch.Generator().manual_seed(1)
-    K = _intrinsics()
-    c2w = torch.eye(4, dtype=torch.float64)
-    c2w[:3, 3] = torch.randn(3, generator=g, dtype=torch.float64)
-    cam = Camera(K, c2w, 80, 64)
-    world = torch.randn(200, 3, generator=g, dtype=torch.float64) + torch.tensor([0, 0, 4.0])
-    world = world + c2w[:3, 3]
-    uv_ref, z_ref = cam.project(world)
-    pc = world - c2w[:3, 3]
-    uv, z = project_camera_points(pc.float(), K)
-    torch.testing.assert_close(uv.double(), uv_ref, atol=1e-3, rtol=1e-5)
-    torch.testing.assert_close(z.double(), z_ref, atol=1e-5, rtol=1e-5)
-
-
 def test_point_zbuffer_matches_a_loop():
     g = torch.Generator().manual_seed(2)
     H, W = 12, 16
@@ -118,7 +102,8 @@ def test_visibility_matches_ray_casting_for_two_spheres():
     vb, _ = _sphere(40, 80, 0.6, tuple(back_c.tolist()))
     pts = torch.stack((va, vb)).float()
     normals = vertex_normals(pts, faces)
-    uv, vis = vertex_visibility(pts, K.float(), (H, W), normals=normals, tolerance=0.08)
+    cam = Camera(K, torch.eye(4, dtype=torch.float64), W, H)  # the world is its frame
+    uv, vis = vertex_visibility(pts, cam, normals=normals, tolerance=0.08)
     assert uv.shape == (2, va.shape[0], 2) and vis.dtype == torch.bool
     facing = torch.stack([((v - c) * v).sum(-1) < 0 for v, c in ((va, front_c), (vb, back_c))])
     hidden_b = _ray_hits_sphere_first(vb, front_c.double(), 0.5)
@@ -132,7 +117,7 @@ def test_visibility_matches_ray_casting_for_two_spheres():
     assert vis[0][facing[0]].double().mean() > 0.99
     assert vis[1][ref[1]].double().mean() > 0.85
     # without the facing test, the far side of each sphere is still z-tested away
-    _, vis_nf = vertex_visibility(pts, K.float(), (H, W), tolerance=0.08)
+    _, vis_nf = vertex_visibility(pts, cam, tolerance=0.08)
     assert vis_nf[0][~facing[0]].double().mean() < 0.05
 
 
@@ -270,15 +255,18 @@ def test_a_person_seen_from_the_front_then_the_back_keeps_both_colours():
     Gaussians are red on the front and blue on the back (the back frame hides the front)."""
     dec = _zero_head(_decoder())
     W, H = 96, 80
-    K = _intrinsics(80.0, W, H).float()
+    K = _intrinsics(80.0, W, H)
     verts, faces = _sphere(20, 40, 0.5)
+    pts = verts.float()[None]  # the person stays; the camera goes round
+    normals = vertex_normals(pts, faces)
     app = None
     colours = {"front": torch.tensor([0.9, 0.1, 0.1]), "back": torch.tensor([0.1, 0.2, 0.9])}
     for side, sign in (("front", 1.0), ("back", -1.0)):
-        # camera on the -z (front) or +z (back) side, looking at the sphere 3 m away
-        R = torch.diag(torch.tensor([sign, 1.0, sign], dtype=torch.float64))
-        pts = (verts @ R.T + torch.tensor([0, 0, 3.0], dtype=torch.float64)).float()[None]
-        uv, vis = vertex_visibility(pts, K, (H, W), normals=vertex_normals(pts, faces))
+        # a camera 3 m away on the -z (front) or +z (back) side, looking at the sphere
+        c2w = torch.eye(4, dtype=torch.float64)
+        c2w[:3, :3] = torch.diag(torch.tensor([sign, 1.0, sign], dtype=torch.float64))
+        c2w[2, 3] = -3.0 * sign
+        uv, vis = vertex_visibility(pts, Camera(K, c2w, W, H), normals=normals)
         image = colours[side][None, :, None, None].expand(1, 3, H, W)
         app = dec.observe(image, uv, vis.float(), app)
     out = dec(torch.randn(1, 12, 32), torch.randn(1, 24), verts.float()[None],

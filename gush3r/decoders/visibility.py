@@ -3,8 +3,6 @@
 Pure geometry and sampling (no parameters), shared by the Human Gaussian Decoder's pixel
 branch and the scene filter's depth-tested margin (:mod:`gush3r.stream.decode`):
 
-- :func:`project_camera_points`: camera-frame points to pixels (centres at ``+0.5``, the
-  convention of :meth:`gush3r.camera.Camera.project`);
 - :func:`point_zbuffer`: the nearest depth per pixel of a point set (a z-buffer of points,
   min-pooled over a small window so a mesh's vertices close the gaps between them);
 - :func:`vertex_normals`: area-weighted vertex normals of triangle meshes;
@@ -26,23 +24,10 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from gush3r.camera import Camera
 from gush3r.typing import Bool, Float, Int
 
-__all__ = ["body_margin", "point_zbuffer", "project_camera_points", "sample_at", "vertex_normals",
-           "vertex_visibility"]
-
-
-def project_camera_points(points: Float[Tensor, "*B 3"], K: Float[Tensor, "3 3"]
-                          ) -> tuple[Float[Tensor, "*B 2"], Float[Tensor, "*B"]]:
-    """Camera-frame points ``(..., 3)`` -> pixels ``uv (..., 2)`` (pixel centres at ``+0.5``)
-    and depths ``z (...)``; points at ``z <= 0`` get finite but meaningless ``uv``."""
-    K = K.to(points)
-    z = points[..., 2]
-    zs = torch.where(z.abs() > 1e-9, z, torch.full_like(z, 1e-9))
-    x, y = points[..., 0] / zs, points[..., 1] / zs
-    u = K[0, 0] * x + K[0, 1] * y + K[0, 2]
-    v = K[1, 1] * y + K[1, 2]
-    return torch.stack((u, v), -1), z
+__all__ = ["body_margin", "point_zbuffer", "sample_at", "vertex_normals", "vertex_visibility"]
 
 
 def _inside(uv: Tensor, z: Tensor, size: tuple[int, int]) -> Tensor:
@@ -56,17 +41,21 @@ def point_zbuffer(uv: Float[Tensor, "N 2"], z: Float[Tensor, " N"], size: tuple[
     """``(H, W)`` the smallest depth of the points ``(uv, z)`` falling in each pixel, then the
     smallest over a ``window x window`` neighbourhood (odd; 1: none); ``inf`` where none.
     Points behind the camera or outside the image are ignored."""
-    if window < 1 or window % 2 == 0:
-        raise ValueError(f"point_zbuffer: window must be odd and >= 1, got {window}")
     H, W = size
     ok = _inside(uv, z, size)
     pix = (uv[ok, 1].floor().long() * W + uv[ok, 0].floor().long())
     zb = torch.full((H * W,), torch.inf, dtype=z.dtype, device=z.device)
     zb = zb.scatter_reduce(0, pix, z[ok], reduce="amin")
-    zb = zb.view(1, 1, H, W)
-    if window > 1:
-        zb = -F.max_pool2d(-zb, window, stride=1, padding=window // 2)
-    return zb[0, 0]
+    return _min_pool(zb.view(H, W), window)
+
+
+def _min_pool(zb: Tensor, window: int) -> Tensor:
+    """``(H, W)`` the smallest value over each ``window x window`` neighbourhood."""
+    if window < 1 or window % 2 == 0:
+        raise ValueError(f"point_zbuffer: window must be odd and >= 1, got {window}")
+    if window == 1:
+        return zb
+    return -F.max_pool2d(-zb[None, None], window, stride=1, padding=window // 2)[0, 0]
 
 
 def vertex_normals(vertices: Float[Tensor, "B V 3"], faces: Int[Tensor, "F 3"]
@@ -82,17 +71,17 @@ def vertex_normals(vertices: Float[Tensor, "B V 3"], faces: Int[Tensor, "F 3"]
     return F.normalize(n, dim=-1, eps=1e-12)
 
 
-def vertex_visibility(points: Float[Tensor, "K V 3"], K: Float[Tensor, "3 3"],
-                      size: tuple[int, int], *, normals: Float[Tensor, "K V 3"] | None = None,
-                      tolerance: float = 0.08, window: int = 3,
-                      hole_tolerance: float = 0.15
+def vertex_visibility(points: Float[Tensor, "K V 3"], camera: Camera, *,
+                      normals: Float[Tensor, "K V 3"] | None = None, tolerance: float = 0.08,
+                      window: int = 3, hole_tolerance: float = 0.15
                       ) -> tuple[Float[Tensor, "K V 2"], Bool[Tensor, "K V"]]:
-    """The pixels of K people's camera-frame vertices and whether the camera sees each.
+    """The pixels of K people's vertices and whether ``camera`` sees each.
 
     Args:
-        points: ``(K, V, 3)`` posed vertices in the camera frame (metres).
-        K: ``(3, 3)`` intrinsics; size: ``(H, W)`` of the image.
-        normals: ``(K, V, 3)`` their unit normals (camera frame): a vertex whose normal
+        points: ``(K, V, 3)`` posed vertices in the world frame (metres).
+        camera: the frame's camera (:meth:`~gush3r.camera.Camera.project`; its size is the
+            image's).
+        normals: ``(K, V, 3)`` their unit normals (world frame): a vertex whose normal
             points away from the camera is not seen (None: no facing test).
         tolerance: metres a vertex may lie behind the nearest vertex (of anyone) in its
             pixel and still count as seen.
@@ -100,24 +89,27 @@ def vertex_visibility(points: Float[Tensor, "K V 3"], K: Float[Tensor, "3 3"],
             window`` pixels around it (:func:`point_zbuffer`).
 
     Returns:
-        ``uv (K, V, 2)`` pixel positions and ``visible (K, V)`` bool.
+        ``uv (K, V, 2)`` pixel positions (the camera's dtype) and ``visible (K, V)`` bool.
     """
     if points.ndim != 3 or points.shape[-1] != 3:
         raise ValueError(f"vertex_visibility: points must be (K, V, 3), got "
                          f"{tuple(points.shape)}")
-    uv, z = project_camera_points(points, K)
+    K, V = points.shape[:2]
+    size = (camera.height, camera.width)
+    flat_uv, flat_z = camera.project(points.reshape(-1, 3).to(camera.K))
+    uv, z = flat_uv.reshape(K, V, 2), flat_z.reshape(K, V)
     inside = _inside(uv, z, size)
-    if points.shape[0] == 0:
+    if K == 0:
         return uv, inside
-    flat_uv, flat_z = uv.reshape(-1, 2), z.reshape(-1)
     H, W = size
     u = uv[..., 0].floor().long().clamp(0, W - 1)
     v = uv[..., 1].floor().long().clamp(0, H - 1)
-    own = point_zbuffer(flat_uv, flat_z, size, 1)[v, u]
-    around = point_zbuffer(flat_uv, flat_z, size, window)[v, u]
-    visible = inside & (z <= own + tolerance) & (z <= around + hole_tolerance)
-    if normals is not None:
-        visible &= (normals * points).sum(-1) < 0  # the normal points back at the camera
+    own = point_zbuffer(flat_uv, flat_z, size, 1)
+    around = _min_pool(own, window)
+    visible = inside & (z <= own[v, u] + tolerance) & (z <= around[v, u] + hole_tolerance)
+    if normals is not None:  # the normal points back at the camera
+        to_vertex = points.to(camera.K) - camera.c2w[:3, 3]
+        visible &= (normals.to(camera.K) * to_vertex).sum(-1) < 0
     return uv, visible
 
 
@@ -144,8 +136,8 @@ def body_margin(uv: Float[Tensor, "N 2"], z: Float[Tensor, " N"],
     """``(H, W)`` bool: the pixels within ``margin`` pixels of a projected body vertex
     ``(uv, z)`` whose ``depth`` is within ``tolerance`` (relative) of the nearest such vertex's
     depth: body pixels. A pixel nearer than that (an occluder) or farther (the background
-    around a person) is not one. ``tolerance = inf`` (or ``depth`` None): every pixel of the
-    margin."""
+    around a person) is not one. ``tolerance = inf``: every pixel of the margin (``depth``
+    then only gives the size)."""
     if margin < 0:
         raise ValueError(f"body_margin: margin must be >= 0, got {margin}")
     size = tuple(depth.shape)

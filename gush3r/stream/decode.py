@@ -191,27 +191,32 @@ class FrameDecoder(nn.Module):
         return DecodedFrame(pixels, keep, out.gaussians, out.memory.float(), body, camera,
                             appearance if hd.cfg.pixels else None, visible)
 
-    def camera_vertices(self, prior_frame: PriorFrame, body: BodyParams) -> Tensor:
-        """``(K, V, 3)`` the people's posed vertices in the camera frame (float32): the
-        prior's world vertices moved by its camera, or posed from ``body``."""
+    def world_vertices(self, prior_frame: PriorFrame, body: BodyParams, camera: Camera
+                       ) -> Tensor:
+        """``(K, V, 3)`` the people's posed vertices in the world frame: the prior's own, or
+        posed from camera-frame ``body`` and moved by ``camera``'s pose."""
         verts = prior_frame.humans.vertices
-        if verts is None:
-            return self._body_model()(body).vertices.float()
-        w2c = torch.linalg.inv(prior_frame.c2w[0].double())
-        return (verts.double() @ w2c[:3, :3].T + w2c[:3, 3]).float()
+        if verts is not None:
+            return verts
+        cam = self._body_model()(body).vertices
+        c2w = camera.c2w.to(cam)
+        return cam @ c2w[:3, :3].T + c2w[:3, 3]
 
     def vertex_pixels(self, prior_frame: PriorFrame, body: BodyParams,
                       camera: Camera | None = None) -> tuple[Tensor, Tensor]:
         """Where the people's vertices project, ``uv (K, V, 2)``, and which the camera sees,
         ``(K, V)`` bool (:func:`~gush3r.decoders.visibility.vertex_visibility` with the
         Human Gaussian Decoder's tolerance, and the body model's faces for the facing
-        test)."""
+        test). ``camera``: the frame's (default: built from the prior frame)."""
         cfg = self.human_decoder.cfg
-        pts = self.camera_vertices(prior_frame, body)
+        if camera is None:
+            camera = prior_camera(prior_frame)
+        pts = self.world_vertices(prior_frame, body, camera)
+        if camera.K.device != pts.device:
+            camera = camera.to(pts.device)
         faces = getattr(self.body_model, "faces", None)
         normals = vertex_normals(pts, faces) if faces is not None else None
-        K = prior_frame.K[0].float().to(pts.device)
-        return vertex_visibility(pts, K, prior_frame.size, normals=normals,
+        return vertex_visibility(pts, camera, normals=normals,
                                  tolerance=cfg.visibility_tolerance,
                                  window=cfg.visibility_window)
 
