@@ -98,7 +98,9 @@ def plot_memory(memory: list[tuple[int, float, float]], path: Path) -> None:
 
 def human_sweep(hd, body, token_dim: int, people: int = 2, repeats: int = 5) -> None:
     """The Human Gaussian Decoder (and LBS of its Gaussians) for ``people`` people against the
-    number of vertex queries V (the first V canonical vertices; the full body is the last)."""
+    number of vertex queries V (the first V canonical vertices; the full body is the last).
+    With the pixel branch the decoder's time includes :meth:`observe` (a 256x192 image, every
+    vertex seen)."""
     from gush3r.body.skinning import skin_gaussians
 
     canon = body.canonical(body.rest_params(1).shape).vertices[0]
@@ -106,6 +108,7 @@ def human_sweep(hd, body, token_dim: int, people: int = 2, repeats: int = 5) -> 
     rest = body(body.rest_params(1)).vertex_transforms[0]
     img = torch.randn(1, 192, token_dim)
     tok = torch.randn(people, token_dim)
+    frame = torch.rand(1, 3, 192, 256)
     print(f"\nHuman Gaussian Decoder, {people} people, against the vertex count (median of "
           f"{repeats}):")
     print("| vertices | decoder (s) | LBS (s) | per 1k vertices (ms) |")
@@ -117,7 +120,11 @@ def human_sweep(hd, body, token_dim: int, people: int = 2, repeats: int = 5) -> 
         for _ in range(repeats):
             with torch.no_grad():
                 t = time.perf_counter()
-                out = hd(img, tok, verts, mem)
+                app = None
+                if hd.cfg.pixels:
+                    uv = torch.rand(people, v, 2) * torch.tensor([256.0, 192.0])
+                    app = hd.observe(frame, uv, torch.ones(people, v), None)
+                out = hd(img, tok, verts, mem, app)
                 dec.append(time.perf_counter() - t)
                 t = time.perf_counter()
                 for g in out.gaussians:
@@ -139,7 +146,8 @@ def main(argv=None) -> int:
                     help="with --weights trained: this prior file instead of the shipped one "
                          "(e.g. an earlier prior-tiny.safetensors, for a before/after in one "
                          "run)")
-    ap.add_argument("--voxel", type=float, default=0.02)
+    ap.add_argument("--voxel", type=float, default=None,
+                    help="voxel size in metres (default: the reconstructor's, 0.01)")
     ap.add_argument("--baseline-frames", type=int, default=5)
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--seed", type=int, default=5)
@@ -147,6 +155,10 @@ def main(argv=None) -> int:
                     help="save the result every N frames into a temporary folder (0: never; "
                          "frames then stay in memory)")
     args = ap.parse_args(argv)
+    if args.voxel is None:
+        from gush3r.stream.config import ReconstructorConfig
+
+        args.voxel = ReconstructorConfig().voxel_size
     if args.threads:
         torch.set_num_threads(args.threads)
     keep_freed_memory()
