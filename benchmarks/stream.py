@@ -20,17 +20,30 @@ freshly initialised ones (``--weights random``):
 - the Human Gaussian Decoder's time for 2 people against the number of vertex queries (the
   first V vertices of the canonical body), with the LBS of those Gaussians.
 
+With ``--loop L`` it measures a long stream instead (``--timeline``): an L-frame sequence
+streamed back and forth (a room revisited) for ``--frames`` frames, every stage's time, the
+map's size and the resident memory at every frame; it prints the per-frame cost at frames
+100-200 and over the last 100, its slope (least squares, ms per 1000 frames) and plots
+``benchmarks/results/stream_timeline.png``. ``--against REV`` runs the same stream with the
+package as it was at git revision REV first (a worktree beside, in a fresh process), then
+this one's, and prints both.
+
 Run from the repository root::
 
     python benchmarks/stream.py --threads 2                  # 40 frames at 128x96, 2 people
     python benchmarks/stream.py --threads 2 --size 256x192 --prior model   # docs/performance.md
     python benchmarks/stream.py --frames 200 --size 256x192
+    python benchmarks/stream.py --threads 2 --loop 48 --frames 2000 --no-render --against c504d7a
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import json
+import os
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -39,7 +52,8 @@ from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+# GUSH3R_BENCH_ROOT: another checkout's package (what --against runs this script with)
+sys.path.insert(0, os.environ.get("GUSH3R_BENCH_ROOT") or str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from foundation import current_rss_mb  # noqa: E402  (benchmarks/foundation.py)
@@ -96,11 +110,12 @@ def plot_memory(memory: list[tuple[int, float, float]], path: Path) -> None:
     img.save(path)
 
 
-def human_sweep(hd, body, token_dim: int, people: int = 2, repeats: int = 5) -> None:
+def human_sweep(hd, body, token_dim: int, people: int = 2, repeats: int = 5,
+                compile_: bool = False) -> None:
     """The Human Gaussian Decoder (and LBS of its Gaussians) for ``people`` people against the
     number of vertex queries V (the first V canonical vertices; the full body is the last).
     With the pixel branch the decoder's time includes :meth:`observe` (a 256x192 image, every
-    vertex seen)."""
+    vertex seen). ``compile_``: also the full body under ``torch.compile``, against eager."""
     from gush3r.body.skinning import skin_gaussians
 
     canon = body.canonical(body.rest_params(1).shape).vertices[0]
@@ -132,6 +147,241 @@ def human_sweep(hd, body, token_dim: int, people: int = 2, repeats: int = 5) -> 
                 lbs.append(time.perf_counter() - t)
         d, s = statistics.median(dec), statistics.median(lbs)
         print(f"| {v} | {d:.4f} | {s:.4f} | {1000 * (d + s) / v:.3f} |")
+    if compile_:
+        # the same decoder under torch.compile (inductor, CPU), the full body, against eager
+        verts = canon.expand(people, -1, -1).contiguous()
+        mem = hd.initial_memory(people)
+        with torch.no_grad():
+            app = None
+            if hd.cfg.pixels:
+                uv = torch.rand(people, n_all, 2) * torch.tensor([256.0, 192.0])
+                app = hd.observe(frame, uv, torch.ones(people, n_all), None)
+            t = time.perf_counter()
+            hc = torch.compile(hd)
+            want = hd(img, tok, verts, mem, app).gaussians[0].sh
+            got = hc(img, tok, verts, mem, app).gaussians[0].sh
+            first = time.perf_counter() - t
+            times = {"eager": [], "compiled": []}
+            for _ in range(repeats):
+                for name, fn in (("eager", hd), ("compiled", hc)):
+                    t = time.perf_counter()
+                    fn(img, tok, verts, mem, app)
+                    times[name].append(time.perf_counter() - t)
+        e, c = statistics.median(times["eager"]), statistics.median(times["compiled"])
+        print(f"\ntorch.compile of the decoder ({n_all} vertices, {people} people, alternating): "
+              f"eager {e:.4f} s, compiled {c:.4f} s ({e / c:.2f}x), first call with the "
+              f"compile {first:.1f} s, largest colour difference {(want - got).abs().max():.1e}")
+
+
+def pingpong(i: int, n: int) -> int:
+    """Frame ``i`` of a stream that walks an ``n``-frame sequence forth and back."""
+    if n < 2:
+        return 0
+    k = i % (2 * n - 2)
+    return k if k < n else 2 * n - 2 - k
+
+
+class LoopedOracle:
+    """The oracle prior over a sequence walked forth and back: frame ``i`` of the stream is
+    frame :func:`pingpong` ``(i, len)`` of the sequence (the oracle itself streams in
+    increasing order only)."""
+
+    def __init__(self, oracle) -> None:
+        self.oracle = oracle
+        self.body_model = oracle.body_model
+
+    def __getattr__(self, name):
+        return getattr(self.oracle, name)
+
+    def init_state(self):
+        return self.oracle.init_state()
+
+    def step(self, index, state):
+        j = pingpong(int(index), len(self.oracle.sequence))
+        prior, new = self.oracle.step(j, dataclasses.replace(state, frame=j))
+        return prior, new
+
+
+def timeline(args) -> dict:
+    """The long stream of ``--loop``: per frame, each stage's seconds, the map's size and
+    the process's resident memory (whichever gush3r is on the path)."""
+    import gush3r
+    from gush3r.body import AnnyBody
+    from gush3r.data.sequence import Sequence
+    from gush3r.data.synth import generate_sequence
+    from gush3r.decoders.weights import shipped_decoders_path
+    from gush3r.stream import StreamingReconstructor
+    from gush3r.stream.model import ModelSpec, load_model
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    keep_freed_memory()
+    W, H = (int(x) for x in args.size.lower().split("x"))
+    body = AnnyBody()
+    tmp = tempfile.TemporaryDirectory(prefix="gush3r_bench_timeline_")
+    cache = Path(args.cache) if args.cache else Path(tmp.name)
+    seq = Sequence(generate_sequence(cache / f"loop_{args.loop}_{W}x{H}_{args.seed}",
+                                     args.loop, W, H, args.seed,
+                                     people=(args.people, args.people), body=body,
+                                     scene_kind="room"))
+    spec = ModelSpec(prior="tiny", oracle=args.prior == "oracle", image_size=max(W, H),
+                     decoders=str(shipped_decoders_path("tiny")))
+    model = load_model(spec, body_model=body)
+    prior = model.prior_for(seq)
+    if args.prior == "oracle":
+        prior = LoopedOracle(prior)
+    config = model.config
+    overrides = {"voxel_size": args.voxel} if args.voxel else {}
+    for name, value in (("scene_unconfirmed_after", args.drop_unconfirmed),
+                        ("scene_max_gaussians", args.max_scene_gaussians)):
+        if value is not None:
+            if not hasattr(config, name):
+                raise SystemExit(f"this revision's reconstructor has no {name}")
+            overrides[name] = value
+    out_dir = Path(tmp.name) / "result" if args.save_every else None
+    rec = StreamingReconstructor.from_model(model, prior, config=replace(config, **overrides),
+                                            out=out_dir, save_every=args.save_every)
+    st = StageTimer()
+    wrap_stream_stages(st, rec)
+    rows = []
+    t_all = time.perf_counter()
+    for i in range(args.frames):
+        frame = i if args.prior == "oracle" else seq.read_rgb(pingpong(i, args.loop))
+        with st.frame() as times:
+            r = rec.step(frame)
+            if args.render:
+                t2 = time.perf_counter()
+                with torch.no_grad():
+                    rec.render(r.camera, i)
+                times["render"] = time.perf_counter() - t2
+        rows.append(dict(st.times) | {"scene": len(rec.reconstruction.scene_map),
+                                       "rss_mb": current_rss_mb()})
+        if (i + 1) % 100 == 0:
+            print(f"  frame {i + 1}: {rows[-1]['total']:.3f} s, {rows[-1]['scene']} scene "
+                  f"Gaussians, {rows[-1]['rss_mb']:.0f} MB", flush=True)
+    tmp.cleanup()
+    return {"package": str(Path(gush3r.__file__).parent), "frames": rows,
+            "wall_s": time.perf_counter() - t_all, "threads": torch.get_num_threads()}
+
+
+def slope_ms_per_1000(y: list[float], start: int = 100) -> float:
+    """Least-squares slope of ``y`` (seconds) against the frame index from ``start`` on, in
+    milliseconds per 1000 frames."""
+    pts = list(enumerate(y))[start:]
+    if len(pts) < 2:
+        return float("nan")
+    mx = statistics.fmean(i for i, _ in pts)
+    my = statistics.fmean(v for _, v in pts)
+    num = sum((i - mx) * (v - my) for i, v in pts)
+    den = sum((i - mx) ** 2 for i, _ in pts)
+    return 1e6 * num / den
+
+
+def summarise(name: str, res: dict) -> list[str]:
+    """Table rows of a timeline: stage means at frames 100-200 and over the last 100."""
+    rows = res["frames"]
+    n = len(rows)
+    a0, a1 = (100, 200) if n >= 300 else (n // 4, n // 2)
+    stages = [s for s in SPEED_STAGES if any(s in r for r in rows)]
+    out = []
+    for s in stages:
+        y = [r.get(s, 0.0) for r in rows]
+        early = statistics.fmean(y[a0:a1])
+        late = statistics.fmean(y[-100:] if n >= 300 else y[-(n // 4):])
+        out.append(f"| {name} | {s} | {1000 * early:.1f} | {1000 * late:.1f} | "
+                   f"{100 * (late / early - 1) if early else 0:+.1f} % | "
+                   f"{slope_ms_per_1000(y, a0):+.2f} |")
+    sc = [r["scene"] for r in rows]
+    rss = [r["rss_mb"] for r in rows]
+    out.append(f"| {name} | scene Gaussians | {sc[a0]} | {sc[-1]} | "
+               f"{100 * (sc[-1] / max(sc[a0], 1) - 1):+.1f} % | |")
+    out.append(f"| {name} | RSS MB | {rss[a0]:.0f} | {rss[-1]:.0f} | "
+               f"{100 * (rss[-1] / rss[a0] - 1):+.1f} % | |")
+    return out
+
+
+def plot_timeline(runs: list[tuple[str, dict]], path: Path, window: int = 25) -> None:
+    """Seconds per frame (running median over ``window`` frames) of each stage against the
+    frame index, one panel per run (PIL only)."""
+    from PIL import Image, ImageDraw
+
+    colours = {"total": (0, 0, 0), "prior": (31, 119, 180), "scene decoder": (255, 127, 14),
+               "filter+merge": (44, 160, 44), "humans": (214, 39, 40), "render": (148, 103, 189)}
+    W, H, pad = 900, 300, 45
+    img = Image.new("RGB", (W, H * len(runs)), "white")
+    d = ImageDraw.Draw(img)
+    top = max(max(r["frames"][i].get("total", 0) for i in range(len(r["frames"])))
+              for _, r in runs) * 1.05
+    for k, (name, res) in enumerate(runs):
+        rows = res["frames"]
+        n = len(rows)
+        y0 = k * H
+        d.rectangle([pad, y0 + pad, W - pad, y0 + H - pad], outline="black")
+        d.text((pad + 5, y0 + 8), f"{name}: s/frame against the frame index (1..{n}), "
+                                  f"running median of {window}; top {top:.2f} s", fill="black")
+        for j, (stage, col) in enumerate(colours.items()):
+            if not any(stage in r for r in rows):
+                continue
+            y = [r.get(stage, 0.0) for r in rows]
+            sm = [statistics.median(y[max(0, i - window + 1):i + 1]) for i in range(n)]
+            pts = [(pad + (W - 2 * pad) * i / max(n - 1, 1),
+                    y0 + H - pad - (H - 2 * pad) * v / top) for i, v in enumerate(sm)]
+            d.line(pts, fill=col, width=2 if stage == "total" else 1)
+            d.text((W - pad - 110, y0 + pad + 5 + 13 * j), stage, fill=col)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    img.save(path)
+
+
+def run_timeline(args) -> int:
+    """``--loop``: this checkout's long stream (and, with ``--against``, REV's before it)."""
+    if args.json:  # a child process: one run, its result to the file
+        Path(args.json).write_text(json.dumps(timeline(args)))
+        return 0
+    here = Path(__file__).resolve()
+    root = here.parents[1]
+    child = [a for a in sys.argv[1:]]
+    if "--against" in child:
+        i = child.index("--against")
+        del child[i:i + 2]
+    runs = []
+    tmp = tempfile.TemporaryDirectory(prefix="gush3r_bench_against_")
+    cache = args.cache or str(Path(tmp.name) / "data")
+    targets: list[tuple[str, str | None]] = [("now", None)]
+    if args.against:
+        tree = Path(tmp.name) / "tree"
+        subprocess.run(["git", "-C", str(root), "worktree", "add", "--detach", str(tree),
+                        args.against], check=True, capture_output=True)
+        targets.insert(0, (args.against, str(tree)))
+    try:
+        for name, pkg in targets:
+            out = Path(tmp.name) / f"{len(runs)}.json"
+            env = dict(os.environ)
+            if pkg is not None:
+                env["GUSH3R_BENCH_ROOT"] = pkg
+            print(f"{name}: {args.frames} frames ...", flush=True)
+            subprocess.run([sys.executable, str(here), *child, "--json", str(out),
+                            "--cache", cache], check=True, env=env)
+            runs.append((name, json.loads(out.read_text())))
+    finally:
+        if args.against:
+            subprocess.run(["git", "-C", str(root), "worktree", "remove", "--force",
+                            str(Path(tmp.name) / "tree")], capture_output=True)
+        tmp.cleanup()
+    n = args.frames
+    print(f"\n{n} frames of a {args.loop}-frame room walked forth and back, {args.size}, "
+          f"prior {args.prior}, render {'on' if args.render else 'off'}, "
+          f"{runs[-1][1]['threads']} threads (ms per frame, means):")
+    early = "frames 100-200" if n >= 300 else f"frames {n // 4}-{n // 2}"
+    late = "last 100" if n >= 300 else f"last {n // 4}"
+    print(f"| revision | stage | {early} | {late} | change | slope (ms / 1000 frames) |")
+    print("|---|---|---|---|---|---|")
+    for name, res in runs:
+        for line in summarise(name, res):
+            print(line)
+    plot = here.parent / "results" / "stream_timeline.png"
+    plot_timeline(runs, plot)
+    print(f"\nper-stage time against the frame index: {plot}")
+    return 0
 
 
 def main(argv=None) -> int:
@@ -154,7 +404,27 @@ def main(argv=None) -> int:
     ap.add_argument("--save-every", type=int, default=20,
                     help="save the result every N frames into a temporary folder (0: never; "
                          "frames then stay in memory)")
+    ap.add_argument("--loop", type=int, default=0,
+                    help="the long-stream mode: an L-frame sequence walked forth and back for "
+                         "--frames frames (see the module docstring)")
+    ap.add_argument("--render", action=argparse.BooleanOptionalAction, default=True,
+                    help="render each frame from its own camera (--loop mode)")
+    ap.add_argument("--against", default=None, metavar="REV",
+                    help="--loop mode: first run the same stream with the package at git "
+                         "revision REV (a worktree beside)")
+    ap.add_argument("--drop-unconfirmed", type=int, default=None,
+                    help="--loop mode: the reconstructor's scene_unconfirmed_after")
+    ap.add_argument("--max-scene-gaussians", type=int, default=None,
+                    help="--loop mode: the reconstructor's scene_max_gaussians")
+    ap.add_argument("--compile", action="store_true",
+                    help="also time the Human Gaussian Decoder under torch.compile")
+    ap.add_argument("--json", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--cache", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.loop:
+        if args.save_every == 20 and "--save-every" not in sys.argv:
+            args.save_every = 0
+        return run_timeline(args)
     if args.voxel is None:
         from gush3r.stream.config import ReconstructorConfig
 
@@ -250,7 +520,7 @@ def main(argv=None) -> int:
     print("|---|---|---|---|---|---|")
     for f, n, mb, rb, rss, k in rows:
         print(f"| {f} | {n} | {mb:.2f} | {rb:.2f} | {rss:.0f} | {k} |")
-    human_sweep(model.human_decoder, body, model.prior.cfg.dec_dim)
+    human_sweep(model.human_decoder, body, model.prior.cfg.dec_dim, compile_=args.compile)
     plot = Path(__file__).resolve().parent / "results" / "stream_memory.png"
     plot_memory(memory, plot)
     print(f"\nmemory against the frame index: {plot}"

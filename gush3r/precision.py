@@ -15,7 +15,8 @@ from contextlib import AbstractContextManager
 
 import torch
 
-__all__ = ["PRECISIONS", "autocast", "check_precision", "fast_bf16", "to_float32"]
+__all__ = ["PRECISIONS", "SlowPrecisionWarning", "autocast", "bf16_warning", "check_precision",
+           "fast_bf16", "to_float32"]
 
 PRECISIONS = ("fp32", "bf16")
 
@@ -55,6 +56,40 @@ def fast_bf16(device: torch.device | str = "cpu") -> bool:
         return torch.cuda.is_available() and torch.cuda.is_bf16_supported()
     flags = _cpu_flags()
     return "amx_bf16" in flags or "avx512_bf16" in flags
+
+
+class SlowPrecisionWarning(UserWarning):
+    """bf16 asked for where it runs slower than float32."""
+
+
+def _cpu_name() -> str:
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    import platform
+
+    return platform.processor() or "this CPU"
+
+
+def bf16_warning(device: torch.device | str = "cpu") -> str | None:
+    """Why ``precision="bf16"`` would be slow on ``device`` (None where it multiplies bf16
+    natively: see :func:`fast_bf16`). A CPU without AMX-BF16 or AVX512-BF16 emulates bf16
+    products: ``benchmarks/foundation.py --precision`` measured 0.16x the float32 speed for
+    672S on an AVX2-only AMD EPYC (docs/performance.md)."""
+    d = torch.device(device)
+    if fast_bf16(d):
+        return None
+    if d.type == "cuda":
+        return ("precision bf16: this GPU has no fast bfloat16 (torch.cuda.is_bf16_supported() "
+                "is False); fp32 is faster here")
+    return (f"precision bf16: {_cpu_name()} has neither AMX-BF16 nor AVX512-BF16 (no amx_bf16 "
+            f"or avx512_bf16 in /proc/cpuinfo), so bfloat16 products are emulated and slower "
+            f"than fp32 (0.16x measured for 672S on an AVX2-only CPU; docs/performance.md): "
+            f"use fp32 here")
 
 
 def to_float32(obj):

@@ -101,7 +101,8 @@ def test_reconstruct_a_video_with_posed_people(demo_frames, tmp_path, capsys):
     video = _video_of(demo_frames, tmp_path / "clip.mp4")
     out = tmp_path / "rec"
     assert main(["reconstruct", str(video), "--out", str(out), "--every", "2", "--posed-ply",
-                 "--no-videos", "--no-progress"]) == 0
+                 "--no-videos", "--no-progress", "--drop-unconfirmed", "1",
+                 "--max-scene-gaussians", "20000"]) == 0
     text = capsys.readouterr().out
     assert "3 frames" in text and "scene.ply" in text
     rec = Reconstruction.load(out)
@@ -115,6 +116,12 @@ def test_reconstruct_a_video_with_posed_people(demo_frames, tmp_path, capsys):
     summary = read_json(out / "summary.json")
     assert summary["input"]["kind"] == "video" and summary["settings"]["every"] == 2
     assert "orbit.mp4" not in summary["outputs"] and "cameras.json" in summary["outputs"]
+    # the memory bound: what it was and what it dropped
+    m = summary["scene_map"]
+    assert m["drop_unconfirmed_after"] == 1 and m["max_gaussians"] == 20000
+    assert m["voxels"] == summary["scene_gaussians"] == len(rec.scene_map) <= 20000
+    assert m["dropped_unconfirmed"] > 0 and m["dropped_by_cap"] >= 0
+    assert _inria_count(out / "scene.ply") == m["voxels"]
 
 
 def test_reconstruct_a_glob_then_replace_it(demo_frames, tmp_path):

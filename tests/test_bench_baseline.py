@@ -119,3 +119,17 @@ def test_stage_times_name_every_stage():
     assert all(times[k] > 0 for k in stages), times
     assert times["forward+backward (rasterize)"] > times["composite backward"]
     assert {"glue, forward", "glue, backward"} <= set(times)
+
+
+def test_stream_timeline_helpers():
+    """benchmarks/stream.py's long stream: the walk forth and back, the slope, the table."""
+    st = _load("stream")
+    assert [st.pingpong(i, 4) for i in range(9)] == [0, 1, 2, 3, 2, 1, 0, 1, 2]
+    assert st.pingpong(5, 1) == 0
+    y = [0.2 + 0.001 * i / 1000 for i in range(400)]  # 1 ms per 1000 frames
+    assert abs(st.slope_ms_per_1000(y) - 1.0) < 1e-6
+    frames = [{"total": 0.5, "prior": 0.1, "scene": 1000 + i, "rss_mb": 500.0}
+              for i in range(300)]
+    rows = st.summarise("now", {"frames": frames})
+    assert rows[0].startswith("| now | prior | 100.0 | 100.0 | +0.0 %")
+    assert any("scene Gaussians | 1100 | 1299" in r for r in rows)

@@ -105,3 +105,25 @@ def test_the_shipped_stream_in_bf16_stays_close_to_fp32(frames):
     assert float(psnr(rb[None].clamp(0, 1), ra[None].clamp(0, 1))) > 25.0
     people = [g for r in results["bf16"] for g in r.humans.values()]
     assert people and all(g.sh.dtype == torch.float32 for g in people)
+
+
+def test_bf16_warns_on_a_cpu_that_emulates_it(monkeypatch):
+    """A CPU with neither AMX-BF16 nor AVX512-BF16 emulates bf16: asking for it warns,
+    naming the CPU feature; a CPU with either does not."""
+    import warnings
+
+    from gush3r import precision
+    from gush3r.precision import SlowPrecisionWarning, bf16_warning
+    from gush3r.stream.model import ModelSpec, load_model
+
+    monkeypatch.setattr(precision, "_cpu_flags", lambda: frozenset({"avx2", "fma"}))
+    msg = bf16_warning("cpu")
+    assert msg is not None and "AVX512-BF16" in msg and "AMX-BF16" in msg
+    with pytest.warns(SlowPrecisionWarning, match="avx512_bf16"):
+        load_model(ModelSpec(prior="tiny", pretrained=False, precision="bf16"))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", SlowPrecisionWarning)
+        load_model(ModelSpec(prior="tiny", pretrained=False))  # fp32: no word
+    for flags in ({"avx512_bf16"}, {"amx_bf16", "amx_tile"}):
+        monkeypatch.setattr(precision, "_cpu_flags", lambda f=flags: frozenset(f))
+        assert bf16_warning("cpu") is None

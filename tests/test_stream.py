@@ -328,10 +328,19 @@ def test_reconstructor_end_to_end(tiny, synth_seq, tmp_path):
 
 def test_reconstructor_is_causal(tiny, synth_seq):
     seq, body = synth_seq
-    a = _reconstructor(tiny, seq, body)
-    ra = [a.step(i) for i in range(3)]
+    def stream(rec, n):
+        out = []
+        for i in range(n):
+            out.append(rec.step(i))
+            assert out[-1].scene.num  # read now: a frame's scene, before the next frame
+        return out
+
+    ra = stream(_reconstructor(tiny, seq, body), 3)
     b = _reconstructor(tiny, seq, body)
-    rb = [b.step(i) for i in range(6)]
+    rb = stream(b, 5)
+    b.step(5)
+    with pytest.raises(RuntimeError, match="frame 4: the map has changed"):
+        rb[4]._scene()
     for i in range(3):
         assert torch.equal(ra[i].scene.means, rb[i].scene.means)
         assert torch.equal(ra[i].scene.sh, rb[i].scene.sh)

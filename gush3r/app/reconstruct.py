@@ -200,7 +200,7 @@ def _stream(stream, source, out: Path, frames: FrameSource, settings: Reconstruc
         if bar is not None:
             bar.update(1)
             bar.set_postfix(people=len(result.track_ids), tracks=len(rec.tracks),
-                            gaussians=result.scene.num, refresh=False)
+                            gaussians=result.scene_gaussians, refresh=False)
 
     error: BaseException | None = None
     with warnings.catch_warnings(record=True) as caught:

@@ -66,6 +66,15 @@ def _network_crop(stream, frames: FrameSource, seen: NetworkCrop | None = None
         return None
 
 
+def _map_stats(scene_map) -> dict:
+    """The scene map's memory bound and what it dropped (summary.json's ``scene_map``)."""
+    c = scene_map.config
+    return {"voxel_size": c.voxel_size, "voxels": len(scene_map), "bytes": scene_map.nbytes(),
+            "drop_unconfirmed_after": c.unconfirmed_after, "max_gaussians": c.max_voxels,
+            "dropped_unconfirmed": scene_map.evicted["unconfirmed"],
+            "dropped_by_cap": scene_map.evicted["cap"]}
+
+
 def _people_stats(rec) -> dict:
     counts = [len(rec.frame(t).humans) for t in range(len(rec))]
     return {"tracks": len(rec.tracks), "max_per_frame": max(counts, default=0),
@@ -123,7 +132,8 @@ def write_outputs(stream, out: Path, frames: FrameSource, settings: ReconstructC
             "seconds": {"model_load": timing["load_s"], "stream": timing["stream_s"],
                         "prior": prior_s, "outputs": outputs_s,
                         "total": time.perf_counter() - t_start},
-            "scene_gaussians": rec.scene_gaussians().num, "people": _people_stats(rec),
+            "scene_gaussians": len(rec.scene_map), "scene_map": _map_stats(rec.scene_map),
+            "people": _people_stats(rec),
             "settings": asdict(settings), "notes": notes,
             "warnings": checks.get("warnings", []),
             "plausibility": {k: v for k, v in checks.items() if k != "warnings"} or None,

@@ -47,6 +47,13 @@ class ReconstructConfig:
         video_size: the videos' short side at most (pixels; the long side at most 16/9 of
             it): the source's size up to 1080p by default, never upscaled; the Gaussians are
             rendered at that size (:func:`gush3r.app.videos.video_size`).
+        drop_unconfirmed: drop a scene voxel no frame confirmed within this many frames
+            after the one that created it (0: keep all, the paper's eq. 5). A video's
+            consecutive frames see a surface many times; what the prior got wrong in one
+            frame lands elsewhere, and this keeps the map (and memory) from growing with the
+            video when the prior is inconsistent (docs/performance.md).
+        max_scene_gaussians: the most Gaussians the scene map holds (the lowest-weight
+            tenth goes beyond it; 0: no cap).
     """
 
     model: str = "tiny"
@@ -64,6 +71,8 @@ class ReconstructConfig:
     orbit_frames: int = 0
     precision: str = "fp32"
     video_size: int = 1080
+    drop_unconfirmed: int = 10
+    max_scene_gaussians: int = 3_000_000
 
     def __post_init__(self) -> None:
         for name in ("every", "save_every"):
@@ -87,6 +96,11 @@ class ReconstructConfig:
         if self.precision not in PRECISIONS:
             raise ValueError(f"--precision must be one of {', '.join(PRECISIONS)}, got "
                              f"{self.precision!r}")
+        for name in ("drop_unconfirmed", "max_scene_gaussians"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+                raise ValueError(f"--{name.replace('_', '-')} must be an integer >= 0 "
+                                 f"(0: off), got {v!r}")
         if self.orbit_frames < 0:
             raise ValueError(f"--orbit-frames must be >= 0, got {self.orbit_frames}")
         from gush3r.app.videos import check_video_size
@@ -171,7 +185,9 @@ def _load_model(settings: ReconstructConfig) -> Gush3rModel:
     return load_model(ModelSpec(prior=settings.model, body_model_name=settings.body,
                                 smplx=settings.smplx, device=settings.device,
                                 image_size=settings.size, decoders=settings.decoders,
-                                precision=settings.precision))
+                                precision=settings.precision,
+                                scene_unconfirmed_after=settings.drop_unconfirmed,
+                                scene_max_gaussians=settings.max_scene_gaussians))
 
 
 def _gaussian_bytes(sh_degree: int) -> int:

@@ -56,6 +56,13 @@ def reconstruct(
         min=16, max=4320, metavar="PX",
         help="the videos' short side at most (the source's size up to this, never "
              "upscaled; rendered at that size)")] = 1080,
+    drop_unconfirmed: Annotated[int, typer.Option(
+        min=0, metavar="K", help="drop a scene voxel no later frame confirmed within K frames "
+                                 "(bounds the map when the prior is inconsistent; 0: keep "
+                                 "all)")] = 10,
+    max_scene_gaussians: Annotated[int, typer.Option(
+        min=0, metavar="N", help="the most Gaussians the scene map holds (the lowest-weight "
+                                 "tenth goes beyond; 0: no cap)")] = 3_000_000,
     overwrite: Annotated[bool, typer.Option(
         help="replace the previous result in --out (only gush3r's files; it stays whole "
              "until the first save)")] = False,
@@ -75,7 +82,8 @@ def reconstruct(
         device=Device(device).value, size=size, every=every, max_frames=max_frames,
         posed_ply=posed_ply, save_every=save_every, images=images, videos=videos,
         orbit_frames=orbit_frames, precision=Precision(precision).value,
-        video_size=video_size)
+        video_size=video_size, drop_unconfirmed=drop_unconfirmed,
+        max_scene_gaussians=max_scene_gaussians)
     if resume:
         if overwrite:
             raise ValueError("give --resume (continue the run in --out) or --overwrite "

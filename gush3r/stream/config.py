@@ -8,9 +8,10 @@ from dataclasses import dataclass, field
 
 from gush3r.configs import config_from_dict
 from gush3r.precision import check_precision
+from gush3r.stream.scene_map import SceneMapConfig
 from gush3r.stream.tracking import TrackerConfig
 
-__all__ = ["ReconstructorConfig", "reconstructor_config_from_dict"]
+__all__ = ["ReconstructorConfig", "reconstructor_config_from_dict", "scene_map_config"]
 
 
 @dataclass(frozen=True)
@@ -31,6 +32,13 @@ class ReconstructorConfig:
             folder when needed; a re-identified person gets new ones from the decoder).
         precision: the decoders' compute, ``"fp32"`` or ``"bf16"`` (autocast; the Gaussians
             come out float32 either way, :mod:`gush3r.precision`).
+        scene_unconfirmed_after: drop a scene voxel that no frame after the one that created
+            it has fallen in within this many frames (0: keep every voxel, eq. 5 as the
+            paper has it). Bounds the map of a video whose prior is inconsistent from frame
+            to frame; sparse views (an evaluation's 4 inputs) need it off.
+            (:class:`~gush3r.stream.scene_map.SceneMapConfig`'s ``unconfirmed_after``.)
+        scene_max_gaussians: the most voxels the scene map holds; beyond it the lowest-weight
+            tenth is dropped (0: no cap). The default bounds the map at about 0.4 GB.
     """
 
     conf_threshold: float = 1.5
@@ -41,14 +49,28 @@ class ReconstructorConfig:
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
     retire_after: int = 30
     precision: str = "fp32"
+    scene_unconfirmed_after: int = 0
+    scene_max_gaussians: int = 3_000_000
 
     def __post_init__(self) -> None:
         check_precision(self.precision)
+        if self.scene_unconfirmed_after < 0:
+            raise ValueError(f"scene_unconfirmed_after must be >= 0 frames (0: off), got "
+                             f"{self.scene_unconfirmed_after}")
+        if self.scene_max_gaussians < 0:
+            raise ValueError(f"scene_max_gaussians must be >= 0 (0: no cap), got "
+                             f"{self.scene_max_gaussians}")
         if not self.human_vertex_depth_tolerance > 0:
             raise ValueError(f"human_vertex_depth_tolerance must be > 0, got "
                              f"{self.human_vertex_depth_tolerance}")
         if self.retire_after < 0:
             raise ValueError(f"retire_after must be >= 0, got {self.retire_after}")
+
+
+def scene_map_config(config: ReconstructorConfig) -> SceneMapConfig:
+    """The scene map's settings under a reconstructor's: voxel size and memory bound."""
+    return SceneMapConfig(config.voxel_size, unconfirmed_after=config.scene_unconfirmed_after,
+                          max_voxels=config.scene_max_gaussians)
 
 
 def reconstructor_config_from_dict(d: dict) -> ReconstructorConfig:

@@ -17,6 +17,7 @@ above this module: it holds a stream's state, this the model's parts).
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -32,7 +33,7 @@ from gush3r.decoders import (
 )
 from gush3r.foundation.preprocess import NetworkCrop
 from gush3r.foundation.prior import Prior
-from gush3r.precision import check_precision
+from gush3r.precision import SlowPrecisionWarning, bf16_warning, check_precision
 from gush3r.stream.config import ReconstructorConfig, reconstructor_config_from_dict
 from gush3r.stream.decode import FrameDecoder
 from gush3r.stream.oracle import OraclePrior
@@ -76,6 +77,9 @@ class ModelSpec:
             pixel branch).
         conf_threshold: the reconstructor's confidence threshold, overriding the decoders
             file's (None: the file's, or the default).
+        scene_unconfirmed_after, scene_max_gaussians: the scene map's memory bound
+            (:class:`~gush3r.stream.config.ReconstructorConfig`'s), overriding the decoders
+            file's (None: the file's, or the default).
     """
 
     prior: str = "tiny"
@@ -92,6 +96,8 @@ class ModelSpec:
     cross_attention: bool = True
     pixels: bool = True
     conf_threshold: float | None = None
+    scene_unconfirmed_after: int | None = None
+    scene_max_gaussians: int | None = None
 
     def __post_init__(self) -> None:
         check_precision(self.precision)
@@ -252,6 +258,10 @@ def load_model(spec: ModelSpec | None = None, *, body_model: BodyModel | None = 
     from gush3r.decoders.weights import load_decoders
 
     spec = replace(spec or ModelSpec(), **fields)
+    if spec.precision == "bf16":
+        slow = bf16_warning(spec.device)
+        if slow is not None:
+            warnings.warn(slow, SlowPrecisionWarning, stacklevel=2)
     torch.manual_seed(spec.seed)  # what follows the load draws reproducibly
     path = _decoders_path(spec)  # before anything is built: a missing file fails at once
     if path is not None and not path.is_file():
@@ -275,6 +285,9 @@ def load_model(spec: ModelSpec | None = None, *, body_model: BodyModel | None = 
     config = replace(config, precision=spec.precision)
     if spec.conf_threshold is not None:
         config = replace(config, conf_threshold=spec.conf_threshold)
+    for name in ("scene_unconfirmed_after", "scene_max_gaussians"):
+        if getattr(spec, name) is not None:
+            config = replace(config, **{name: getattr(spec, name)})
     if spec.precision != "fp32":
         label += f", {spec.precision}"
     name = f"gush3r {label}" + (" + GT prior" if spec.oracle else "")

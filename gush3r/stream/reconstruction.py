@@ -98,6 +98,8 @@ class Reconstruction:
         body_model: the body model the people's parameters belong to (needed to pose them).
         device: where the scene map lives.
         config: settings recorded in the manifest (JSON).
+        map_config: the scene map's settings (its memory bound; default: none, at
+            ``voxel_size``).
 
     ``meta`` (a JSON dict, empty by default) is kept in the manifest too, for whoever made the
     result (``gush3r reconstruct`` records its input and settings there, to resume).
@@ -105,9 +107,14 @@ class Reconstruction:
 
     def __init__(self, sh_degree: int, voxel_size: float = 0.02,
                  body_model: BodyModel | None = None, *,
-                 device: torch.device | str = "cpu", config: dict | None = None) -> None:
+                 device: torch.device | str = "cpu", config: dict | None = None,
+                 map_config: SceneMapConfig | None = None) -> None:
         self.sh_degree = int(sh_degree)
-        self.scene_map = SceneMap(SceneMapConfig(voxel_size), self.sh_degree, device=device)
+        if map_config is not None and map_config.voxel_size != voxel_size:
+            raise ValueError(f"map_config's voxel size {map_config.voxel_size} is not "
+                             f"voxel_size {voxel_size}")
+        self.scene_map = SceneMap(map_config or SceneMapConfig(voxel_size), self.sh_degree,
+                                  device=device)
         self._body_model = body_model
         self.body_model_name: str | None = getattr(body_model, "name", None)
         self.config = dict(config or {})
@@ -183,14 +190,15 @@ class Reconstruction:
         self._saved_tracks.discard(track_id)
 
     def snapshot(self) -> tuple:
-        """What :meth:`restore` needs to undo a frame (references: cheap)."""
-        return (self.scene_map.state_dict(), len(self._frames), dict(self._canonical),
+        """What :meth:`restore` needs to undo a frame (references and a journal of what the
+        scene map's merges overwrite: cheap). Only the latest snapshot can be restored."""
+        return (self.scene_map.snapshot(), len(self._frames), dict(self._canonical),
                 dict(self._memory), dict(self._last_seen), set(self._saved_tracks))
 
     def restore(self, snap: tuple) -> None:
         """Undo everything since :meth:`snapshot` (a frame that failed half-way)."""
         scene, n, canon, memory, seen, saved = snap
-        self.scene_map.load_state_dict(scene)  # merges replace the arrays: these are intact
+        self.scene_map.restore(scene)
         del self._frames[n:]
         self._canonical, self._memory, self._last_seen = canon, memory, seen
         self._saved_tracks = saved
@@ -228,7 +236,7 @@ class Reconstruction:
     def _read_track(self, track_id: int) -> tuple[Gaussians, Tensor | None]:
         t = load_tensors(self.folder / "humans" / f"track_{track_id}.safetensors")
         g = Gaussians(**{k: t[k] for k in ("means", "quats", "scales", "opacities", "sh")})
-        return g.to(self.scene_map.center.device), t.get("memory")
+        return g.to(self.scene_map.device), t.get("memory")
 
     def frame(self, t: int) -> FrameRecord:
         """Frame ``t``'s camera and people (from memory, or its saved chunk)."""
@@ -269,17 +277,27 @@ class Reconstruction:
 
     def gaussians_at(self, t: int) -> Gaussians:
         """G_t: the scene and every person seen at frame ``t``."""
-        people = [g.to(self.scene_map.center.device) for g in self.humans_at(t).values()]
+        people = [g.to(self.scene_map.device) for g in self.humans_at(t).values()]
         return Gaussians.cat([self.scene_gaussians(), *people])
 
-    def render(self, camera: Camera, t: int | None = None, **kw):
+    def render(self, camera: Camera, t: int | None = None, *, cull: bool = True, **kw):
         """Render the scene and the people of frame ``t`` (default: the last frame; None on
         an empty reconstruction renders the scene alone) with ``camera``; keyword arguments
-        go to :func:`~gush3r.render.rasterize`."""
+        go to :func:`~gush3r.render.rasterize`.
+
+        ``cull``: export only the scene Gaussians the camera can see
+        (:meth:`SceneMap.gaussians_in_view <gush3r.stream.scene_map.SceneMap.
+        gaussians_in_view>`; the same image, tested) instead of the whole map (a batch of
+        cameras always takes the whole map)."""
         t = len(self) - 1 if t is None else t
-        g = self.gaussians_at(t) if len(self) else self.scene_gaussians()
+        if cull and camera.K.ndim == 2:
+            scene = self.scene_map.gaussians_in_view(camera, kw.get("settings"))
+        else:
+            scene = self.scene_gaussians()
+        people = [g.to(self.scene_map.device) for g in self.humans_at(t).values()] \
+            if len(self) else []
         kw.setdefault("sh_degree", self.sh_degree)
-        return rasterize(g, camera, **kw)
+        return rasterize(Gaussians.cat([scene, *people]), camera, **kw)
 
     # -- files ----------------------------------------------------------------------------------
     def save(self, folder: str | os.PathLike, *, posed_ply: bool = False,

@@ -27,7 +27,7 @@ import copy
 import functools
 import os
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import torch
@@ -43,7 +43,11 @@ from gush3r.foundation.prior import Prior, PriorFrame
 from gush3r.gaussians import Gaussians
 from gush3r.io.outputs import HeldLock
 from gush3r.io.state import load_state, state_files
-from gush3r.stream.config import ReconstructorConfig, reconstructor_config_from_dict
+from gush3r.stream.config import (
+    ReconstructorConfig,
+    reconstructor_config_from_dict,
+    scene_map_config,
+)
 from gush3r.stream.decode import DecodedFrame, FrameDecoder
 from gush3r.stream.model import DECODERS_SHIPPED, Gush3rModel, ModelSpec, load_model
 from gush3r.stream.reconstruction import (
@@ -66,9 +70,12 @@ class FrameResult:
         index: frame index.
         prior: the prior frame (:class:`~gush3r.foundation.PriorFrame`).
         camera: this frame's camera (intrinsics from the prior).
-        scene: the accumulated scene Gaussians after this frame (G^s_t).
+        scene: the accumulated scene Gaussians after this frame (G^s_t); exported from the
+            map on first access (a copy of the whole map: a stream that does not ask pays
+            nothing), which must come before the next frame is merged.
         track_ids: this frame's track ids in the prior's detection order.
         new_scene_gaussians: how many per-pixel Gaussians were merged this frame.
+        scene_gaussians: how many the map holds after this frame (no export).
         humans: posed human Gaussians at this frame, by track id (G^h_{t,k}); posed on first
             access (skinning costs as much as the rest of a frame), from the canonical
             Gaussians of this frame.
@@ -77,10 +84,17 @@ class FrameResult:
     index: int
     prior: PriorFrame
     camera: Camera
-    scene: Gaussians
     track_ids: list[int]
     new_scene_gaussians: int
+    scene_gaussians: int = 0
     _pose: Callable[[], dict[int, Gaussians]] = field(repr=False, default=dict)
+    _scene: Callable[[], Gaussians] | None = field(repr=False, default=None)
+
+    @functools.cached_property
+    def scene(self) -> Gaussians:
+        if self._scene is None:
+            raise RuntimeError("this FrameResult holds no scene")
+        return self._scene()
 
     @property
     def prior_frame(self) -> PriorFrame:
@@ -239,7 +253,8 @@ class StreamingReconstructor:
         """Forget everything (a new video)."""
         self.reconstruction = Reconstruction(
             self.sh_degree, self.config.voxel_size, self.body_model,
-            device=_device_of(self.scene_decoder), config=config_to_dict(self.config))
+            device=_device_of(self.scene_decoder), config=config_to_dict(self.config),
+            map_config=scene_map_config(self.config))
         self.tracker = Tracker(self.config.tracker)
         self._prior_state = None
         self._resume_skip = 0
@@ -295,14 +310,22 @@ class StreamingReconstructor:
         rec.add_frame(decoded.camera, humans)
         canon = {h.track_id: rec.canonical(h.track_id) for h in humans}
         c2w = decoded.camera.c2w
+        scene_map, merges = rec.scene_map, rec.scene_map.merges
 
         def posed() -> dict[int, Gaussians]:
             with torch.no_grad():
                 return self.pose(humans, c2w, canon)
 
-        return FrameResult(index=t, prior=prior, camera=decoded.camera,
-                           scene=rec.scene_gaussians(), track_ids=track_ids,
-                           new_scene_gaussians=int(decoded.keep.sum()), _pose=posed)
+        def scene() -> Gaussians:
+            if scene_map is not self.reconstruction.scene_map or scene_map.merges != merges:
+                raise RuntimeError(f"FrameResult.scene of frame {t}: the map has changed "
+                                   f"since (later frames were merged); read it before the "
+                                   f"next step, or use reconstruction.scene_gaussians()")
+            return scene_map.gaussians()
+
+        return FrameResult(index=t, prior=prior, camera=decoded.camera, track_ids=track_ids,
+                           new_scene_gaussians=new.num, scene_gaussians=len(scene_map),
+                           _pose=posed, _scene=scene)
 
     def pose(self, humans: list[FrameHuman], c2w: Tensor,
              canonical: dict[int, Gaussians] | None = None) -> dict[int, Gaussians]:
@@ -424,6 +447,10 @@ class StreamingReconstructor:
                    save_every=save_every, posed_ply=posed_ply)
         self.out = out
         self._lock = HeldLock(out, "StreamingReconstructor.resume")
+        # the memory bound is the config's (a result of an earlier version saved none)
+        rec.scene_map.config = replace(scene_map_config(config),
+                                       voxel_size=rec.scene_map.voxel_size,
+                                       min_weight=rec.scene_map.config.min_weight)
         self.reconstruction = rec
         self._resume_skip = len(rec)
         missing = [n for n in ("tracker", "prior")
