@@ -76,6 +76,52 @@ def test_scene_decoder_shapes_and_scale_footprint(tiny):
     assert dec.head[0].weight.grad.abs().sum() > 0 and dec.dpt.dpt.head[0].weight.grad is not None
 
 
+def test_the_scene_head_as_a_pixel_mlp_is_its_convolutions(monkeypatch):
+    from gush3r.decoders import scene
+
+    torch.manual_seed(4)
+    head = torch.nn.Sequential(torch.nn.Conv2d(7, 9, 1), torch.nn.GELU(),
+                               torch.nn.Conv2d(9, 5, 1)).double()
+    x = torch.randn(1, 7, 13, 11, dtype=torch.float64)
+    want = head(x)[0].permute(1, 2, 0).reshape(-1, 5)
+    monkeypatch.setattr(scene, "PIXEL_BLOCK", 50)  # 143 pixels: three blocks
+    got = scene.pixel_mlp(head, x[0].permute(1, 2, 0).reshape(-1, 7))
+    torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
+    with pytest.raises(ValueError, match="not per-pixel"):
+        scene.pixel_mlp(torch.nn.Sequential(torch.nn.Conv2d(7, 5, 3)), got[:, :7])
+
+
+def test_hgt_blocks_of_queries_change_nothing(monkeypatch):
+    """The HGT's layers run over blocks of vertex queries: the same Gaussians, memory and
+    gradients as one block of all of them."""
+    from gush3r.decoders import human
+
+    torch.manual_seed(3)
+    dec = HumanGaussianDecoder(HumanDecoderConfig(token_dim=32, human_dim=24, dim=32,
+                                                  depth=2, heads=4, pixels=False))
+    args = (torch.randn(1, 12, 32), torch.randn(2, 24), torch.randn(2, 700, 3),
+            dec.initial_memory(2))
+
+    def run(block):
+        monkeypatch.setattr(human, "QUERY_BLOCK", block)
+        dec.zero_grad()
+        out = dec(*args)
+        loss = sum((g.sh ** 2).sum() + g.scales.sum() + g.opacities.sum()
+                   for g in out.gaussians) + out.memory.square().sum()
+        loss.backward()
+        return out, {n: p.grad.clone() for n, p in dec.named_parameters()
+                     if p.grad is not None}
+
+    (a, ga), (b, gb) = run(128), run(10 ** 9)
+    for x, y in zip(a.gaussians, b.gaussians, strict=True):
+        for f in ("quats", "scales", "opacities", "sh"):
+            torch.testing.assert_close(getattr(x, f), getattr(y, f), rtol=0, atol=1e-6)
+    torch.testing.assert_close(a.memory, b.memory, rtol=0, atol=1e-6)
+    assert ga.keys() == gb.keys() and len(ga) > 10
+    for n in ga:
+        torch.testing.assert_close(ga[n], gb[n], rtol=1e-4, atol=1e-5)
+
+
 def test_human_decoder_outputs_and_memory():
     torch.manual_seed(0)
     cfg = HumanDecoderConfig(token_dim=32, human_dim=24, dim=32, depth=2, heads=4,

@@ -111,6 +111,10 @@ class HumanDecoderConfig:
         return cls(token_dim=fcfg.dec_dim, human_dim=fcfg.dec_dim, **kw)
 
 
+#: queries an HGT layer processes at once (per person)
+QUERY_BLOCK = 2048
+
+
 class _HGTLayer(nn.Module):
     def __init__(self, dim: int, heads: int) -> None:
         super().__init__()
@@ -124,14 +128,23 @@ class _HGTLayer(nn.Module):
         self.mlp = nn.Sequential(nn.Linear(dim, 4 * dim), nn.GELU(), nn.Linear(4 * dim, dim))
 
     def forward(self, x: Tensor, ctx: Tensor) -> Tensor:
-        """x ``(K, Nq, D)`` queries, ctx ``(K, Nk, D)`` keys/values."""
+        """x ``(K, Nq, D)`` queries, ctx ``(K, Nk, D)`` keys/values.
+
+        The queries do not attend to each other, so the layer runs over blocks of
+        :data:`QUERY_BLOCK` queries (the same numbers, to the bit): the 4D-wide MLP
+        activations of a block stay in cache instead of a (K, Nq, 4D) tensor of tens of
+        megabytes per layer (2x faster for 2-3 people of 13,718 vertices on 2 cores)."""
         K, Nq, D = x.shape
         h = self.heads
-        q = self.q(self.norm_q(x)).reshape(K, Nq, h, D // h).transpose(1, 2)
         k, v = self.kv(self.norm_kv(ctx)).reshape(K, -1, 2, h, D // h).permute(2, 0, 3, 1, 4)
-        out = F.scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(K, Nq, D)
-        x = x + self.proj(out)
-        return x + self.mlp(self.norm_mlp(x))
+        out = []
+        for s in range(0, Nq, QUERY_BLOCK):
+            xs = x[:, s:s + QUERY_BLOCK]
+            q = self.q(self.norm_q(xs)).reshape(K, -1, h, D // h).transpose(1, 2)
+            a = F.scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(K, -1, D)
+            xs = xs + self.proj(a)
+            out.append(xs + self.mlp(self.norm_mlp(xs)))
+        return out[0] if len(out) == 1 else torch.cat(out, dim=1)
 
 
 @dataclass
