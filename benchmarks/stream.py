@@ -52,17 +52,31 @@ from pathlib import Path
 
 import torch
 
-# GUSH3R_BENCH_ROOT: another checkout's package (what --against runs this script with)
-sys.path.insert(0, os.environ.get("GUSH3R_BENCH_ROOT") or str(Path(__file__).resolve().parents[1]))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from foundation import current_rss_mb  # noqa: E402  (benchmarks/foundation.py)
+# GUSH3R_BENCH_ROOT: another checkout's package (what --against runs this script with);
+# nothing may import gush3r before (benchmarks/foundation.py would put this checkout first)
+_ROOT = os.environ.get("GUSH3R_BENCH_ROOT") or str(Path(__file__).resolve().parents[1])
+sys.path.insert(0, _ROOT)
 
 from gush3r.allocator import keep_freed_memory  # noqa: E402
 from gush3r.eval.speed import SPEED_STAGES, wrap_stream_stages  # noqa: E402
 from gush3r.gaussians import Gaussians  # noqa: E402
 from gush3r.profiling import StageTimer  # noqa: E402
 from gush3r.stream.scene_map import SceneMap, SceneMapConfig, voxel_keys  # noqa: E402
+
+if not Path(sys.modules["gush3r"].__file__).resolve().is_relative_to(Path(_ROOT).resolve()):
+    raise SystemExit(f"benchmarks/stream.py: gush3r was imported from "
+                     f"{sys.modules['gush3r'].__file__}, not from {_ROOT}")
+
+
+def current_rss_mb() -> float:
+    """This process's resident memory now (MB; Linux)."""
+    import resource
+
+    try:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * resource.getpagesize() / 2**20
+    except OSError:
+        return float("nan")
 
 
 def naive_merge(voxels: dict, g: Gaussians, conf: torch.Tensor, voxel_size: float) -> None:
@@ -108,6 +122,44 @@ def plot_memory(memory: list[tuple[int, float, float]], path: Path) -> None:
     d.text((W // 2 - 40, H - pad + 10), f"frame (1..{n})", fill="black")
     path.parent.mkdir(parents=True, exist_ok=True)
     img.save(path)
+
+
+def render_culling(rec, repeats: int = 5) -> None:
+    """The last frame rendered from its own camera and from it turned by 90 and 180 degrees
+    (most of the map behind it): the whole map exported and rasterised, against the map
+    culled to what can reach the image (``Reconstruction.render(cull=True)``), alternating;
+    and whether the images are the same."""
+    if not hasattr(rec.reconstruction.scene_map, "gaussians_in_view"):
+        return
+    from gush3r import Camera
+
+    t = len(rec.reconstruction) - 1
+    cam = rec.reconstruction.camera(t)
+    print(f"\nthe frame's render, the whole map ({len(rec.reconstruction.scene_map)} "
+          f"Gaussians) against the culled map (median of {repeats}, s):")
+    print("| camera | whole map | culled | speed-up | Gaussians drawn | same image |")
+    print("|---|---|---|---|---|---|")
+    for yaw in (0, 90, 180):
+        import math
+
+        a = math.radians(yaw)
+        R = torch.tensor([[math.cos(a), 0, math.sin(a)], [0, 1, 0],
+                          [-math.sin(a), 0, math.cos(a)]], dtype=torch.float64)
+        turn = torch.eye(4, dtype=torch.float64)
+        turn[:3, :3] = R
+        c = Camera(cam.K, cam.c2w @ turn, cam.width, cam.height)
+        times = {True: [], False: []}
+        out = {}
+        with torch.no_grad():
+            for _ in range(repeats):
+                for cull in (False, True):
+                    t0 = time.perf_counter()
+                    out[cull] = rec.render(c, t, cull=cull)
+                    times[cull].append(time.perf_counter() - t0)
+            drawn = rec.reconstruction.scene_map.gaussians_in_view(c).num
+        same = torch.equal(out[True].rgb, out[False].rgb)
+        w, k = statistics.median(times[False]), statistics.median(times[True])
+        print(f"| turned {yaw} deg | {w:.4f} | {k:.4f} | {w / k:.2f}x | {drawn} | {same} |")
 
 
 def human_sweep(hd, body, token_dim: int, people: int = 2, repeats: int = 5,
@@ -202,6 +254,54 @@ class LoopedOracle:
         return prior, new
 
 
+GARDEN = Path(__file__).resolve().parents[2] / "shared" / "data" / "gsplat-garden" / \
+    "test_garden.npz"
+
+
+def garden_clip(n: int, width: int, height: int) -> list:
+    """``n`` frames (uint8 ``(H, W, 3)``) of a real captured scene: the 138,766 coloured points
+    of Mip-NeRF 360's "garden" (``../shared/data``, gsplat's test asset) rendered as small
+    Gaussians from its first camera swung by up to 15 degrees about the scene's centre: a
+    clip out of the synthetic training domain, where the tiny prior is inconsistent from
+    frame to frame as on a real video."""
+    import math
+
+    import numpy as np
+
+    from gush3r import Camera, Gaussians
+    from gush3r.render import rasterize
+    from gush3r.sh import rgb_to_sh
+
+    if not GARDEN.is_file():
+        raise SystemExit(f"--clip garden needs {GARDEN} (the repository's ../shared/data)")
+    z = np.load(GARDEN)
+    means = torch.from_numpy(z["means3d"]).float()
+    rgb = torch.from_numpy(z["colors"]).float() / 255
+    N = means.shape[0]
+    g = Gaussians(means=means, quats=torch.tensor([[1.0, 0, 0, 0]]).expand(N, 4).contiguous(),
+                  scales=torch.full((N, 3), 0.02), opacities=torch.full((N,), 0.95),
+                  sh=rgb_to_sh(rgb)[:, None, :])
+    view = torch.from_numpy(z["viewmats"][0]).double()
+    K = torch.from_numpy(z["Ks"][0]).double()
+    s = width / float(z["width"])
+    K = K * torch.tensor([[s], [height / float(z["height"])], [1.0]], dtype=torch.float64)
+    c2w = torch.linalg.inv(view)
+    centre = means.double().median(0).values
+    frames = []
+    for i in range(n):
+        a = math.radians(15.0 * math.sin(2 * math.pi * i / max(n, 1)))
+        R = torch.tensor([[math.cos(a), 0, math.sin(a)], [0, 1, 0],
+                          [-math.sin(a), 0, math.cos(a)]], dtype=torch.float64)
+        turn = torch.eye(4, dtype=torch.float64)
+        turn[:3, :3] = R
+        turn[:3, 3] = centre - R @ centre
+        cam = Camera(K, turn @ c2w, width, height)
+        with torch.no_grad():
+            out = rasterize(g, cam, sh_degree=0, background=(0.5, 0.5, 0.5), mode="rgb")
+        frames.append((out.rgb.clamp(0, 1) * 255).round().byte().numpy())
+    return frames
+
+
 def timeline(args) -> dict:
     """The long stream of ``--loop``: per frame, each stage's seconds, the map's size and
     the process's resident memory (whichever gush3r is on the path)."""
@@ -215,11 +315,15 @@ def timeline(args) -> dict:
 
     if args.threads:
         torch.set_num_threads(args.threads)
-    keep_freed_memory()
+    if args.keep_freed_memory:  # off by default here: the resident memory a user's run has
+        keep_freed_memory()
     W, H = (int(x) for x in args.size.lower().split("x"))
     body = AnnyBody()
     tmp = tempfile.TemporaryDirectory(prefix="gush3r_bench_timeline_")
     cache = Path(args.cache) if args.cache else Path(tmp.name)
+    clip = garden_clip(args.loop, W, H) if args.clip == "garden" else None
+    if clip is not None and args.prior != "model":
+        raise SystemExit("--clip garden streams RGB frames: it needs --prior model")
     seq = Sequence(generate_sequence(cache / f"loop_{args.loop}_{W}x{H}_{args.seed}",
                                      args.loop, W, H, args.seed,
                                      people=(args.people, args.people), body=body,
@@ -246,7 +350,9 @@ def timeline(args) -> dict:
     rows = []
     t_all = time.perf_counter()
     for i in range(args.frames):
-        frame = i if args.prior == "oracle" else seq.read_rgb(pingpong(i, args.loop))
+        frame = i if args.prior == "oracle" else \
+            clip[pingpong(i, args.loop)] if clip is not None else \
+            seq.read_rgb(pingpong(i, args.loop))
         with st.frame() as times:
             r = rec.step(frame)
             if args.render:
@@ -288,45 +394,57 @@ def summarise(name: str, res: dict) -> list[str]:
         y = [r.get(s, 0.0) for r in rows]
         early = statistics.fmean(y[a0:a1])
         late = statistics.fmean(y[-100:] if n >= 300 else y[-(n // 4):])
+        w0, w1 = y[a0:a1], (y[-100:] if n >= 300 else y[-(n // 4):])
+        med = f"{1000 * statistics.median(w0):.1f} / {1000 * statistics.median(w1):.1f}"
         out.append(f"| {name} | {s} | {1000 * early:.1f} | {1000 * late:.1f} | "
                    f"{100 * (late / early - 1) if early else 0:+.1f} % | "
-                   f"{slope_ms_per_1000(y, a0):+.2f} |")
+                   f"{slope_ms_per_1000(y, a0):+.2f} | {med} |")
     sc = [r["scene"] for r in rows]
     rss = [r["rss_mb"] for r in rows]
     out.append(f"| {name} | scene Gaussians | {sc[a0]} | {sc[-1]} | "
-               f"{100 * (sc[-1] / max(sc[a0], 1) - 1):+.1f} % | |")
+               f"{100 * (sc[-1] / max(sc[a0], 1) - 1):+.1f} % | | |")
     out.append(f"| {name} | RSS MB | {rss[a0]:.0f} | {rss[-1]:.0f} | "
-               f"{100 * (rss[-1] / rss[a0] - 1):+.1f} % | |")
+               f"{100 * (rss[-1] / rss[a0] - 1):+.1f} % | | max {max(rss[a0:]):.0f} |")
     return out
 
 
 def plot_timeline(runs: list[tuple[str, dict]], path: Path, window: int = 25) -> None:
     """Seconds per frame (running median over ``window`` frames) of each stage against the
-    frame index, one panel per run (PIL only)."""
+    frame index, and the resident memory (grey, its own scale), one panel per run (PIL)."""
     from PIL import Image, ImageDraw
 
     colours = {"total": (0, 0, 0), "prior": (31, 119, 180), "scene decoder": (255, 127, 14),
                "filter+merge": (44, 160, 44), "humans": (214, 39, 40), "render": (148, 103, 189)}
     W, H, pad = 900, 300, 45
+
+    def smooth(y: list[float]) -> list[float]:
+        return [statistics.median(y[max(0, i - window + 1):i + 1]) for i in range(len(y))]
+
     img = Image.new("RGB", (W, H * len(runs)), "white")
     d = ImageDraw.Draw(img)
-    top = max(max(r["frames"][i].get("total", 0) for i in range(len(r["frames"])))
-              for _, r in runs) * 1.05
+    top = max(max(smooth([f.get("total", 0.0) for f in r["frames"]])) for _, r in runs) * 1.15
+    mem_top = max(max(f["rss_mb"] for f in r["frames"]) for _, r in runs) * 1.05
     for k, (name, res) in enumerate(runs):
         rows = res["frames"]
         n = len(rows)
         y0 = k * H
+
+        def xy(i: int, v: float, scale: float) -> tuple[float, float]:
+            return (pad + (W - 2 * pad) * i / max(n - 1, 1),  # noqa: B023
+                    y0 + H - pad - (H - 2 * pad) * min(v / scale, 1.0))  # noqa: B023
+
         d.rectangle([pad, y0 + pad, W - pad, y0 + H - pad], outline="black")
-        d.text((pad + 5, y0 + 8), f"{name}: s/frame against the frame index (1..{n}), "
-                                  f"running median of {window}; top {top:.2f} s", fill="black")
+        d.text((pad + 5, y0 + 8), f"{name}: s/frame against the frame index (1..{n}), running "
+                                  f"median of {window}; top {top:.2f} s; RSS (grey) top "
+                                  f"{mem_top:.0f} MB", fill="black")
+        d.line([xy(i, f["rss_mb"], mem_top) for i, f in enumerate(rows)], fill=(160, 160, 160),
+               width=1)
         for j, (stage, col) in enumerate(colours.items()):
             if not any(stage in r for r in rows):
                 continue
-            y = [r.get(stage, 0.0) for r in rows]
-            sm = [statistics.median(y[max(0, i - window + 1):i + 1]) for i in range(n)]
-            pts = [(pad + (W - 2 * pad) * i / max(n - 1, 1),
-                    y0 + H - pad - (H - 2 * pad) * v / top) for i, v in enumerate(sm)]
-            d.line(pts, fill=col, width=2 if stage == "total" else 1)
+            sm = smooth([r.get(stage, 0.0) for r in rows])
+            d.line([xy(i, v, top) for i, v in enumerate(sm)], fill=col,
+                   width=2 if stage == "total" else 1)
             d.text((W - pad - 110, y0 + pad + 5 + 13 * j), stage, fill=col)
     path.parent.mkdir(parents=True, exist_ok=True)
     img.save(path)
@@ -368,18 +486,21 @@ def run_timeline(args) -> int:
                             str(Path(tmp.name) / "tree")], capture_output=True)
         tmp.cleanup()
     n = args.frames
-    print(f"\n{n} frames of a {args.loop}-frame room walked forth and back, {args.size}, "
+    what = "room" if args.clip == "synthetic" else "garden clip"
+    print(f"\n{n} frames of a {args.loop}-frame {what} walked forth and back, {args.size}, "
           f"prior {args.prior}, render {'on' if args.render else 'off'}, "
           f"{runs[-1][1]['threads']} threads (ms per frame, means):")
     early = "frames 100-200" if n >= 300 else f"frames {n // 4}-{n // 2}"
     late = "last 100" if n >= 300 else f"last {n // 4}"
-    print(f"| revision | stage | {early} | {late} | change | slope (ms / 1000 frames) |")
-    print("|---|---|---|---|---|---|")
+    print(f"| revision | stage | {early} (mean) | {late} (mean) | change | slope (ms / 1000 "
+          f"frames) | medians |")
+    print("|---|---|---|---|---|---|---|")
     for name, res in runs:
         for line in summarise(name, res):
             print(line)
     plot = here.parent / "results" / "stream_timeline.png"
     plot_timeline(runs, plot)
+    plot.with_suffix(".json").write_text(json.dumps({"argv": sys.argv[1:], "runs": runs}))
     print(f"\nper-stage time against the frame index: {plot}")
     return 0
 
@@ -407,6 +528,9 @@ def main(argv=None) -> int:
     ap.add_argument("--loop", type=int, default=0,
                     help="the long-stream mode: an L-frame sequence walked forth and back for "
                          "--frames frames (see the module docstring)")
+    ap.add_argument("--clip", choices=("synthetic", "garden"), default="synthetic",
+                    help="--loop mode: the generated room, or a clip rendered from the real "
+                         "garden points of ../shared/data (with --prior model)")
     ap.add_argument("--render", action=argparse.BooleanOptionalAction, default=True,
                     help="render each frame from its own camera (--loop mode)")
     ap.add_argument("--against", default=None, metavar="REV",
@@ -418,6 +542,9 @@ def main(argv=None) -> int:
                     help="--loop mode: the reconstructor's scene_max_gaussians")
     ap.add_argument("--compile", action="store_true",
                     help="also time the Human Gaussian Decoder under torch.compile")
+    ap.add_argument("--keep-freed-memory", action="store_true",
+                    help="--loop mode: tune glibc malloc to keep freed blocks (as the short "
+                         "mode always does; the resident memory then holds up to 1 GB freed)")
     ap.add_argument("--json", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--cache", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -520,6 +647,7 @@ def main(argv=None) -> int:
     print("|---|---|---|---|---|---|")
     for f, n, mb, rb, rss, k in rows:
         print(f"| {f} | {n} | {mb:.2f} | {rb:.2f} | {rss:.0f} | {k} |")
+    render_culling(rec)
     human_sweep(model.human_decoder, body, model.prior.cfg.dec_dim, compile_=args.compile)
     plot = Path(__file__).resolve().parent / "results" / "stream_memory.png"
     plot_memory(memory, plot)

@@ -132,4 +132,5 @@ def test_stream_timeline_helpers():
               for i in range(300)]
     rows = st.summarise("now", {"frames": frames})
     assert rows[0].startswith("| now | prior | 100.0 | 100.0 | +0.0 %")
+    assert rows[0].endswith("| 100.0 / 100.0 |")
     assert any("scene Gaussians | 1100 | 1299" in r for r in rows)

@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 
@@ -82,6 +84,10 @@ def test_incremental_merge_equals_folding_everything_at_once(small_tail):
         tail = m.tail
         m.merge(g, c)
         compactions += m.tail < tail
+        # the tail's index: runs halving in size, O(log T) of them
+        sizes = [k.numel() for k, _ in m._runs]
+        assert sum(sizes) == m.tail and len(sizes) <= math.log2(max(m.tail, 1)) + 1
+        assert all(a >= 2 * b for a, b in zip(sizes, sizes[1:], strict=False))
         batches.append(g)
         confs.append(c)
     assert compactions >= 3  # the tail was sorted into the main block along the way

@@ -99,6 +99,16 @@ def _merge_sorted(a: Int[Tensor, " A"], b: Int[Tensor, " B"]
     return pa, pb
 
 
+def _merged_run(ka: Tensor, ra: Tensor, kb: Tensor, rb: Tensor) -> tuple[Tensor, Tensor]:
+    """Two sorted runs of (keys, rows) with no key in common, as one (new tensors)."""
+    pa, pb = _merge_sorted(ka, kb)
+    keys = torch.empty(ka.numel() + kb.numel(), dtype=ka.dtype, device=ka.device)
+    rows = torch.empty_like(keys)
+    keys[pa], keys[pb] = ka, kb
+    rows[pa], rows[pb] = ra, rb
+    return keys, rows
+
+
 class SceneMap:
     """Accumulated scene Gaussians in a metric voxel grid.
 
@@ -110,10 +120,11 @@ class SceneMap:
     *tail* of the rows created since (with a sorted index of its keys), in buffers with spare
     capacity. :meth:`merge` finds each new Gaussian's voxel by binary search in both, updates
     the rows it touches in place and appends the voxels it creates to the tail: O(N log M) for
-    N new Gaussians and a map of M voxels, with no pass over the whole map's rows (the tail's
-    sorted index, 16 bytes a row, is merged with the new keys). When the tail outgrows the
-    main block (or dropped rows are a quarter of the map) the two are sorted into one main
-    block again: amortised, a few row copies per created voxel. The
+    N new Gaussians and a map of M voxels, with no pass over the whole map (the tail's index is
+    a few sorted runs of halving sizes, merged as a binary counter carries: O(log T) runs,
+    each key merged O(log T) times). When the tail outgrows the main block (or dropped rows
+    are a quarter of the map) the two are sorted into one main block again: amortised, a few
+    row copies per created voxel. The
     result is the same as folding every Gaussian ever merged at once (ties of confidence go to
     the earliest member), to the order of the float additions, which is kept: old voxel first,
     then the new members in their order.
@@ -145,8 +156,8 @@ class SceneMap:
         self._n = 0     # rows in use
         self._ms = 0    # rows [0, ms) are the sorted main block; [ms, n) the tail
         self._live = 0  # rows not evicted
-        self._tail_keys = torch.zeros(0, dtype=torch.int64, device=self._device)
-        self._tail_rows = torch.zeros(0, dtype=torch.int64, device=self._device)
+        # the tail's index: sorted runs of (keys, rows), each at most half the one before
+        self._runs: list[tuple[Tensor, Tensor]] = []
         #: merges so far (frames)
         self.merges = 0
         #: voxels dropped by the memory bound: "unconfirmed" and "cap"
@@ -217,7 +228,7 @@ class SceneMap:
     def nbytes(self) -> int:
         """Bytes the map's buffers hold (spare capacity included) and its tail index."""
         return sum(t.numel() * t.element_size() for t in self._buf.values()) + \
-            (self._tail_keys.numel() + self._tail_rows.numel()) * 8
+            sum(k.numel() + r.numel() for k, r in self._runs) * 8
 
     def _lookup(self, keys: Int[Tensor, " N"]) -> Int[Tensor, " N"]:
         """The rows holding ``keys`` (live or dropped), -1 where none does."""
@@ -226,20 +237,39 @@ class SceneMap:
             main = self._buf["keys"][:self._ms]
             p = torch.searchsorted(main, keys).clamp_(max=self._ms - 1)
             rows = torch.where(main.index_select(0, p) == keys, p, rows)
-        T = self._tail_keys.numel()
-        if T:
-            p = torch.searchsorted(self._tail_keys, keys).clamp_(max=T - 1)
-            rows = torch.where(self._tail_keys.index_select(0, p) == keys,
-                               self._tail_rows.index_select(0, p), rows)
+        for run_keys, run_rows in self._runs:
+            p = torch.searchsorted(run_keys, keys).clamp_(max=run_keys.numel() - 1)
+            rows = torch.where(run_keys.index_select(0, p) == keys,
+                               run_rows.index_select(0, p), rows)
         return rows
+
+    def _add_run(self, keys: Int[Tensor, " A"], rows: Int[Tensor, " A"]) -> None:
+        """Index new tail rows (``keys`` sorted): a new run, merged with the runs before it
+        while they are less than twice its size (so the runs halve in size: O(log T) of them,
+        and each row is merged O(log T) times)."""
+        runs = self._runs
+        runs.append((keys, rows))
+        while len(runs) > 1 and runs[-2][0].numel() < 2 * runs[-1][0].numel():
+            (ka, ra), (kb, rb) = runs.pop(-2), runs.pop()
+            runs.append(_merged_run(ka, ra, kb, rb))
+
+    def _tail_index(self) -> tuple[Int[Tensor, " T"], Int[Tensor, " T"]]:
+        """The tail's keys in order and their rows (all runs merged)."""
+        if not self._runs:
+            empty = torch.zeros(0, dtype=torch.int64, device=self._device)
+            return empty, empty
+        k, r = self._runs[0]
+        for kb, rb in self._runs[1:]:
+            k, r = _merged_run(k, r, kb, rb)
+        return k, r
 
     def _order(self, mask: Tensor | None = None) -> Int[Tensor, " R"]:
         """The live rows (and, with ``mask (n,)``, only those where it holds) in key order."""
         alive = self._buf["alive"][:self._n]
         ok = alive if mask is None else alive & mask
         ra = ok[:self._ms].nonzero()[:, 0]
-        rb = self._tail_rows[ok[self._tail_rows]] if self._tail_rows.numel() else \
-            self._tail_rows
+        tail = self._tail_index()[1]
+        rb = tail[ok[tail]]
         if not rb.numel():
             return ra
         keys = self._buf["keys"]
@@ -263,7 +293,10 @@ class SceneMap:
         cap = self._buf["keys"].shape[0]
         if self._n + rows <= cap:
             return
-        new = self._empty(max(self._n + rows, cap + cap // 2, 1024))
+        grown = max(cap + cap // 2, 1024)
+        if self.config.max_voxels:  # no spare room far beyond what the cap lets the map hold
+            grown = min(grown, self.config.max_voxels + self.config.max_voxels // 8)
+        new = self._empty(max(self._n + rows, grown))
         for k, t in self._buf.items():
             new[k][:self._n] = t[:self._n]
         self._buf = new
@@ -278,8 +311,7 @@ class SceneMap:
             new[k][:n] = t[order]
         self._buf, self._n, self._ms, self._live = new, n, n, n
         self._new_buffers()
-        self._tail_keys = self._tail_keys[:0]
-        self._tail_rows = self._tail_rows[:0]
+        self._runs = []
 
     def _new_buffers(self) -> None:
         # the buffers a snapshot holds are left as they are from here on: what the journal
@@ -405,13 +437,7 @@ class SceneMap:
                 torch.index_select(v, 0, fresh, out=B[k][self._n:self._n + a])
             rows = torch.arange(self._n, self._n + a, device=uniq.device)
             fk = uniq[fresh]
-            pa, pb = _merge_sorted(self._tail_keys, fk)
-            T = self._tail_keys.numel() + a
-            tk = torch.empty(T, dtype=torch.int64, device=uniq.device)
-            tr = torch.empty(T, dtype=torch.int64, device=uniq.device)
-            tk[pa], tk[pb] = self._tail_keys, fk
-            tr[pa], tr[pb] = self._tail_rows, rows
-            self._tail_keys, self._tail_rows = tk, tr
+            self._add_run(fk, rows)
             self._n += a
 
     def _expire(self, t: int) -> None:
@@ -436,6 +462,7 @@ class SceneMap:
         excess = self._live - int(cap * self.config.evict_to)
         low = torch.topk(self._buf["weight"][live], excess, largest=False, sorted=False).indices
         self._drop(live[low], "cap")
+        self._compact()  # a pass over the map already: the dropped rows go now
 
     # -- export -------------------------------------------------------------------------------
     def _export(self, rows: Tensor) -> Gaussians:
@@ -527,8 +554,7 @@ class SceneMap:
         buf["alive"] = torch.ones(n, dtype=torch.bool, device=sd["keys"].device)
         self._buf = {k: buf[k] for k in self._ALL}
         self._n = self._ms = self._live = n
-        self._tail_keys = torch.zeros(0, dtype=torch.int64, device=sd["keys"].device)
-        self._tail_rows = self._tail_keys.clone()
+        self._runs = []
         self.merges = int(sd["merges"]) if "merges" in sd else 0
         if "evicted" in sd:
             e = sd["evicted"].tolist()
@@ -552,12 +578,12 @@ class SceneMap:
         """What :meth:`restore` needs to undo the merges from now on (cheap: references, and
         from now on a journal of the rows merges overwrite). A new snapshot ends the last."""
         self._journal = []
-        return (self._buf, self._n, self._ms, self._live, self._tail_keys, self._tail_rows,
+        return (self._buf, self._n, self._ms, self._live, list(self._runs),
                 self.merges, dict(self.evicted), list(self._pending), self._journal)
 
     def restore(self, snap: tuple) -> None:
         """Undo every merge since ``snap`` (:meth:`snapshot`'s, the latest)."""
-        (buf, n, ms, live, tk, tr, merges, evicted, pending, journal) = snap
+        (buf, n, ms, live, runs, merges, evicted, pending, journal) = snap
         if journal is not self._journal:
             raise RuntimeError("SceneMap.restore: not the latest snapshot")
         # the rows overwritten in the snapshot's buffers (until new ones replaced them)
@@ -566,7 +592,7 @@ class SceneMap:
             for k, v in old.items():
                 buf[k][rows] = v
         self._buf, self._n, self._ms, self._live = buf, n, ms, live
-        self._tail_keys, self._tail_rows = tk, tr
+        self._runs = list(runs)
         self.merges, self.evicted = merges, evicted
         self._pending = deque(pending)
         self._journal = []
