@@ -55,7 +55,7 @@ import gush3r.foundation.network as network_module  # noqa: E402
 from gush3r.allocator import keep_freed_memory  # noqa: E402
 from gush3r.foundation import Human3R, StreamConfig  # noqa: E402
 from gush3r.foundation.presets import PRESET_IMAGE_SIZE  # noqa: E402
-from gush3r.profiling import StageTimer  # noqa: E402
+from gush3r.profiling import StageTimer, current_rss_mb  # noqa: E402
 
 SIZES = {"tiny": (192, 256)}
 DEFAULT_SIZE = (288, 512)
@@ -64,14 +64,6 @@ DEFAULT_SIZE = (288, 512)
 def rss_mb() -> float:
     """Peak resident set size of this process so far (MB)."""
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-
-
-def current_rss_mb() -> float:
-    try:
-        with open("/proc/self/statm") as f:
-            return int(f.read().split()[1]) * resource.getpagesize() / 2**20
-    except OSError:
-        return float("nan")
 
 
 def frames(n: int, hw: tuple[int, int], seed: int = 0) -> list[np.ndarray]:

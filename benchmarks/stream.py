@@ -63,20 +63,16 @@ from gush3r.gaussians import Gaussians  # noqa: E402
 from gush3r.profiling import StageTimer  # noqa: E402
 from gush3r.stream.scene_map import SceneMap, SceneMapConfig, voxel_keys  # noqa: E402
 
+try:
+    from gush3r.profiling import current_rss_mb
+except ImportError:  # a checkout from before it (--against)
+    def current_rss_mb() -> float:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+
 if not Path(sys.modules["gush3r"].__file__).resolve().is_relative_to(Path(_ROOT).resolve()):
     raise SystemExit(f"benchmarks/stream.py: gush3r was imported from "
                      f"{sys.modules['gush3r'].__file__}, not from {_ROOT}")
-
-
-def current_rss_mb() -> float:
-    """This process's resident memory now (MB; Linux)."""
-    import resource
-
-    try:
-        with open("/proc/self/statm") as f:
-            return int(f.read().split()[1]) * resource.getpagesize() / 2**20
-    except OSError:
-        return float("nan")
 
 
 def naive_merge(voxels: dict, g: Gaussians, conf: torch.Tensor, voxel_size: float) -> None:

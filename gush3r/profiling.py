@@ -14,7 +14,7 @@ from contextlib import contextmanager
 
 import torch
 
-__all__ = ["StageTimer"]
+__all__ = ["StageTimer", "current_rss_mb"]
 
 
 class StageTimer:
@@ -80,3 +80,15 @@ class StageTimer:
         t0 = time.perf_counter()
         yield self.times
         self.times["total"] = time.perf_counter() - t0
+
+
+def current_rss_mb() -> float:
+    """This process's resident memory now, in MB (``/proc/self/statm``; NaN where there is
+    none, off Linux)."""
+    import resource
+
+    try:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * resource.getpagesize() / 2**20
+    except OSError:
+        return float("nan")

@@ -80,3 +80,19 @@ def test_stage_timer_cuda_peak(peak_memory):
     else:
         assert st.cuda_peak == {} and torch.cuda.max_memory_allocated() >= 2**26
 
+
+
+def test_current_rss_mb_is_this_process():
+    import sys
+
+    from gush3r.profiling import current_rss_mb
+
+    before = current_rss_mb()
+    if not sys.platform.startswith("linux"):
+        assert before != before  # NaN off Linux
+        return
+    block = bytearray(64 * 2**20)  # 64 MB, touched
+    block[::4096] = b"x" * len(block[::4096])
+    after = current_rss_mb()
+    assert 30 < before < 1e6 and after - before > 50
+    del block
