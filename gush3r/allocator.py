@@ -5,8 +5,9 @@ them back to the OS when freed, so a network whose layers allocate tens of megab
 page faults on every layer of every frame. :func:`keep_freed_memory` raises the threshold and
 the trim threshold so freed blocks are reused. On the ``672S`` Human3R preset at 512x288 on two
 cores this saves about 3 % per frame (``benchmarks/foundation.py``). It changes the whole
-process's allocator, so the library never calls it on import; the benchmark and command line
-do. Preloading jemalloc or tcmalloc (``LD_PRELOAD``) has the same effect.
+process's allocator, so neither the library nor the command line calls it; the benchmarks
+do (``benchmarks/stream.py --loop`` only with ``--keep-freed-memory``). Preloading jemalloc
+or tcmalloc (``LD_PRELOAD``) has the same effect.
 """
 
 from __future__ import annotations
