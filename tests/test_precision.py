@@ -82,7 +82,10 @@ def test_the_shipped_stream_in_bf16_stays_close_to_fp32(frames):
         rec.prior.stream = replace(rec.prior.stream, precision=p)
         rec.config = replace(rec.config, precision=p)
         torch.manual_seed(0)
-        results[p] = [rec.step(f) for f in frames]
+        results[p] = []
+        for f in frames:
+            results[p].append(rec.step(f))
+            assert results[p][-1].scene.num  # a frame's scene is read before the next frame
     for a, b in zip(results["fp32"], results["bf16"], strict=True):
         pa, pb = a.prior, b.prior
         assert pb.pts_world.dtype == pb.c2w.dtype == torch.float32

@@ -83,16 +83,15 @@ def test_stage_timer_cuda_peak(peak_memory):
 
 
 def test_current_rss_mb_is_this_process():
+    """The same resident size the kernel reports in /proc/self/status (VmRSS)."""
     import sys
 
     from gush3r.profiling import current_rss_mb
 
-    before = current_rss_mb()
     if not sys.platform.startswith("linux"):
-        assert before != before  # NaN off Linux
+        assert current_rss_mb() != current_rss_mb()  # NaN off Linux
         return
-    block = bytearray(64 * 2**20)  # 64 MB, touched
-    block[::4096] = b"x" * len(block[::4096])
-    after = current_rss_mb()
-    assert 30 < before < 1e6 and after - before > 50
-    del block
+    with open("/proc/self/status") as f:
+        kb = next(int(line.split()[1]) for line in f if line.startswith("VmRSS:"))
+    got = current_rss_mb()
+    assert 30 < got < 1e6 and abs(got - kb / 1024) < 8  # the two reads are moments apart

@@ -142,6 +142,19 @@ class SceneMap:
     that failed half-way); the rows a merge overwrites are journaled for it.
     """
 
+    # the public arrays (gathered on access by __getattr__; no instance holds them)
+    keys: Int[Tensor, " V"]
+    center: Float[Tensor, "V 3"]
+    best_conf: Float[Tensor, " V"]
+    best_quat: Float[Tensor, "V 4"]
+    weight: Float[Tensor, " V"]
+    sum_quat: Float[Tensor, "V 4"]
+    sum_log_scale: Float[Tensor, "V 3"]
+    sum_opacity: Float[Tensor, " V"]
+    sum_sh: Float[Tensor, "V K 3"]
+    born: Int[Tensor, " V"]
+    confirmed: Shaped[Tensor, " V"]
+
     _NAMES = ("keys", "center", "best_conf", "best_quat", "weight", "sum_quat",
               "sum_log_scale", "sum_opacity", "sum_sh", "born", "confirmed")
     _ALL = _NAMES + ("alive",)
