@@ -236,13 +236,9 @@ class LoopedOracle:
 
     def __init__(self, oracle) -> None:
         self.oracle = oracle
-        self.body_model = oracle.body_model
 
-    def __getattr__(self, name):
+    def __getattr__(self, name):  # init_state, body_model, body_params, ...: the oracle's
         return getattr(self.oracle, name)
-
-    def init_state(self):
-        return self.oracle.init_state()
 
     def step(self, index, state):
         j = pingpong(int(index), len(self.oracle.sequence))
@@ -453,7 +449,7 @@ def run_timeline(args) -> int:
         return 0
     here = Path(__file__).resolve()
     root = here.parents[1]
-    child = [a for a in sys.argv[1:]]
+    child = list(sys.argv[1:])
     if "--against" in child:
         i = child.index("--against")
         del child[i:i + 2]
@@ -518,9 +514,9 @@ def main(argv=None) -> int:
     ap.add_argument("--baseline-frames", type=int, default=5)
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--seed", type=int, default=5)
-    ap.add_argument("--save-every", type=int, default=20,
+    ap.add_argument("--save-every", type=int, default=None,
                     help="save the result every N frames into a temporary folder (0: never; "
-                         "frames then stay in memory)")
+                         "frames then stay in memory; default 20, with --loop 0)")
     ap.add_argument("--loop", type=int, default=0,
                     help="the long-stream mode: an L-frame sequence walked forth and back for "
                          "--frames frames (see the module docstring)")
@@ -545,9 +541,11 @@ def main(argv=None) -> int:
     ap.add_argument("--cache", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.loop:
-        if args.save_every == 20 and "--save-every" not in sys.argv:
+        if args.save_every is None:
             args.save_every = 0
         return run_timeline(args)
+    if args.save_every is None:
+        args.save_every = 20
     if args.voxel is None:
         from gush3r.stream.config import ReconstructorConfig
 

@@ -275,10 +275,12 @@ class Reconstruction:
                                        rec.camera.c2w)
                 for h in rec.humans}
 
+    def _people_at(self, t: int) -> list[Gaussians]:
+        return [g.to(self.scene_map.device) for g in self.humans_at(t).values()]
+
     def gaussians_at(self, t: int) -> Gaussians:
         """G_t: the scene and every person seen at frame ``t``."""
-        people = [g.to(self.scene_map.device) for g in self.humans_at(t).values()]
-        return Gaussians.cat([self.scene_gaussians(), *people])
+        return Gaussians.cat([self.scene_gaussians(), *self._people_at(t)])
 
     def render(self, camera: Camera, t: int | None = None, *, cull: bool = True, **kw):
         """Render the scene and the people of frame ``t`` (default: the last frame; None on
@@ -294,8 +296,7 @@ class Reconstruction:
             scene = self.scene_map.gaussians_in_view(camera, kw.get("settings"))
         else:
             scene = self.scene_gaussians()
-        people = [g.to(self.scene_map.device) for g in self.humans_at(t).values()] \
-            if len(self) else []
+        people = self._people_at(t) if len(self) else []
         kw.setdefault("sh_degree", self.sh_degree)
         return rasterize(Gaussians.cat([scene, *people]), camera, **kw)
 

@@ -124,10 +124,9 @@ class SceneMap:
     a few sorted runs of halving sizes, merged as a binary counter carries: O(log T) runs,
     each key merged O(log T) times). When the tail outgrows the main block (or dropped rows
     are a quarter of the map) the two are sorted into one main block again: amortised, a few
-    row copies per created voxel. The
-    result is the same as folding every Gaussian ever merged at once (ties of confidence go to
-    the earliest member), to the order of the float additions, which is kept: old voxel first,
-    then the new members in their order.
+    row copies per created voxel. The result is the same as folding every Gaussian ever
+    merged at once (ties of confidence go to the earliest member), to the order of the float
+    additions, which is kept: old voxel first, then the new members in their order.
 
     The arrays below (one row per voxel, sorted by key) are gathered on access (a copy;
     O(M)): ``keys`` the voxel keys; ``center``, ``best_conf``, ``best_quat`` of the voxel's
@@ -286,11 +285,7 @@ class SceneMap:
         if not rb.numel():
             return ra
         keys = self._buf["keys"]
-        pa, pb = _merge_sorted(keys[ra], keys[rb])
-        out = torch.empty(ra.numel() + rb.numel(), dtype=torch.int64, device=ra.device)
-        out[pa] = ra
-        out[pb] = rb
-        return out
+        return _merged_run(keys[ra], ra, keys[rb], rb)[1]
 
     def _gather(self, name: str, rows: Tensor | None = None) -> Tensor:
         return self._buf[name][self._order() if rows is None else rows]
@@ -337,7 +332,7 @@ class SceneMap:
         if not rows.numel():
             return
         if self._journal is not None:
-            self._journal.append((rows, {k: t[rows] for k, t in self._buf.items()}))
+            self._journal.append((rows, {k: self._buf[k][rows] for k in values}))
         for k, v in values.items():
             self._buf[k][rows] = v
 
@@ -455,10 +450,11 @@ class SceneMap:
 
     def _expire(self, t: int) -> None:
         """Drop the voxels created ``unconfirmed_after`` merges ago that none since touched."""
+        # (pending is empty unless unconfirmed_after is set: the config's setter rebuilds it)
         K = self.config.unconfirmed_after
-        while self._pending and (not K or self._pending[0][0] <= t - K):
+        while self._pending and self._pending[0][0] <= t - K:
             made, keys = self._pending.popleft()
-            if not K or not keys.numel():
+            if not keys.numel():
                 continue
             rows = self._lookup(keys)
             rows = rows[rows >= 0]
@@ -522,11 +518,12 @@ class SceneMap:
         view = camera.viewmat.to(self._dtype)
         p = B["center"][:n] @ view[:3, :3].T + view[:3, 3]
         z = p[:, 2]
-        near = z >= s.near_plane * (1 - 1e-3) - 1e-6
+        z_min = s.near_plane * (1 - 1e-3) - 1e-6  # the near plane, less float32's rounding
+        near = z >= z_min
         K = camera.K.to(self._dtype)
         fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
         W, H = camera.width, camera.height
-        zs = z.clamp_min(s.near_plane * (1 - 1e-3) - 1e-6)
+        zs = z.clamp_min(z_min)
         # the rasterizer clamps x/z and y/z to 1.3 times the half field of view
         ux = (p[:, 0] / zs).abs().clamp(max=float(cx.abs().max((W - cx).abs()) / fx
                                               + 0.3 * 0.5 * W / fx))
