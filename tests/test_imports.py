@@ -21,7 +21,8 @@ from pathlib import Path
 #: line.
 FLOORS: dict[str, int] = {
     **dict.fromkeys(("gaussians", "camera", "sim3", "io", "render", "sh", "rotation", "cache",
-                     "precision", "allocator", "procedural", "profiling", "typing", "configs"), 1),
+                     "precision", "allocator", "procedural", "profiling", "typing", "configs",
+                     "image_metrics"), 1),
     **dict.fromkeys(("body", "data"), 2),
     "foundation": 3,
     "decoders": 4,
