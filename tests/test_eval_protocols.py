@@ -226,6 +226,23 @@ def test_nvs_with_a_colour_copy_decoder(synth, oracle_model, monkeypatch):
     assert abs(r2["target"]["human"]["psnr"] - r["target"]["human"]["psnr"]) < 1e-3
 
 
+def test_nvs_scores_each_refinement_budget_on_the_input_frames_only(synth, oracle_model):
+    _, seq = synth
+    with pytest.raises(ValueError, match="budgets"):
+        NVSConfig(refine=(0.0,))
+    r = nvs(oracle_model, [seq], NVSConfig(views=4, span=9, body_source="gt",
+                                           refine=(1.0, 2.0)))
+    (w,) = r["windows"]
+    rows = w["refined"]
+    assert [row["seconds"] for row in rows] == [1.0, 2.0]
+    rep = rows[-1]["refine"]
+    assert rep["frames"] == 4 and rep["steps"] > 0  # the 4 input frames, never the targets
+    assert rep["psnr_after"] > rep["psnr_before"]
+    assert rows[-1]["input"]["full"]["frames"] == 4 and rows[-1]["target"]["full"]["frames"] == 5
+    assert [p["seconds"] for p in r["refined"]] == [1.0, 2.0]
+    assert r["refined"][1]["input"]["full"]["psnr"] == rows[1]["input"]["full"]["psnr"]
+
+
 def test_nvs_with_the_model_prior_runs(synth):
     _, seq = synth
     m = load_model(image_size=96)

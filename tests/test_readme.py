@@ -55,14 +55,16 @@ def bash_commands() -> list[str]:
 
 def test_the_readme_commands_on_a_result_run_on_the_demos_own(demo_dir, tmp_path,
                                                               monkeypatch):
-    """The README's commands that read a result (`gush3r convert recon_out ...`) work on the
-    result of `gush3r demo` (24 frames by default, 6 here), as written."""
+    """The README's commands that read a result (`gush3r convert recon_out ...`, `gush3r
+    refine recon_out ...`) work on the result of `gush3r demo` (24 frames by default, 6
+    here), as written."""
     import shlex
     import shutil
 
     from gush3r.cli import main
 
-    on_result = [c for c in bash_commands() if c.startswith("gush3r convert recon_out")]
+    on_result = [c for c in bash_commands()
+                 if c.startswith(("gush3r convert recon_out", "gush3r refine recon_out"))]
     assert on_result, "the README shows no command on a result"
     shutil.copytree(demo_dir / "reconstruction", tmp_path / "recon_out")
     monkeypatch.chdir(tmp_path)

@@ -44,6 +44,7 @@ def test_the_viewer_poses_people_at_the_chosen_frame(demo_dir):
             assert set(viewer._humans) == seen
             assert int(viewer.slider.value) == t
         assert len(viewer.frusta) == 6
+        assert "refined: no" in viewer.status.content  # the demo's result is feed-forward
         assert viewer.url.startswith("http://127.0.0.1:")
         viewer.follow.value = True  # no browser connected: following is a no-op, no error
         viewer.set_time(2)

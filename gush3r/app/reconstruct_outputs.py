@@ -84,13 +84,14 @@ def _people_stats(rec) -> dict:
 def write_outputs(stream, out: Path, frames: FrameSource, settings: ReconstructConfig,
                    notes: list[str], timing: dict, *, complete: bool, t_start: float,
                    error: BaseException | None, log, progress: bool = False,
-                   crop: NetworkCrop | None = None) -> dict:
+                   crop: NetworkCrop | None = None, extra: dict | None = None) -> dict:
     """Everything beside the reconstruction: first a summary that lists every file about to
     be written (so they are gush3r's, :mod:`gush3r.io.outputs`) and says the outputs are
     being written, then the cameras and bodies, the frames and videos, the plausibility
     check, and the final summary; an interruption in between leaves ``complete: false``
     (``--resume`` writes them again). ``crop``: how the stream's network images were made
-    (a prior frame's; None: from the first frame)."""
+    (a prior frame's; None: from the first frame). ``extra``: more summary blocks (the
+    refinement's ``refine``)."""
     from gush3r.app.exports import cameras_json, transforms_json, write_body_tracks
     from gush3r.app.plausibility import check_plausibility, thumbnail
     from gush3r.app.videos import video_size, write_orbit_video, write_render_input_video
@@ -132,7 +133,8 @@ def write_outputs(stream, out: Path, frames: FrameSource, settings: ReconstructC
             "seconds": {"model_load": timing["load_s"], "stream": timing["stream_s"],
                         "prior": prior_s, "outputs": outputs_s,
                         "total": time.perf_counter() - t_start},
-            "scene_gaussians": len(rec.scene_map), "scene_map": _map_stats(rec.scene_map),
+            "scene_gaussians": rec.num_scene_gaussians, "scene_map": _map_stats(rec.scene_map),
+            "refine": (extra or {}).get("refine"),
             "people": _people_stats(rec),
             "settings": asdict(settings), "notes": notes,
             "warnings": checks.get("warnings", []),

@@ -54,6 +54,9 @@ class ReconstructConfig:
             video when the prior is inconsistent (docs/performance.md).
         max_scene_gaussians: the most Gaussians the scene map holds (the lowest-weight
             tenth goes beyond it; 0: no cap).
+        refine: seconds of test-time refinement on the frames once the stream is done
+            (:mod:`gush3r.stream.refine`; 0: none, the feed-forward result).
+        refine_cameras: the refinement also corrects the cameras and people's translations.
     """
 
     model: str = "tiny"
@@ -73,6 +76,8 @@ class ReconstructConfig:
     video_size: int = 1080
     drop_unconfirmed: int = 10
     max_scene_gaussians: int = 3_000_000
+    refine: float = 0.0
+    refine_cameras: bool = False
 
     def __post_init__(self) -> None:
         for name in ("every", "save_every"):
@@ -101,6 +106,9 @@ class ReconstructConfig:
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                 raise ValueError(f"--{name.replace('_', '-')} must be an integer >= 0 "
                                  f"(0: off), got {v!r}")
+        if isinstance(self.refine, bool) or not isinstance(self.refine, (int, float)) \
+                or not self.refine >= 0:
+            raise ValueError(f"--refine must be a number of seconds >= 0, got {self.refine!r}")
         if self.orbit_frames < 0:
             raise ValueError(f"--orbit-frames must be >= 0, got {self.orbit_frames}")
         from gush3r.app.videos import check_video_size

@@ -214,13 +214,17 @@ def skin_gaussians(gaussians: Gaussians, transforms: Float[Tensor, "V 4 4"],
 
 
 def pose_gaussians(body_model: BodyModel, canonical: Gaussians, body: BodyParams,
-                   c2w: Float[Tensor, "4 4"]) -> Gaussians:
+                   c2w: Float[Tensor, "4 4"],
+                   offsets: Float[Tensor, "V 3"] | None = None) -> Gaussians:
     """A person's canonical Gaussians (one per body-model vertex) posed in the world with
     camera-frame ``body`` (batch 1) and the camera's ``c2w``: the Gaussians are first moved
     onto the canonical vertices of ``body``'s own shape (a body model's transforms depend on
-    its shape), then skinned (:func:`skin_gaussians`). Differentiable."""
-    canon = body_model.canonical(body.shape, body.expression).vertices[0]
-    g = Gaussians(means=canon.to(canonical.means), quats=canonical.quats, scales=canonical.scales,
+    its shape) plus ``offsets`` (canonical frame, metres: a refined track's, None: on the
+    vertices), then skinned (:func:`skin_gaussians`). Differentiable."""
+    canon = body_model.canonical(body.shape, body.expression).vertices[0].to(canonical.means)
+    if offsets is not None:
+        canon = canon + offsets.to(canon)
+    g = Gaussians(means=canon, quats=canonical.quats, scales=canonical.scales,
                   opacities=canonical.opacities, sh=canonical.sh)
     T = body_model(body).vertex_transforms[0]
     world = c2w.to(T) @ T

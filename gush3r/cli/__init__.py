@@ -3,6 +3,8 @@ function a user can also call from Python.
 
 - ``gush3r demo``: the method end to end on the shipped model (:func:`gush3r.app.run_demo`).
 - ``gush3r reconstruct INPUT --out DIR``: a video to Gaussians (:func:`gush3r.app.reconstruct`).
+- ``gush3r refine DIR --seconds S``: test-time refinement of a result
+  (:func:`gush3r.app.refine.refine_result`).
 - ``gush3r view DIR``: the 4D viewer in the browser (:class:`gush3r.viewer.ReconstructionViewer`).
 - ``gush3r render SCENE.ply``: a 3DGS PLY file to PNG (:func:`gush3r.render.rasterize`).
 - ``gush3r info PATH``: what a PLY file, a sequence or a reconstruction holds.
@@ -32,6 +34,7 @@ from gush3r.cli import (  # noqa: F401 - each module registers its command
     fetch,
     info,
     reconstruct,
+    refine,
     render,
     synth,
     train,

@@ -71,6 +71,12 @@ def evaluate(
     body: Annotated[BodySource, typer.Option(
         help="nvs: pose people with the prior's or the ground-truth body parameters")]
         = BodySource.prior,
+    refine: Annotated[str | None, typer.Option(
+        metavar="SECONDS", help="nvs: also refine each window on its input frames for these "
+                                "budgets (comma-separated, e.g. 10,30,60: one run, scored at "
+                                "each) and score the refined results")] = None,
+    refine_cameras: Annotated[bool, typer.Option(
+        help="nvs --refine: also refine the input cameras")] = False,
     align: Annotated[DepthAlign, typer.Option(help="depth: per-sequence alignment")]
         = DepthAlign.scale,
     max_frames: Annotated[int | None, typer.Option(
@@ -131,8 +137,12 @@ def evaluate(
             raise ValueError(f"--data {data}: no {DataFormat(fmt).value} sequences found")
         which = PriorRows(prior).value
         oracles = {"model": [False], "oracle": [True], "both": [False, True]}[which]
+        budgets = _budgets(refine)
+        if budgets and proto != "nvs":
+            raise ValueError("--refine is an nvs option")
         cfg = NVSConfig(views=views, span=span, max_windows=windows or None,
-                        body_source=BodySource(body).value) if proto == "nvs" else None
+                        body_source=BodySource(body).value, refine=budgets,
+                        refine_cameras=refine_cameras) if proto == "nvs" else None
         rows = []
         t0 = time.perf_counter()
         for oracle in oracles:
@@ -164,3 +174,19 @@ def evaluate(
         return 0
 
 
+
+
+def _budgets(text: str | None) -> tuple[float, ...]:
+    """``--refine 10,30,60`` -> ``(10.0, 30.0, 60.0)``, errors naming the bad value."""
+    if not text:
+        return ()
+    out = []
+    for part in text.split(","):
+        try:
+            v = float(part)
+        except ValueError:
+            raise ValueError(f"--refine {text}: {part!r} is not a number of seconds") from None
+        if not v > 0:
+            raise ValueError(f"--refine {text}: budgets must be > 0 seconds")
+        out.append(v)
+    return tuple(sorted(set(out)))

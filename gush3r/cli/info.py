@@ -37,6 +37,9 @@ def _reconstruction_info(path: Path) -> None:
     print(f"  {r['scene_gaussians']} scene Gaussians, {r['tracks']} tracks (body model "
           f"{r['body_model'] or 'none'}), SH degree {r['sh_degree']}, "
           f"{r['bytes'] / 1e6:.1f} MB on disk" + (", posed PLYs" if r["posed_ply"] else ""))
+    from gush3r.stream.refine import refined_label
+
+    print(f"  refined: {refined_label(r.get('refined'))}")
     if summary is not None:
         print(f"  gush3r reconstruct: {summary_line(summary)}")
         for w in summary.get("warnings") or []:

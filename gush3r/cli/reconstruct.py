@@ -63,6 +63,13 @@ def reconstruct(
     max_scene_gaussians: Annotated[int, typer.Option(
         min=0, metavar="N", help="the most Gaussians the scene map holds (the lowest-weight "
                                  "tenth goes beyond; 0: no cap)")] = 3_000_000,
+    refine: Annotated[float, typer.Option(
+        min=0, metavar="SECONDS",
+        help="then refine the result on its frames for this long (scene, people; "
+             "0: none): sharper, costs the time given (docs/refine.md)")] = 0.0,
+    refine_cameras: Annotated[bool, typer.Option(
+        help="the refinement also corrects each frame's camera and people's "
+             "translations")] = False,
     overwrite: Annotated[bool, typer.Option(
         help="replace the previous result in --out (only gush3r's files; it stays whole "
              "until the first save)")] = False,
@@ -83,7 +90,8 @@ def reconstruct(
         posed_ply=posed_ply, save_every=save_every, images=images, videos=videos,
         orbit_frames=orbit_frames, precision=Precision(precision).value,
         video_size=video_size, drop_unconfirmed=drop_unconfirmed,
-        max_scene_gaussians=max_scene_gaussians)
+        max_scene_gaussians=max_scene_gaussians, refine=refine,
+        refine_cameras=refine_cameras)
     if resume:
         if overwrite:
             raise ValueError("give --resume (continue the run in --out) or --overwrite "

@@ -78,6 +78,14 @@ class NVSConfig:
         body_source: ``"prior"`` or ``"gt"``: whose body parameters pose the people (the
             command line's ``--body``).
         lpips_net: ``"alex"`` or ``"vgg"``.
+        refine: time budgets (seconds) of a test-time refinement
+            (:mod:`gush3r.stream.refine`) on the input frames only, after the stream and
+            before the cameras are aligned; each budget is scored too (one run of the
+            longest budget, its states at the shorter ones: the schedule does not depend on
+            the budget). Empty: none.
+        refine_cameras: the refinement also corrects the input cameras and people's
+            translations (the aligned cameras are then the refined ones).
+        refine_options: other :class:`~gush3r.stream.refine.RefineConfig` fields.
     """
 
     views: int = 4
@@ -85,6 +93,9 @@ class NVSConfig:
     max_windows: int | None = 1
     body_source: str = "prior"
     lpips_net: str = "alex"
+    refine: tuple[float, ...] = ()
+    refine_cameras: bool = False
+    refine_options: dict | None = None
 
     def __post_init__(self) -> None:
         if self.views < 2:
@@ -96,6 +107,8 @@ class NVSConfig:
             raise ValueError(f"max_windows must be >= 1 or None, got {self.max_windows}")
         if self.body_source not in ("prior", "gt"):
             raise ValueError(f"body_source must be 'prior' or 'gt', got {self.body_source!r}")
+        if any(not b > 0 for b in self.refine):
+            raise ValueError(f"refine budgets must be > 0 seconds, got {self.refine}")
 
 
 def windows(num_frames: int, span: int, max_windows: int | None = None
@@ -241,28 +254,39 @@ def _gt_people(seq, frame, rec_body_model: BodyModel) -> dict[int, tuple]:
     return {ids.index(b.person_id) + 1: (b.params, b.model_to_world) for b in frame.bodies}
 
 
+def _network_rgb(inp, crop, rgb: Tensor) -> Tensor:
+    """The ``(H, W, 3)`` image the network saw (the prepared frame's, or the oracle's crop
+    of the dataset frame)."""
+    if hasattr(inp, "rgb01"):
+        return inp.rgb01()[0].permute(1, 2, 0).float().cpu()
+    return torch.stack([crop.apply(rgb[..., c].float()) for c in range(3)], -1)
+
+
 def nvs_window(model: Gush3rModel, seq, start: int, length: int, cfg: NVSConfig, lp: LPIPS
                ) -> dict:
-    """The NVS protocol on one window; returns its settings, per-frame scores and means."""
+    """The NVS protocol on one window; returns its settings, per-frame scores and means
+    (and, with ``cfg.refine``, a ``refined`` list: per budget, the same scores after the
+    refinement and what it did)."""
     inputs = input_frames(start, length, cfg.views)
     targets = [f for f in range(start, start + length) if f not in inputs]
     prior = model.prior_for(seq)
     rec = StreamingReconstructor.from_model(model, prior)
     bm = model.body_model
     frames = {i: seq.frame(i) for i in inputs}
-    pred_c2w, posed_inputs = [], {}
+    pred_c2w, posed_inputs, images = [], {}, {}
     t0 = time.perf_counter()
     for i in inputs:
-        inp, _ = model.prior_input(prior, seq, i, frames[i].rgb)
+        inp, crop = model.prior_input(prior, seq, i, frames[i].rgb)
         r = rec.step(inp)
         pred_c2w.append(r.camera.c2w.double().cpu())
         posed_inputs[i] = r.humans
+        if cfg.refine:
+            images[r.index] = _network_rgb(inp, crop, frames[i].rgb)
     stream_s = time.perf_counter() - t0
+    recon = rec.reconstruction
     gt_in = torch.stack([frames[i].c2w.double() for i in inputs])
     s, R, t = align_cameras(torch.stack(pred_c2w), gt_in)
     T = sim3_to_matrix(torch.tensor(s, dtype=torch.float64), R, t)
-    scene = rec.scene_gaussians().transform(T)
-    canon = rec.reconstruction.canonical
     # tracks -> ground-truth people, by mask votes over the input frames
     votes: dict[int, Counter] = {}
     for i in inputs:
@@ -270,48 +294,107 @@ def nvs_window(model: Gush3rModel, seq, start: int, length: int, cfg: NVSConfig,
         for k, c in _identify(moved, frames[i].camera, frames[i].instance_mask).items():
             votes.setdefault(k, Counter()).update(c)
     track_of_slot = {slot: k for k, slot in _assign(votes).items()}
+    full = None
     if cfg.body_source == "prior" and track_of_slot:
         full = _prior_pass(model, seq, list(range(start, start + length)), bm)
         gt_all = seq.poses()[start:start + length].double()
         sf, Rf, tf = align_cameras(full["c2w"], gt_all)
-        Tf = sim3_to_matrix(torch.tensor(sf, dtype=torch.float64), Rf, tf)
+        full["T"] = sim3_to_matrix(torch.tensor(sf, dtype=torch.float64), Rf, tf)
+    ctx = {"seq": seq, "start": start, "inputs": inputs, "targets": targets, "frames": frames,
+           "bm": bm, "track_of_slot": track_of_slot, "full": full, "lp": lp,
+           "sh_degree": rec.sh_degree, "cfg": cfg}
+    scored = _score_window(ctx, T, recon.scene_gaussians(), recon.canonical, recon.offsets)
+    out = {"sequence": str(seq.path), "window": [start, length], "inputs": inputs,
+           "scale": s, "tracks": len(recon.tracks),
+           "scene_gaussians": scored["scene_gaussians"],
+           "matched_people": len(track_of_slot),
+           "stream_fps": len(inputs) / stream_s if stream_s > 0 else math.inf,
+           "input": scored["input"], "target": scored["target"], "frames": scored["frames"]}
+    if cfg.refine:
+        out["refined"] = _refined_rows(ctx, recon, images, gt_in)
+    return out
+
+
+def _refined_rows(ctx: dict, recon, images: dict[int, Tensor], gt_in: Tensor) -> list[dict]:
+    """Refine the window's reconstruction on its input frames (the longest budget, its
+    states at the shorter ones) and score each budget's state as the unrefined one is."""
+    from gush3r.stream.refine import RefineConfig, TensorFrames, run_refinement
+
+    cfg = ctx["cfg"]
+    budgets = sorted(set(float(b) for b in cfg.refine))
+    states: dict[float, object] = {}
+    rcfg = RefineConfig(**{"seconds": budgets[-1], "cameras": cfg.refine_cameras,
+                           **(cfg.refine_options or {})})
+    report, final = run_refinement(recon, TensorFrames(images), rcfg, progress=False,
+                                   checkpoints=budgets[:-1],
+                                   on_checkpoint=lambda sec, st: states.__setitem__(sec, st))
+    states[budgets[-1]] = final
+    rows = []
+    for b in budgets:
+        st = states.get(b, final)  # a run that stopped early (plateau) ends all budgets
+        c2w = torch.stack([(st.frames[k].camera if k in st.frames else recon.camera(k))
+                           .c2w.double() for k in range(len(recon))])
+        s, R, t = align_cameras(c2w, gt_in)
+        T = sim3_to_matrix(torch.tensor(s, dtype=torch.float64), R, t)
+
+        def canon(k, st=st):
+            return st.tracks[k][0] if k in st.tracks else recon.canonical(k)
+
+        def offsets(k, st=st):
+            return st.tracks[k][1] if k in st.tracks else recon.offsets(k)
+
+        scored = _score_window(ctx, T, st.scene, canon, offsets)
+        rows.append({"seconds": b, "scale": s, "scene_gaussians": scored["scene_gaussians"],
+                     "steps": sum(1 for c in report.curve if c[1] <= b),
+                     "input": scored["input"], "target": scored["target"],
+                     "frames": scored["frames"],
+                     "refine": {k: v for k, v in report.to_json().items() if k != "curve"}
+                     | {"budget_reached": b <= report.seconds + 1e-6}})
+    return rows
+
+
+def _score_window(ctx: dict, T: Tensor, scene: Gaussians, canon, offsets) -> dict:
+    """Render every frame of the window with its ground-truth camera (the reconstruction
+    moved by the similarity ``T``) and score it."""
+    seq, start, bm, full = ctx["seq"], ctx["start"], ctx["bm"], ctx["full"]
+    inputs, targets, frames = ctx["inputs"], ctx["targets"], ctx["frames"]
+    track_of_slot = ctx["track_of_slot"]
+    scene = scene.transform(T)
     rows = {"input": [], "target": []}
     for f in inputs + targets:
         fr = frames.get(f) or seq.frame(f)
         cam = Camera(fr.K.float(), fr.c2w.float(), seq.meta.width, seq.meta.height)
         people: list[Gaussians] = []
-        if track_of_slot and cfg.body_source == "gt":
+        if track_of_slot and ctx["cfg"].body_source == "gt":
             for slot, (params, m2w) in _gt_people(seq, fr, bm).items():
                 if slot in track_of_slot:
-                    people.append(pose_gaussians(bm, canon(track_of_slot[slot]), params,
-                                             m2w.double()))
+                    k = track_of_slot[slot]
+                    people.append(pose_gaussians(bm, canon(k), params, m2w.double(),
+                                                 offsets=offsets(k)))
         elif track_of_slot:
             dets = full["people"][f - start]
             c2w_f = full["c2w"][f - start]
             verts = {k: Gaussians.from_points(v.detach().float().cpu(),
                                               torch.zeros_like(v.detach().float().cpu()),
-                                              scale=0.01).transform(Tf)
+                                              scale=0.01).transform(full["T"])
                      for k, _, v in dets}
             slot_of_det = _assign(_identify(verts, fr.camera, fr.instance_mask))
             for k, body, _ in dets:
                 slot = slot_of_det.get(k)
                 if slot in track_of_slot:
-                    g = pose_gaussians(bm, canon(track_of_slot[slot]), body, c2w_f)
-                    people.append(g.transform(Tf))
+                    tk = track_of_slot[slot]
+                    g = pose_gaussians(bm, canon(tk), body, c2w_f, offsets=offsets(tk))
+                    people.append(g.transform(full["T"]))
         g_all = Gaussians.cat([scene] + [p.to(scene.means.device, scene.dtype) for p in people])
         with torch.no_grad():
             out = rasterize(g_all.to(cam.device), cam, background=torch.zeros(3),
-                            sh_degree=rec.sh_degree)
-        row = _scores(lp, out.rgb.clamp(0, 1).float().cpu(), fr.rgb.float(), fr.instance_mask)
+                            sh_degree=ctx["sh_degree"])
+        row = _scores(ctx["lp"], out.rgb.clamp(0, 1).float().cpu(), fr.rgb.float(),
+                      fr.instance_mask)
         row["frame"] = f
         rows["input" if f in inputs else "target"].append(row)
-    return {"sequence": str(seq.path), "window": [start, length], "inputs": inputs,
-            "scale": s, "tracks": len(rec.reconstruction.tracks),
-            "scene_gaussians": scene.num,
-            "matched_people": len(track_of_slot),
-            "stream_fps": len(inputs) / stream_s if stream_s > 0 else math.inf,
-            "input": _mean_scores(rows["input"]), "target": _mean_scores(rows["target"]),
-            "frames": rows}
+    return {"scene_gaussians": scene.num, "input": _mean_scores(rows["input"]),
+            "target": _mean_scores(rows["target"]), "frames": rows}
 
 
 def nvs(model: Gush3rModel, sequences: Iterable, cfg: NVSConfig | None = None,
@@ -325,6 +408,7 @@ def nvs(model: Gush3rModel, sequences: Iterable, cfg: NVSConfig | None = None,
     cfg = cfg or NVSConfig()
     lp = lpips or LPIPS(cfg.lpips_net)
     wins, rows = [], {"input": [], "target": []}
+    refined_rows: dict[float, dict] = {}
     for seq in sequences:
         for start, length in windows(len(seq), cfg.span, cfg.max_windows):
             if length < cfg.views + 1:
@@ -334,6 +418,12 @@ def nvs(model: Gush3rModel, sequences: Iterable, cfg: NVSConfig | None = None,
             w = nvs_window(model, seq, start, length, cfg, lp)
             for kind in rows:
                 rows[kind] += w["frames"][kind]
+            for rw in w.get("refined", []):
+                acc = refined_rows.setdefault(rw["seconds"], {"input": [], "target": [],
+                                                              "steps": []})
+                for kind in ("input", "target"):
+                    acc[kind] += rw["frames"][kind]
+                acc["steps"].append(rw["steps"])
             wins.append(w)
             if progress:
                 progress(f"{seq.path} [{start}, {start + length}): target PSNR "
@@ -341,6 +431,12 @@ def nvs(model: Gush3rModel, sequences: Iterable, cfg: NVSConfig | None = None,
     if not wins:
         raise ValueError("nvs: no sequence had a window long enough to evaluate")
     fps = [w["stream_fps"] for w in wins]
-    return {"protocol": "nvs", "model": model.name, "settings": asdict(cfg),
-            "input": _mean_scores(rows["input"]), "target": _mean_scores(rows["target"]),
-            "stream_fps": statistics.fmean(fps), "windows": wins}
+    out = {"protocol": "nvs", "model": model.name, "settings": asdict(cfg),
+           "input": _mean_scores(rows["input"]), "target": _mean_scores(rows["target"]),
+           "stream_fps": statistics.fmean(fps), "windows": wins}
+    if refined_rows:
+        out["refined"] = [{"seconds": sec, "input": _mean_scores(acc["input"]),
+                           "target": _mean_scores(acc["target"]),
+                           "mean_steps": statistics.fmean(acc["steps"])}
+                          for sec, acc in sorted(refined_rows.items())]
+    return out

@@ -14,17 +14,22 @@ def _f(x, digits: int) -> str:
 def nvs_table(rows: list[dict], views: str = "target") -> str:
     """Tables 2/3/6 of the paper: per model row, PSNR / SSIM / LPIPS on the full image
     ("Human-Scene"), the scene and the people, and the stream's frames/s; ``views`` is
-    ``"target"`` (held-out frames) or ``"input"``."""
+    ``"target"`` (held-out frames) or ``"input"``; a row evaluated with ``--refine`` is
+    followed by one row per budget (its FPS is the stream's)."""
     head = ("| Method | Human-Scene PSNR ↑ | SSIM ↑ | LPIPS ↓ | Scene PSNR ↑ | SSIM ↑ | LPIPS ↓ "
             "| Human PSNR ↑ | SSIM ↑ | LPIPS ↓ | FPS ↑ |")
     lines = [head, "|" + "---|" * 11]
     for r in rows:
-        cells = [r["model"]]
-        for region in ("full", "scene", "human"):
-            m = r[views][region]
-            cells += [_f(m["psnr"], 2), _f(m["ssim"], 3), _f(m["lpips"], 3)]
-        cells.append(_f(r["stream_fps"], 2))
-        lines.append("| " + " | ".join(cells) + " |")
+        variants = [(r["model"], r)] + [
+            (f"{r['model']} + refine {b['seconds']:g} s ({b['mean_steps']:.0f} steps)", b)
+            for b in r.get("refined") or []]
+        for name, v in variants:
+            cells = [name]
+            for region in ("full", "scene", "human"):
+                m = v[views][region]
+                cells += [_f(m["psnr"], 2), _f(m["ssim"], 3), _f(m["lpips"], 3)]
+            cells.append(_f(r["stream_fps"], 2))
+            lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 

@@ -71,18 +71,45 @@ class FrameHuman:
 
 @dataclass
 class FrameRecord:
-    """One frame: its camera (float64, CPU) and the people seen in it."""
+    """One frame: its camera (float64, CPU), the people seen in it and, when the stream
+    recorded it, the prior's human mask (``human_mask``: the ``(H * W,)`` bools of
+    :func:`pack_mask`, bit-packed row-major at the camera's size; None for a result saved
+    before masks were kept). :mod:`gush3r.stream.refine` keeps the scene off those pixels."""
 
     camera: Camera
     humans: list[FrameHuman]
+    human_mask: np.ndarray | None = None
+
+    def mask(self) -> Tensor | None:
+        """The human mask ``(H, W)`` bool, or None."""
+        if self.human_mask is None:
+            return None
+        return unpack_mask(self.human_mask, self.camera.width, self.camera.height)
 
     def nbytes(self) -> int:
         n = self.camera.K.numel() * 8 + self.camera.c2w.numel() * 8
+        n += 0 if self.human_mask is None else self.human_mask.nbytes
         for h in self.humans:
             b = h.body
             n += sum(t.numel() * t.element_size()
                      for t in (b.rotations, b.shape, b.expression, b.translation))
         return n
+
+
+def pack_mask(mask: Tensor) -> np.ndarray:
+    """A ``(H, W)`` mask (bool, or a probability thresholded at 0.5) as packed bits
+    ``(ceil(H * W / 8),)`` uint8."""
+    m = mask.detach().cpu()
+    m = m if m.dtype == torch.bool else m > 0.5
+    return np.packbits(m.numpy().reshape(-1))
+
+
+def unpack_mask(bits: np.ndarray, width: int, height: int) -> Tensor:
+    """The ``(H, W)`` bool mask :func:`pack_mask` packed."""
+    n = width * height
+    if bits.size * 8 < n:
+        raise ValueError(f"a packed mask of {bits.size} bytes cannot hold {width}x{height}")
+    return torch.from_numpy(np.unpackbits(bits)[:n].reshape(height, width).astype(bool))
 
 
 #: moved to :func:`gush3r.body.skinning.pose_gaussians`; kept for one release
@@ -130,14 +157,19 @@ class Reconstruction:
         self._last_seen: dict[int, int] = {}
         self._saved_tracks: set[int] = set()  # canonical on disk in self.folder, unchanged since
         self._read_back: OrderedDict[int, Gaussians] = OrderedDict()  # retired, read back
+        self._offsets: dict[int, Tensor] = {}  # refined tracks' canonical offsets (V, 3)
+        #: what :func:`gush3r.stream.refine.refine` did (None: the feed-forward result)
+        self.refined: dict | None = None
+        self._refined_scene: Gaussians | None = None
 
     # -- structure ------------------------------------------------------------------------------
     def __len__(self) -> int:
         return self._first + len(self._frames)
 
     def __repr__(self) -> str:
-        return (f"Reconstruction({len(self)} frames, {len(self.scene_map)} scene Gaussians, "
-                f"{len(self.tracks)} tracks, body model {self.body_model_name})")
+        return (f"Reconstruction({len(self)} frames, {self.num_scene_gaussians} scene "
+                f"Gaussians{', refined' if self.refined else ''}, {len(self.tracks)} tracks, "
+                f"body model {self.body_model_name})")
 
     @property
     def body_model(self):
@@ -160,10 +192,21 @@ class Reconstruction:
     def num_frames(self) -> int:
         return len(self)
 
+    @property
+    def num_scene_gaussians(self) -> int:
+        """Scene Gaussians: the refined scene's, or the map's voxels."""
+        if self._refined_scene is not None:
+            return self._refined_scene.num
+        return len(self.scene_map)
+
     def nbytes(self) -> int:
         """Bytes this object holds in memory: scene map, canonical Gaussians in memory (and the
         few retired ones read back), memory tokens and the frames not yet saved."""
         n = self.scene_map.nbytes()
+        if self._refined_scene is not None:
+            g = self._refined_scene
+            n += sum(t.numel() * t.element_size()
+                     for t in (g.means, g.quats, g.scales, g.opacities, g.sh))
         for g in [*self._canonical.values(), *self._read_back.values()]:
             n += sum(t.numel() * t.element_size()
                      for t in (g.means, g.quats, g.scales, g.opacities, g.sh))
@@ -171,12 +214,20 @@ class Reconstruction:
         return n + sum(f.nbytes() for f in self._frames)
 
     # -- building -------------------------------------------------------------------------------
-    def add_frame(self, camera: Camera, humans: list[FrameHuman]) -> int:
-        """Append a frame; returns its index."""
+    def add_frame(self, camera: Camera, humans: list[FrameHuman],
+                  human_mask: Tensor | None = None) -> int:
+        """Append a frame; returns its index. ``human_mask``: the prior's ``(H, W)`` mask
+        at the camera's size (bool or a probability; kept bit-packed), or None."""
         cam = Camera(camera.K.detach().double().cpu(), camera.c2w.detach().double().cpu(),
                      camera.width, camera.height)
         hs = [FrameHuman(h.track_id, h.body.to(device="cpu")) for h in humans]
-        self._frames.append(FrameRecord(cam, hs))
+        bits = None
+        if human_mask is not None:
+            if tuple(human_mask.shape) != (cam.height, cam.width):
+                raise ValueError(f"add_frame: the human mask is {tuple(human_mask.shape)}, "
+                                 f"the camera {cam.height}x{cam.width}")
+            bits = pack_mask(human_mask)
+        self._frames.append(FrameRecord(cam, hs, bits))
         return len(self) - 1
 
     def set_track(self, track_id: int, canonical: Gaussians, memory: Tensor | None,
@@ -188,6 +239,35 @@ class Reconstruction:
             self._memory[track_id] = memory.detach().cpu().clone()
         self._last_seen[track_id] = int(frame)
         self._saved_tracks.discard(track_id)
+        self._offsets.pop(track_id, None)
+
+    def set_refined(self, scene: Gaussians, tracks: dict[int, tuple[Gaussians, Tensor]],
+                    frames: dict[int, FrameRecord], info: dict) -> None:
+        """Install what :func:`gush3r.stream.refine.refine` found: the scene (which replaces
+        the map's Gaussians in every query; the map's running sums are kept), per track the
+        canonical Gaussians and their offsets ``(V, 3)`` from the vertices (canonical frame,
+        metres), the frames whose cameras or people moved, and ``info`` (:attr:`refined`)."""
+        self._refined_scene = scene.detach()
+        for tid, (canon, offsets) in tracks.items():
+            if tid not in self._last_seen:
+                raise KeyError(f"set_refined: no track {tid}")
+            self._canonical[tid] = canon.detach()
+            self._read_back.pop(tid, None)
+            self._offsets[tid] = offsets.detach().cpu().float()
+            self._saved_tracks.discard(tid)
+        if frames:
+            self.load_frames()
+            for t, rec in frames.items():
+                self._frames[t] = rec
+        self.refined = dict(info)
+
+    def load_frames(self) -> None:
+        """Hold every frame in memory (read back from its chunk; a few kilobytes each), so
+        that they can be changed; the next save writes them as one chunk."""
+        if self._first == 0:
+            return
+        self._frames = [self.frame(t) for t in range(len(self))]
+        self._first, self._chunks, self._chunk_cache = 0, [], None
 
     def snapshot(self) -> tuple:
         """What :meth:`restore` needs to undo a frame (references and a journal of what the
@@ -233,6 +313,11 @@ class Reconstruction:
     def memory(self, track_id: int) -> Tensor | None:
         return self._memory.get(track_id)
 
+    def offsets(self, track_id: int) -> Tensor | None:
+        """A refined track's ``(V, 3)`` offsets of its Gaussians from their vertices
+        (canonical frame, metres); None for a feed-forward track (no offsets)."""
+        return self._offsets.get(track_id)
+
     def _read_track(self, track_id: int) -> tuple[Gaussians, Tensor | None]:
         t = load_tensors(self.folder / "humans" / f"track_{track_id}.safetensors")
         g = Gaussians(**{k: t[k] for k in ("means", "quats", "scales", "opacities", "sh")})
@@ -255,7 +340,9 @@ class Reconstruction:
         return self.frame(t).camera
 
     def scene_gaussians(self) -> Gaussians:
-        """G^s: the accumulated scene."""
+        """G^s: the accumulated scene (the refined one, once refined)."""
+        if self._refined_scene is not None:
+            return self._refined_scene
         return self.scene_map.gaussians()
 
     def humans_at(self, t: int, body_params: dict[int, BodyParams] | None = None
@@ -271,8 +358,8 @@ class Reconstruction:
             return {}
         bm = self.body_model
         return {h.track_id: pose_gaussians(bm, self.canonical(h.track_id),
-                                       (body_params or {}).get(h.track_id, h.body),
-                                       rec.camera.c2w)
+                                           (body_params or {}).get(h.track_id, h.body),
+                                           rec.camera.c2w, offsets=self.offsets(h.track_id))
                 for h in rec.humans}
 
     def _people_at(self, t: int) -> list[Gaussians]:
@@ -290,9 +377,9 @@ class Reconstruction:
         ``cull``: export only the scene Gaussians the camera can see
         (:meth:`SceneMap.gaussians_in_view <gush3r.stream.scene_map.SceneMap.
         gaussians_in_view>`; the same image, tested) instead of the whole map (a batch of
-        cameras always takes the whole map)."""
+        cameras, and a refined scene, always take the whole scene)."""
         t = len(self) - 1 if t is None else t
-        if cull and camera.K.ndim == 2:
+        if cull and camera.K.ndim == 2 and self._refined_scene is None:
             scene = self.scene_map.gaussians_in_view(camera, kw.get("settings"))
         else:
             scene = self.scene_gaussians()
@@ -354,10 +441,13 @@ class Reconstruction:
 def _frame_record(z: dict, i: int, t: int, model: str | None) -> FrameRecord:
     cam = Camera(torch.from_numpy(z["K"][i]), torch.from_numpy(z["c2w"][i]),
                  int(z["size"][i, 0]), int(z["size"][i, 1]))
+    bits = None
+    if "human_mask" in z and bool(z["has_mask"][i]):
+        bits = z["human_mask"][i].copy()
     humans = []
     for r in np.nonzero(z["frame"] == t)[0]:
         body = BodyParams(*(torch.from_numpy(z[k][r].copy())[None]
                             for k in ("rotations", "shape", "expression", "translation")),
                           model=model or "")
         humans.append(FrameHuman(int(z["track"][r]), body))
-    return FrameRecord(cam, humans)
+    return FrameRecord(cam, humans, bits)

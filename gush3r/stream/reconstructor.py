@@ -298,6 +298,7 @@ class StreamingReconstructor:
                    ) -> FrameResult:
         """Merge a decoded frame into the reconstruction (no gradients)."""
         rec = self.reconstruction
+        _check_not_refined(rec)
         t = len(rec)
         new = decoded.pixels.select(decoded.keep)
         rec.scene_map.merge(new.detach(), prior.conf_world[0][decoded.keep])
@@ -307,7 +308,7 @@ class StreamingReconstructor:
             for k, tid in enumerate(track_ids):
                 rec.set_track(tid, decoded.canonical[k], decoded.memory[k], t)
                 humans.append(FrameHuman(tid, decoded.body.select(k).detach()))
-        rec.add_frame(decoded.camera, humans)
+        rec.add_frame(decoded.camera, humans, _mask_at(prior.human_mask, decoded.camera))
         canon = {h.track_id: rec.canonical(h.track_id) for h in humans}
         c2w = decoded.camera.c2w
         scene_map, merges = rec.scene_map, rec.scene_map.merges
@@ -349,6 +350,7 @@ class StreamingReconstructor:
         every ``save_every`` frames. A frame enters whole or not at all: if anything fails
         (or is interrupted) inside, the reconstruction, the tracker and the prior's state are
         as they were before it."""
+        _check_not_refined(self.reconstruction)
         if self._prior_state is None:
             self._prior_state = self.prior.init_state()
         snapshot = self.reconstruction.snapshot()
@@ -462,3 +464,22 @@ class StreamingReconstructor:
             self.tracker = load_state(out / "state" / "tracker", map_location=device)
             self._prior_state = load_state(out / "state" / "prior", map_location=device)
         return self
+
+
+def _mask_at(mask: Tensor | None, camera) -> Tensor | None:
+    """The prior's ``(1, H, W)`` human-mask probability as a ``(H', W')`` bool mask at the
+    camera's size (nearest neighbour when they differ), for the frame record."""
+    if mask is None:
+        return None
+    m = mask[0].detach().float().cpu()
+    if tuple(m.shape) != (camera.height, camera.width):
+        m = torch.nn.functional.interpolate(m[None, None], size=(camera.height, camera.width),
+                                            mode="nearest")[0, 0]
+    return m > 0.5
+
+
+def _check_not_refined(rec) -> None:
+    if rec.refined:
+        raise ValueError("this reconstruction was refined (gush3r refine): its scene is no "
+                         "longer the voxel map a stream adds to; reconstruct again to go on, "
+                         "then refine")

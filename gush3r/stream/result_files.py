@@ -5,11 +5,13 @@ format, which of its files are the result's, and the save and load behind
 Files (a folder; ``docs/formats.md``)::
 
     manifest.json            format, version, frames, complete, tracks, settings, file list
-    scene.ply                the scene, INRIA 3DGS layout
+    scene.ply                the scene, INRIA 3DGS layout (the refined one, once refined)
     scene_map.safetensors    the voxel map's running sums (exact; what a resumed stream uses)
+    scene_refined.safetensors   the refined scene, exact (only in a refined result)
     frames/000000-000049.npz cameras and body parameters of frames [0, 50), appended per save
     humans/track_3.ply       canonical Gaussians of track 3, Y-down (OpenCV-like) frame
     humans/track_3.safetensors   the same, exact, in the body model's frame, + memory token
+                             (+ ``offsets`` from the vertices, once refined)
     humans/posed/frame_000012_track_3.ply   posed people per frame (only with posed_ply)
     state/                   what resuming the stream needs (prior and tracker state)
 
@@ -203,7 +205,8 @@ def reconstruction_info(folder: str | os.PathLike) -> dict:
     return {"folder": str(out), "frames": m["frames"], "complete": m.get("complete", True),
             "tracks": len(m["tracks"]), "scene_gaussians": m.get("scene_gaussians"),
             "body_model": m.get("body_model"), "sh_degree": m["sh_degree"],
-            "bytes": size, "posed_ply": m.get("posed_ply", False), "gush3r": m.get("gush3r")}
+            "bytes": size, "posed_ply": m.get("posed_ply", False), "gush3r": m.get("gush3r"),
+            "refined": m.get("refined")}
 
 
 # -- reading pieces -----------------------------------------------------------------------------
@@ -230,8 +233,10 @@ def read_chunk(path: Path) -> dict[str, np.ndarray]:
 
 def chunk_arrays(frames: list, start: int) -> dict[str, np.ndarray]:
     """The npz arrays of consecutive frames (``FrameRecord`` s, the first is frame ``start``):
-    cameras ``K (F, 3, 3)``, ``c2w (F, 4, 4)``, ``size (F, 2)`` as ``[W, H]``, and one row per
-    person and frame: ``frame (N,)``, ``track (N,)`` and the body parameters."""
+    cameras ``K (F, 3, 3)``, ``c2w (F, 4, 4)``, ``size (F, 2)`` as ``[W, H]``, one row per
+    person and frame: ``frame (N,)``, ``track (N,)`` and the body parameters, and, when a
+    frame has one, the prior's human masks: ``has_mask (F,)`` bool and ``human_mask (F, B)``
+    uint8 (bit-packed, row-major; zero rows for frames without)."""
     K = np.stack([f.camera.K.numpy() for f in frames])
     c2w = np.stack([f.camera.c2w.numpy() for f in frames])
     size = np.array([[f.camera.width, f.camera.height] for f in frames], dtype=np.int64)
@@ -242,6 +247,15 @@ def chunk_arrays(frames: list, start: int) -> dict[str, np.ndarray]:
     if rows:
         for k in ("rotations", "shape", "expression", "translation"):
             out[k] = np.stack([getattr(h.body, k)[0].numpy() for _, h in rows])
+    bits = [getattr(f, "human_mask", None) for f in frames]
+    if any(b is not None for b in bits):
+        width = max(b.size for b in bits if b is not None)
+        packed = np.zeros((len(frames), width), dtype=np.uint8)
+        for i, b in enumerate(bits):
+            if b is not None:
+                packed[i, :b.size] = b
+        out["has_mask"] = np.array([b is not None for b in bits])
+        out["human_mask"] = packed
     return out
 
 
@@ -310,7 +324,7 @@ def write_result(rec: Any, out: Path, *, posed_ply: bool, complete: bool,
                 "format": MANIFEST_FORMAT, "version": MANIFEST_VERSION, "frames": len(rec),
                 "complete": bool(complete), "sh_degree": rec.sh_degree,
                 "voxel_size": rec.scene_map.voxel_size, "body_model": rec.body_model_name,
-                "scene_gaussians": len(rec.scene_map),
+                "scene_gaussians": rec.num_scene_gaussians,
                 "tracks": {str(t): v for t, v in tracks.items()},
                 "chunks": [[c.start, c.end, c.file] for c in chunks],
                 "posed_ply": bool(posed_ply), "state": sorted(state or {}) or kept_state,
@@ -318,6 +332,7 @@ def write_result(rec: Any, out: Path, *, posed_ply: bool, complete: bool,
                                        "degrees about x, (x, y, z) -> (x, -y, -z)",
                 "config": rec.config,
                 "meta": rec.meta,
+                "refined": rec.refined,
                 "files": files,
             }
             manifest["gush3r"] = __version__
@@ -348,6 +363,9 @@ def _write_scene(rec: Any, tmp: Path) -> None:
     save_ply(tmp / "scene.ply", rec.scene_gaussians())
     sd = {k: v.detach().cpu().contiguous() for k, v in rec.scene_map.state_dict().items()}
     atomic_write_bytes(tmp / "scene_map.safetensors", [save(sd)])
+    if getattr(rec, "_refined_scene", None) is not None:
+        atomic_write_bytes(tmp / "scene_refined.safetensors",
+                           [save(_gaussian_tensors(rec._refined_scene))])
 
 
 def _write_tracks(rec: Any, tmp: Path) -> dict[int, dict]:
@@ -364,6 +382,9 @@ def _write_tracks(rec: Any, tmp: Path) -> dict[int, dict]:
             memory = rec.memory(tid)
             if memory is not None:
                 tensors["memory"] = memory.contiguous()
+            offsets = rec.offsets(tid)
+            if offsets is not None:
+                tensors["offsets"] = offsets.detach().cpu().float().contiguous()
             atomic_write_bytes(tmp / exact, [save(tensors)])
             save_ply(tmp / ply, g.detach().to("cpu").transform(Y_DOWN))
         info[tid] = {"last_seen": rec._last_seen[tid], "ply": ply, "exact": exact}
@@ -400,6 +421,11 @@ def read_result(cls: type, folder: str | os.PathLike, body_model: BodyModel | No
     rec.meta = dict(manifest.get("meta") or {})
     sd = load_tensors(out / "scene_map.safetensors")
     rec.scene_map = SceneMap.from_state_dict({k: v.to(device) for k, v in sd.items()})
+    if manifest.get("refined"):
+        t = load_tensors(out / "scene_refined.safetensors")
+        rec._refined_scene = Gaussians(
+            **{k: t[k].to(device) for k in ("means", "quats", "scales", "opacities", "sh")})
+        rec.refined = dict(manifest["refined"])
     rec.folder = out
     rec._first = int(manifest["frames"])
     rec._chunks = _checked_chunks(manifest["chunks"], rec._first, out / "manifest.json")
@@ -417,6 +443,8 @@ def read_result(cls: type, folder: str | os.PathLike, body_model: BodyModel | No
                 with safe_open(str(path), framework="pt") as f:
                     if "memory" in f.keys():
                         rec._memory[tid] = f.get_tensor("memory")
+                    if "offsets" in f.keys():
+                        rec._offsets[tid] = f.get_tensor("offsets")
             except (SafetensorError, OSError) as exc:
                 raise ValueError(f"{path}: not a readable safetensors file ({exc})") \
                     from None

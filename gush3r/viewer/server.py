@@ -294,7 +294,14 @@ class ReconstructionViewer:
         n = len(self.rec.frame(self.t).humans)
         tracked = len(self.rec.tracks)
         return (f"**{self.folder.name}**: frame {self.t} of {self.num_frames}, "
-                f"{n} {'person' if n == 1 else 'people'} in view, {tracked} tracked")
+                f"{n} {'person' if n == 1 else 'people'} in view, {tracked} tracked; "
+                f"{self.refined_text()}")
+
+    def refined_text(self) -> str:
+        """Whether the result was refined (``gush3r refine``), and how."""
+        from gush3r.stream.refine import refined_label
+
+        return f"refined: {refined_label(self.rec.refined)}"
 
     # -- time -------------------------------------------------------------------------------------
     def set_time(self, t: int) -> None:
