@@ -26,6 +26,7 @@ from gush3r.foundation.human3r import StreamConfig
 from gush3r.render.settings import RasterConfig
 from gush3r.stream.config import ReconstructorConfig, reconstructor_config_from_dict
 from gush3r.stream.model import ModelSpec
+from gush3r.stream.refine import RefineConfig
 from gush3r.stream.scene_map import SceneMapConfig
 from gush3r.stream.tracking import TrackerConfig
 from gush3r.train import config as train_config
@@ -66,6 +67,8 @@ def _proposals(typ: Any, value: Any, rng: np.random.Generator) -> list[Any]:
     if origin is tuple:
         args = typing.get_args(typ)
         if len(args) == 2 and args[1] is Ellipsis:
+            if not value and args[0] in (int, float):  # an empty variadic tuple: two items
+                return [tuple(args[0](int(rng.integers(1, 9))) for _ in range(2))]
             args = (args[0],) * len(value)
         if typing.get_origin(args[0]) is None and args[0] in (int, float):
             scaled = tuple(a(v * 2) if v else a(1) for a, v in zip(args, value, strict=True))
@@ -102,7 +105,7 @@ def _required(cls: type) -> dict[str, Any]:
 
 #: every settings dataclass the package saves or reads as JSON
 CONFIGS = [BodyHeadLayout, DecoderTaskConfig, GaussianRanges, HumanDecoderConfig, Human3RConfig,
-           ModelSpec, NVSConfig, PriorTaskConfig, RasterConfig, ReconstructConfig,
+           ModelSpec, NVSConfig, PriorTaskConfig, RasterConfig, ReconstructConfig, RefineConfig,
            ReconstructorConfig, SceneDecoderConfig, SceneMapConfig, SequenceMeta, StreamConfig,
            TrackerConfig, TrainConfig]
 

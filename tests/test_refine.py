@@ -351,3 +351,21 @@ def test_reconstruct_with_refine_writes_a_refined_result(demo_frames, tmp_path):
 
     with pytest.raises(ValueError, match="--refine"):
         ReconstructConfig(refine=-1)
+
+
+def test_gush3r_refine_refuses_an_input_that_changed(demo_dir, tmp_path):
+    import shutil
+
+    from gush3r.app.refine import refine_result
+    from gush3r.io.jsonfile import read_json, write_json
+
+    src = tmp_path / "rec"
+    shutil.copytree(demo_dir / "reconstruction", src)
+    m = read_json(src / "manifest.json")
+    m["meta"]["input_fingerprint"]["source_frames"] += 1  # as if a frame had been removed
+    write_json(src / "manifest.json", m)
+    before = sorted(p.name for p in src.iterdir())
+    with pytest.raises(ValueError, match="has changed since .* nothing was written"):
+        refine_result(src, seconds=1, progress=False)
+    assert sorted(p.name for p in src.iterdir()) == before
+    assert read_json(src / "manifest.json").get("refined") is None

@@ -12,7 +12,8 @@ from gush3r.data.video import FrameSource
 from gush3r.io.outputs import is_inside
 
 __all__ = ["SUMMARY_FORMAT", "check_input_outside", "check_resumable", "check_same_input",
-           "input_fingerprint", "own_summary", "read_summary", "result_state", "summary_line"]
+           "input_changes", "input_fingerprint", "own_summary", "read_summary",
+           "result_state", "summary_line"]
 
 SUMMARY_FORMAT = "gush3r-reconstruct-summary"
 
@@ -65,15 +66,21 @@ def check_resumable(out: Path, source: str | None) -> tuple[str, ReconstructConf
     return meta["input"], settings, meta
 
 
-def check_same_input(out: Path, source: str, frames: FrameSource, meta: dict) -> None:
+def input_changes(source: str, frames: FrameSource, meta: dict) -> str | None:
+    """What changed in the input since the run that recorded ``meta`` fingerprinted it
+    (``"bytes 100 -> 120, ..."``), or None (the same, or no fingerprint recorded)."""
     before = meta.get("input_fingerprint")
     if not before:
-        return
+        return None
     now = input_fingerprint(source, frames)
     changed = [k for k in ("source_frames", "width", "height", "bytes")
                if k in before and before.get(k) != now.get(k)]
-    if changed:
-        what = ", ".join(f"{k} {before.get(k)} -> {now.get(k)}" for k in changed)
+    return ", ".join(f"{k} {before.get(k)} -> {now.get(k)}" for k in changed) or None
+
+
+def check_same_input(out: Path, source: str, frames: FrameSource, meta: dict) -> None:
+    what = input_changes(source, frames, meta)
+    if what:
         raise ValueError(f"--resume: the input {source} has changed since {out} was started "
                          f"({what}): the run cannot continue it; reconstruct it again with "
                          "--overwrite")

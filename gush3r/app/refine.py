@@ -150,16 +150,10 @@ def _refine(src: Path, dst: Path, in_place: bool, settings, summary0: dict, *, s
 def _check_unchanged(src: Path, source: str, frames, meta: dict) -> None:
     """The recorded input is still the one ``src`` was made from (its fingerprint), else an
     error naming what changed: refining on other frames would fit the wrong images."""
-    from gush3r.app.reconstruct_state import input_fingerprint
+    from gush3r.app.reconstruct_state import input_changes
 
-    before = meta.get("input_fingerprint")
-    if not before:
-        return
-    now = input_fingerprint(source, frames)
-    changed = [k for k in ("source_frames", "width", "height", "bytes")
-               if k in before and before.get(k) != now.get(k)]
-    if changed:
-        what = ", ".join(f"{k} {before.get(k)} -> {now.get(k)}" for k in changed)
+    what = input_changes(source, frames, meta)
+    if what:
         raise ValueError(f"refine: the input {source} has changed since {src} was made "
                          f"({what}): nothing was written; reconstruct it again")
 
