@@ -1,5 +1,6 @@
-"""PSNR and SSIM of images (pure torch; the image metrics below the evaluation, which the
-stream's refinement uses as losses; :mod:`gush3r.eval.metrics` re-exports them with LPIPS).
+"""PSNR and SSIM of images, and a mask's bounding box (pure torch; the image metrics below
+the evaluation, which the stream's refinement uses as losses and crops;
+:mod:`gush3r.eval.metrics` re-exports them with LPIPS).
 
 Images are ``(H, W, 3)`` or ``(B, H, W, 3)`` float in ``[0, 1]`` (the layout
 :func:`~gush3r.render.rasterize` returns); masks are boolean ``(H, W)`` or ``(B, H, W)``.
@@ -14,7 +15,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-__all__ = ["SSIM_C1", "SSIM_C2", "gaussian_window", "psnr", "ssim"]
+__all__ = ["SSIM_C1", "SSIM_C2", "gaussian_window", "mask_box", "psnr", "ssim"]
 
 #: SSIM constants of Wang et al. 2004 for a data range of 1 (as 3DGS uses them)
 SSIM_C1 = 0.01**2
@@ -140,3 +141,13 @@ def ssim(pred: Tensor, target: Tensor, mask: Tensor | None = None, *, padding: s
         m = m[:, r:m.shape[1] - r, r:m.shape[2] - r]
     w = m.to(smap.dtype)
     return _unbatch((smap * w).flatten(1).sum(1) / w.flatten(1).sum(1), batched)
+
+
+def mask_box(mask: Tensor) -> tuple[int, int, int, int] | None:
+    """Bounding box ``(x0, y0, x1, y1)`` (half-open, pixels) of a ``(H, W)`` bool mask, or
+    None when it is empty."""
+    ys = torch.nonzero(mask.any(1)).flatten()
+    xs = torch.nonzero(mask.any(0)).flatten()
+    if len(ys) == 0:
+        return None
+    return int(xs[0]), int(ys[0]), int(xs[-1]) + 1, int(ys[-1]) + 1

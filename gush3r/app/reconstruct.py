@@ -264,17 +264,14 @@ def _refine_stream(stream, out: Path, frames: FrameSource, settings: Reconstruct
                    progress: bool, log) -> dict:
     """``--refine``: refine the finished stream's reconstruction on its frames (read again
     from the source) and save it in place; returns summary.json's ``refine`` block."""
-    from gush3r.app.refine import refine_frames
-    from gush3r.stream.refine import DiskFrames, RefineConfig, refine
+    from gush3r.app.refine import refine_config, refine_on_source
 
     rec = stream.reconstruction
-    cfg = RefineConfig(seconds=float(settings.refine), cameras=settings.refine_cameras,
-                       max_gaussians=settings.max_scene_gaussians or RefineConfig.max_gaussians)
-    with DiskFrames.from_images(refine_frames(stream, frames, len(rec))) as disk:
-        report = refine(rec, disk, cfg, progress=progress)
+    cfg = refine_config(settings, settings.refine, cameras=settings.refine_cameras)
+    report = refine_on_source(stream, frames, cfg, progress=progress)
     if report.stopped == "interrupted":
         log(f"refine interrupted after {report.steps} steps: keeping the state so far")
     rec.save(out)
     log(f"refined: {report.steps} steps in {report.seconds:.1f} s, PSNR on the frames "
         f"{report.psnr_before:.2f} -> {report.psnr_after:.2f} dB")
-    return report.to_json(curve_every=max(len(report.curve) // 200, 1))
+    return report.to_json(curve_rows=200)

@@ -24,16 +24,34 @@ import warnings
 from pathlib import Path
 from types import SimpleNamespace
 
-__all__ = ["refine_frames", "refine_result"]
+__all__ = ["refine_config", "refine_on_source", "refine_result"]
 
 
-def refine_frames(stream, frames, count: int):
-    """``(t, network image)`` for the first ``count`` frames of a ``FrameSource`` (the
-    stream's preparation)."""
+def refine_config(settings, seconds: float, *, cameras: bool, max_frames: int | None = None,
+                  max_gaussians: int | None = None):
+    """The refinement's settings for a ``gush3r reconstruct`` run's ``settings``: the cap is
+    ``max_gaussians``, else the run's ``--max-scene-gaussians`` (0, no cap there: the
+    refinement's default)."""
+    from gush3r.stream.refine import RefineConfig
+
+    return RefineConfig(seconds=float(seconds), cameras=cameras, frames=max_frames,
+                        max_gaussians=max_gaussians or settings.max_scene_gaussians
+                        or RefineConfig.max_gaussians)
+
+
+def refine_on_source(stream, frames, cfg, *, progress: bool):
+    """Refine ``stream.reconstruction`` on the network images of ``frames`` (a
+    ``FrameSource``, read once and prepared by ``stream.prior`` as the stream prepared them,
+    kept in a temporary :class:`~gush3r.stream.refine.DiskFrames` removed after); returns the
+    :class:`~gush3r.stream.refine.RefineReport`."""
     from gush3r.app.reconstruct_outputs import _network_image, _source_frames
+    from gush3r.stream.refine import DiskFrames, refine
 
-    for t, frame in enumerate(_source_frames(frames, count)):
-        yield t, _network_image(stream, frame)
+    rec = stream.reconstruction
+    images = ((t, _network_image(stream, frame))
+              for t, frame in enumerate(_source_frames(frames, len(rec))))
+    with DiskFrames.from_images(images) as disk:
+        return refine(rec, disk, cfg, progress=progress)
 
 
 def refine_result(folder: str | Path, *, seconds: float = 60.0, out: str | Path | None = None,
@@ -56,10 +74,9 @@ def refine_result(folder: str | Path, *, seconds: float = 60.0, out: str | Path 
             and its ``images/`` are both gone (nothing is written).
         FileExistsError: ``out`` holds something else (nothing is written).
     """
-    from gush3r.app.reconstruct_settings import ReconstructConfig, _load_model, open_source
+    from gush3r.app.reconstruct_settings import ReconstructConfig
     from gush3r.app.reconstruct_state import own_summary
     from gush3r.io.outputs import output_lock
-    from gush3r.stream.reconstruction import Reconstruction
     from gush3r.stream.result_files import check_writable, read_manifest, resolved
 
     src = resolved(folder)
@@ -73,17 +90,15 @@ def refine_result(folder: str | Path, *, seconds: float = 60.0, out: str | Path 
         raise ValueError(f"{src} is incomplete: finish it first (gush3r reconstruct --resume "
                          f"--out {src})")
     dst = src if out is None else resolved(out)
-    in_place = dst == src
-    if not in_place:
+    if dst != src:
         check_writable(dst, overwrite=overwrite)
     settings = ReconstructConfig.from_dict(meta["settings"])
+    cfg = refine_config(settings, seconds, cameras=cameras, max_frames=max_frames,
+                        max_gaussians=max_gaussians)
     with output_lock(src, "gush3r refine"), output_lock(dst, "gush3r refine"):
         summary0 = own_summary(src, manifest) or {}
-        return _refine(src, dst, in_place, settings, summary0, seconds=seconds,
-                       cameras=cameras, max_frames=max_frames, max_gaussians=max_gaussians,
-                       overwrite=overwrite, progress=progress, log=log,
-                       load=Reconstruction.load, open_source=open_source,
-                       load_model=_load_model)
+        return _refine(src, dst, settings, summary0, cfg, overwrite=overwrite,
+                       progress=progress, log=log)
 
 
 def _image_folder_source(src: Path, frames: int, scratch: Path):
@@ -100,18 +115,17 @@ def _image_folder_source(src: Path, frames: int, scratch: Path):
     return open_frames(scratch / "images")
 
 
-def _refine(src: Path, dst: Path, in_place: bool, settings, summary0: dict, *, seconds,
-            cameras, max_frames, max_gaussians, overwrite, progress, log, load, open_source,
-            load_model) -> dict:
+def _refine(src: Path, dst: Path, settings, summary0: dict, cfg, *, overwrite: bool,
+            progress: bool, log) -> dict:
     from gush3r.app.reconstruct_outputs import write_outputs
-    from gush3r.app.reconstruct_settings import input_paths
-    from gush3r.stream.refine import DiskFrames, RefineConfig, refine
+    from gush3r.app.reconstruct_settings import _load_model, input_paths, open_source
+    from gush3r.stream.reconstruction import Reconstruction
 
     t_start = time.perf_counter()
-    rec = load(src)
+    rec = Reconstruction.load(src)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        model = load_model(settings)
+        model = _load_model(settings)
     stream = SimpleNamespace(reconstruction=rec, prior=model.prior)
     scratch = Path(tempfile.mkdtemp(prefix="gush3r-refine-"))
     try:
@@ -125,17 +139,13 @@ def _refine(src: Path, dst: Path, in_place: bool, settings, summary0: dict, *, s
                 raise FileNotFoundError(f"{src}: its input {source} is gone and its images/ "
                                         "are incomplete: nothing to refine on")
             log(f"note: the input {source} is gone: refining on {src / 'images'} (JPEG)")
-        disk = DiskFrames.from_images(refine_frames(stream, frames, len(rec)), scratch / "f")
-        cfg = RefineConfig(seconds=seconds, cameras=cameras, frames=max_frames,
-                           max_gaussians=max_gaussians or settings.max_scene_gaussians
-                           or RefineConfig.max_gaussians)
-        report = refine(rec, disk, cfg, progress=progress)
+        report = refine_on_source(stream, frames, cfg, progress=progress)
         if report.stopped == "interrupted":
             log(f"interrupted after {report.steps} steps: writing the state so far")
         rec.save(dst, overwrite=overwrite)  # in place: its own folder, replaced whole
         timing = _timing(summary0)
         notes = list(summary0.get("notes") or rec.meta.get("notes") or [])
-        block = report.to_json(curve_every=max(len(report.curve) // 200, 1))
+        block = report.to_json(curve_rows=200)
         result = write_outputs(stream, dst, frames, settings, notes, timing, complete=True,
                                t_start=t_start, error=None, log=None, progress=progress,
                                extra={"refine": block})

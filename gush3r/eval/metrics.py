@@ -20,6 +20,7 @@ from gush3r.image_metrics import (  # noqa: F401 - the image metrics live a floo
     _mask,
     _unbatch,
     gaussian_window,
+    mask_box,
     psnr,
     ssim,
 )
@@ -36,16 +37,6 @@ __all__ = [
 ]
 
 # ------------------------------------------------------------------------------ regions
-
-
-def mask_box(mask: Tensor) -> tuple[int, int, int, int] | None:
-    """Bounding box ``(x0, y0, x1, y1)`` (half-open, pixels) of a ``(H, W)`` bool mask, or
-    None when it is empty."""
-    ys = torch.nonzero(mask.any(1)).flatten()
-    xs = torch.nonzero(mask.any(0)).flatten()
-    if len(ys) == 0:
-        return None
-    return int(xs[0]), int(ys[0]), int(xs[-1]) + 1, int(ys[-1]) + 1
 
 
 def _grow(lo: int, hi: int, size: int, limit: int) -> tuple[int, int]:

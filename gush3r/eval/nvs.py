@@ -329,6 +329,7 @@ def _refined_rows(ctx: dict, recon, images: dict[int, Tensor], gt_in: Tensor) ->
                                    checkpoints=budgets[:-1],
                                    on_checkpoint=lambda sec, st: states.__setitem__(sec, st))
     states[budgets[-1]] = final
+    summary = report.to_json(curve_rows=0)
     rows = []
     for b in budgets:
         st = states.get(b, final)  # a run that stopped early (plateau) ends all budgets
@@ -348,8 +349,7 @@ def _refined_rows(ctx: dict, recon, images: dict[int, Tensor], gt_in: Tensor) ->
                      "steps": sum(1 for c in report.curve if c[1] <= b),
                      "input": scored["input"], "target": scored["target"],
                      "frames": scored["frames"],
-                     "refine": {k: v for k, v in report.to_json().items() if k != "curve"}
-                     | {"budget_reached": b <= report.seconds + 1e-6}})
+                     "refine": summary | {"budget_reached": b <= report.seconds + 1e-6}})
     return rows
 
 

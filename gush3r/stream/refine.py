@@ -53,13 +53,21 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from gush3r.body.skinning import closest_rotation, pose_gaussians
 from gush3r.camera import Camera, world_to_camera
+from gush3r.data.transforms import crop_intrinsics
 from gush3r.gaussians import Gaussians
+from gush3r.image_metrics import mask_box, ssim
 from gush3r.image_metrics import psnr as psnr_of
-from gush3r.image_metrics import ssim
 from gush3r.render import rasterize
-from gush3r.rotation import normalize_quat, quat_multiply, rotmat_to_quat
-from gush3r.stream.reconstruction import FrameHuman, FrameRecord, Reconstruction
+from gush3r.rotation import normalize_quat, quat_multiply, quat_to_rotmat, rotmat_to_quat
+from gush3r.stream.reconstruction import (
+    FrameHuman,
+    FrameRecord,
+    Reconstruction,
+    pack_mask,
+    unpack_mask,
+)
 
 __all__ = ["DiskFrames", "RefineConfig", "RefineFrames", "RefineReport", "RefinedState",
            "TensorFrames", "photometric_loss", "refine", "refined_label", "run_refinement",
@@ -230,9 +238,6 @@ class DiskFrames:
         arr = np.load(self.folder / f"{t:06d}.npy")
         return torch.from_numpy(arr).float() / 255.0
 
-    def nbytes_on_disk(self) -> int:
-        return sum(p.stat().st_size for p in self.folder.glob("*.npy"))
-
     def close(self) -> None:
         if self._own:
             shutil.rmtree(self.folder, ignore_errors=True)
@@ -280,9 +285,15 @@ class RefineReport:
     wall_seconds: float = 0.0
     curve: list[list[float]] = field(default_factory=list)
 
-    def to_json(self, curve_every: int = 1) -> dict:
+    def to_json(self, curve_rows: int | None = None) -> dict:
+        """The report as JSON types. ``curve_rows``: keep every k-th curve row, k =
+        ``len(curve) // curve_rows`` (at least 1; summary.json's ``refine`` block keeps about
+        200); 0 leaves the curve out (the manifest, the evaluation); None keeps it all."""
         d = asdict(self)
-        d["curve"] = self.curve[::max(curve_every, 1)]
+        if curve_rows == 0:
+            del d["curve"]
+        elif curve_rows is not None:
+            d["curve"] = self.curve[::max(len(self.curve) // curve_rows, 1)]
         for k in ("psnr_before", "psnr_after"):
             d[k] = None if math.isnan(d[k]) else d[k]
         return d
@@ -319,7 +330,9 @@ def se3_exp(xi: Tensor) -> Tensor:
 
 def _move(g: Gaussians, A: Tensor) -> Gaussians:
     """Gaussians moved by the rigid ``A`` (4, 4) (means and rotations; SH bands not rotated:
-    the corrections are small), differentiable w.r.t. both."""
+    the corrections are small), differentiable w.r.t. both: ``Gaussians.transform(A,
+    rotate_sh=False)`` without its copies of the opacities and every SH coefficient (this
+    runs every step on the whole scene)."""
     A = A.to(g.means)
     R, t = A[:3, :3], A[:3, 3]
     return g.replace(means=g.means @ R.T + t,
@@ -335,10 +348,7 @@ def _dilate(mask: Tensor, r: int) -> Tensor:
 
 def _crop_camera(cam: Camera, box: tuple[int, int, int, int]) -> Camera:
     x0, y0, x1, y1 = box
-    K = cam.K.clone()
-    K[0, 2] -= x0
-    K[1, 2] -= y0
-    return Camera(K, cam.c2w, x1 - x0, y1 - y0)
+    return Camera(crop_intrinsics(cam.K, x0, y0), cam.c2w, x1 - x0, y1 - y0)
 
 
 def _box(mask: Tensor, uv: Tensor | None, width: int, height: int, pad: int
@@ -346,10 +356,10 @@ def _box(mask: Tensor, uv: Tensor | None, width: int, height: int, pad: int
     """The pixel box (half-open) around ``mask``'s pixels and the points ``uv`` (N, 2) that
     fall in the image, grown by ``pad``, clipped to it; None when both are empty."""
     xs, ys = [], []
-    if bool(mask.any()):
-        yy, xx = torch.nonzero(mask, as_tuple=True)
-        xs += [int(xx.min()), int(xx.max()) + 1]
-        ys += [int(yy.min()), int(yy.max()) + 1]
+    mb = mask_box(mask)
+    if mb is not None:
+        xs += [mb[0], mb[2]]
+        ys += [mb[1], mb[3]]
     if uv is not None and uv.numel():
         inside = (uv[:, 0] >= 0) & (uv[:, 0] < width) & (uv[:, 1] >= 0) & (uv[:, 1] < height)
         if bool(inside.any()):
@@ -363,17 +373,6 @@ def _box(mask: Tensor, uv: Tensor | None, width: int, height: int, pad: int
     if x1 - x0 < 2 or y1 - y0 < 2:
         return None
     return x0, y0, x1, y1
-
-
-def _project(means: Tensor, cam: Camera) -> tuple[Tensor, Tensor]:
-    """Camera-space depth ``(N,)`` and pixel coordinates ``(N, 2)`` of world points."""
-    w2c = world_to_camera(cam.c2w).to(means)
-    pc = means @ w2c[:3, :3].T + w2c[:3, 3]
-    z = pc[:, 2]
-    K = cam.K.to(means)
-    zc = z.clamp(min=1e-6)
-    uv = torch.stack([K[0, 0] * pc[:, 0] / zc + K[0, 2], K[1, 1] * pc[:, 1] / zc + K[1, 2]], -1)
-    return z, uv
 
 
 # -- the scene's parameters ---------------------------------------------------------------------
@@ -432,9 +431,8 @@ def _raw(g: Gaussians) -> dict[str, Tensor]:
             "sh_dc": g.sh[:, :1].clone(), "sh_rest": g.sh[:, 1:].clone()}
 
 
-def _activated(p: dict[str, Tensor], means: Tensor | None = None) -> Gaussians:
-    return Gaussians(means=p["means"] if means is None else means,
-                     quats=p["quats"], scales=p["log_scales"].exp(),
+def _activated(p: dict[str, Tensor]) -> Gaussians:
+    return Gaussians(means=p["means"], quats=p["quats"], scales=p["log_scales"].exp(),
                      opacities=torch.sigmoid(p["opacity_logits"]),
                      sh=torch.cat([p["sh_dc"], p["sh_rest"]], 1))
 
@@ -452,7 +450,7 @@ def scene_extent(cameras: list[Camera], means: Tensor) -> float:
     c = torch.stack([cam.c2w[:3, 3].double() for cam in cameras])
     radius = float((c - c.mean(0)).norm(dim=-1).max()) * 1.1
     if means.numel():
-        z, _ = _project(means.detach().double(), cameras[0].to(dtype=torch.float64))
+        _, z = cameras[0].to(dtype=torch.float64).project(means.detach().double())
         z = z[z > 0]
         if z.numel():
             radius = max(radius, 0.1 * float(z.median()))
@@ -477,7 +475,6 @@ class _Refiner:
         self.used = used
         self.records = {t: rec.frame(t) for t in used}
         self._check_image(used[0], frames.image(used[0]))
-        self.device = torch.device("cpu")
         self.bg = torch.tensor(cfg.background, dtype=torch.float32)
         scene0 = rec.scene_gaussians().detach().to("cpu", torch.float32)
         self.sh_degree = rec.sh_degree
@@ -519,7 +516,7 @@ class _Refiner:
                                "lr": cfg.lr_person_translation})
         self.others = torch.optim.Adam(groups, eps=1e-15) if groups else None
         self._index = {t: i for i, t in enumerate(used)}
-        self._masks: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._masks: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # packed (mask, dilated)
         self._init_people = {tid: {k: v.detach().clone() for k, v in p.items()}
                              for tid, p in self.people_params.items()}
         self._transforms: dict[tuple[int, int], tuple[Tensor, Tensor]] = {}
@@ -565,8 +562,6 @@ class _Refiner:
         to the world of the frame's recorded camera ``(V, 4, 4)`` and their closest rotations
         as quaternions ``(V, 4)`` (:func:`~gush3r.body.skinning.skin_gaussians`'s; fixed, so
         computed once per frame and person, the last 64 kept)."""
-        from gush3r.body.skinning import closest_rotation
-
         key = (t, h.track_id)
         got = self._transforms.get(key)
         if got is None:
@@ -616,11 +611,9 @@ class _Refiner:
                                   sh_degree=0, check_inputs=False).alpha
                 m |= a > 0.5
             md = _dilate(m, self.cfg.mask_dilate)
-            got = (np.packbits(m.numpy().reshape(-1)), np.packbits(md.numpy().reshape(-1)))
+            got = (pack_mask(m), pack_mask(md))
             self._masks[t] = got
-        n = W * H
-        return tuple(torch.from_numpy(np.unpackbits(b)[:n].reshape(H, W).astype(bool))
-                     for b in got)
+        return unpack_mask(got[0], W, H), unpack_mask(got[1], W, H)
 
     def scene_gaussians(self, t: int | None = None) -> Gaussians:
         """The scene as frame ``t``'s recorded camera sees it through its correction."""
@@ -644,19 +637,22 @@ class _Refiner:
         loss = photometric_loss(S.rgb, target, ~Md, cfg.lambda_dssim) \
             if cfg.scene or cfg.cameras else S.rgb.sum() * 0.0
         shown = S.rgb.detach().clone()
+        Gd = G.detach()
         humans = self.records[t].humans
+        z = uvs = None  # the scene's depths and pixels in this view, once (crop, statistics)
+        if cfg.scene or humans:
+            with torch.no_grad():
+                uvs, z = cam.project(Gd.means)
         if humans:
             people = [self.person(t, h) for h in humans]
             P = Gaussians.cat(people)
             with torch.no_grad():
-                _, uv = _project(P.means.detach(), cam)
-            box = _box(M, uv, cam.width, cam.height, cfg.crop_pad)
+                uv, zp = cam.project(P.means.detach())
+            box = _box(M, uv[zp > 0], cam.width, cam.height, cfg.crop_pad)
             if box is not None:
                 x0, y0, x1, y1 = box
                 cc = _crop_camera(cam, box)
-                Gd = G.detach()
                 with torch.no_grad():
-                    z, uvs = _project(Gd.means, cam)
                     rad = 3 * Gd.scales.max(-1).values * float(cam.K[0, 0]) / z.clamp(min=1e-6)
                     near = (z > 0.01) & (uvs[:, 0] + rad >= x0) & (uvs[:, 0] - rad < x1) \
                         & (uvs[:, 1] + rad >= y0) & (uvs[:, 1] - rad < y1)
@@ -675,7 +671,7 @@ class _Refiner:
         if loss.requires_grad:  # (nothing to learn from a frame without people, people only)
             loss.backward()
         if cfg.scene:
-            self._densify_stats(cam, G)
+            self._densify_stats(cam, Gd, z)
         self.scene.step()
         self.scene.zero_grad()
         if self.others is not None:
@@ -686,11 +682,12 @@ class _Refiner:
         return float(loss.detach()), float(psnr_of(shown.clamp(0, 1), target))
 
     @torch.no_grad()
-    def _densify_stats(self, cam: Camera, G: Gaussians) -> None:
+    def _densify_stats(self, cam: Camera, G: Gaussians, z: Tensor) -> None:
+        """Accumulate each Gaussian's view-space gradient and screen radius (``z``: the
+        depths of ``G``, the scene as this step rendered it)."""
         g = self.scene.params["means"].grad
         if g is None:
             return
-        z, _ = _project(self.scene.params["means"], cam)
         f = float(cam.K[0, 0])
         norm = g.norm(dim=-1) * z.clamp(min=1e-6) / f * (cam.width / 2)
         seen = norm > 0
@@ -717,8 +714,6 @@ class _Refiner:
         new = {k: [v[clone_idx]] for k, v in p.items()}
         if split_idx.numel():
             s = p["log_scales"][split_idx].exp()
-            from gush3r.rotation import quat_to_rotmat
-
             R = quat_to_rotmat(normalize_quat(p["quats"][split_idx]))
             for _ in range(2):
                 eps = torch.randn(split_idx.numel(), 3, generator=self.gen) * s
@@ -786,8 +781,6 @@ class _Refiner:
             r = st.frames.get(t, self.records[t])
             people = []
             for h in r.humans:
-                from gush3r.body.skinning import pose_gaussians
-
                 canon, off = st.tracks.get(h.track_id, (self.rec.canonical(h.track_id), None))
                 people.append(pose_gaussians(self.rec.body_model, canon, h.body,
                                              r.camera.c2w, offsets=off).to("cpu", torch.float32))
@@ -831,7 +824,7 @@ def refine(rec: Reconstruction, frames: RefineFrames, cfg: RefineConfig | None =
     """
     report, state = run_refinement(rec, frames, cfg, progress=progress,
                                    on_checkpoint=on_checkpoint, checkpoints=checkpoints)
-    rec.set_refined(state.scene, state.tracks, state.frames, _manifest_info(report))
+    rec.set_refined(state.scene, state.tracks, state.frames, report.to_json(curve_rows=0))
     return report
 
 
@@ -933,11 +926,6 @@ def run_refinement(rec: Reconstruction, frames: RefineFrames, cfg: RefineConfig 
         report.stopped = "interrupted"
     report.wall_seconds = time.perf_counter() - t_wall
     return report, state
-
-
-def _manifest_info(report: RefineReport) -> dict:
-    """The manifest's ``refined`` block: the report without its curve."""
-    return {k: v for k, v in report.to_json().items() if k != "curve"}
 
 
 def _lr_means(cfg: RefineConfig, step: int) -> float:

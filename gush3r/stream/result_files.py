@@ -247,7 +247,7 @@ def chunk_arrays(frames: list, start: int) -> dict[str, np.ndarray]:
     if rows:
         for k in ("rotations", "shape", "expression", "translation"):
             out[k] = np.stack([getattr(h.body, k)[0].numpy() for _, h in rows])
-    bits = [getattr(f, "human_mask", None) for f in frames]
+    bits = [f.human_mask for f in frames]
     if any(b is not None for b in bits):
         width = max(b.size for b in bits if b is not None)
         packed = np.zeros((len(frames), width), dtype=np.uint8)
@@ -363,7 +363,7 @@ def _write_scene(rec: Any, tmp: Path) -> None:
     save_ply(tmp / "scene.ply", rec.scene_gaussians())
     sd = {k: v.detach().cpu().contiguous() for k, v in rec.scene_map.state_dict().items()}
     atomic_write_bytes(tmp / "scene_map.safetensors", [save(sd)])
-    if getattr(rec, "_refined_scene", None) is not None:
+    if rec._refined_scene is not None:
         atomic_write_bytes(tmp / "scene_refined.safetensors",
                            [save(_gaussian_tensors(rec._refined_scene))])
 
