@@ -15,13 +15,13 @@ import operator
 from collections.abc import Callable, Iterable
 from pathlib import Path
 
-import numpy as np
 import torch
 from torch import Tensor
 
 from gush3r.camera import Camera, world_to_camera
 from gush3r.data.transforms import resize_image
 from gush3r.io.image import depth_to_image
+from gush3r.io.panels import label_panels
 from gush3r.io.video import VideoWriter
 from gush3r.stream import Reconstruction
 
@@ -147,47 +147,6 @@ def render_frame(rec: Reconstruction, camera: Camera, t: int,
         out = rec.render(camera, t, background=torch.tensor(background))
     rgb, depth, alpha = out.rgb.cpu(), out.depth.cpu(), out.alpha.cpu()
     return rgb.clamp(0, 1), depth_to_image(depth, alpha)
-
-
-def label_panels(images: list[Tensor], labels: list[str]) -> np.ndarray:
-    """``(H, W, 3)`` images in [0, 1] side by side, each with its label in the top left:
-    ``(H, sum W, 3)`` uint8. The label grows with the height (one step per 360 rows) so it
-    stays readable at 1080p."""
-    from PIL import Image, ImageDraw
-
-    from gush3r.io.image import to_uint8
-
-    if len(images) != len(labels):
-        raise ValueError(f"label_panels: {len(images)} images, {len(labels)} labels")
-    row = np.concatenate([to_uint8(im) for im in images], axis=1)
-    pil = Image.fromarray(row)
-    draw = ImageDraw.Draw(pil)
-    font = _label_font(row.shape[0] // 360)
-    x = 0
-    for im, text in zip(images, labels, strict=True):
-        if font is None:
-            draw.rectangle([x + 2, 2, x + 8 + 6 * len(text), 14], fill=(0, 0, 0))
-            draw.text((x + 5, 3), text, fill=(255, 255, 255))
-        else:
-            m = max(2, font.size // 4)
-            left, top, right, bottom = draw.textbbox((x + 2 * m, m), text, font=font)
-            draw.rectangle([x + m, m, right + m, bottom + m // 2], fill=(0, 0, 0))
-            draw.text((x + 2 * m, m), text, fill=(255, 255, 255), font=font)
-        x += int(im.shape[1])
-    return np.asarray(pil)
-
-
-def _label_font(scale: int):
-    """PIL's default font at ``11 scale`` points, or None for the plain bitmap font (scale
-    below 2, or a Pillow without FreeType or before 10.1)."""
-    if scale < 2:
-        return None
-    from PIL import ImageFont
-
-    try:
-        return ImageFont.load_default(size=11 * scale)
-    except (TypeError, AttributeError, OSError, ImportError):
-        return None
 
 
 def scene_depth(rec: Reconstruction) -> float:

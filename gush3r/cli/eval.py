@@ -23,6 +23,12 @@ class Protocol(str, Enum):
     nvs = "nvs"
     depth = "depth"
     speed = "speed"
+    real = "real"
+
+
+class ColmapMask(str, Enum):
+    none = "none"
+    prior = "prior"
 
 
 class DataFormat(str, Enum):
@@ -51,10 +57,33 @@ class DepthAlign(str, Enum):
 
 
 @cli_command("eval", help="evaluate with the paper's protocols (novel views, video depth, speed) "
-                       "and write JSON plus a markdown table")
+                       "or on real clips against COLMAP (real), and write JSON plus a "
+                       "markdown table")
 def evaluate(
-    protocol: Annotated[Protocol, typer.Argument(help="nvs, depth or speed")],
-    data: Annotated[str, typer.Option(help="a dataset folder (or one sequence)")],
+    protocol: Annotated[Protocol, typer.Argument(help="nvs, depth, speed or real")],
+    data: Annotated[str | None, typer.Option(
+        help="nvs, depth, speed: a dataset folder (or one sequence)")] = None,
+    clips: Annotated[list[str] | None, typer.Option(
+        help="real: a folder of clips at the manifest's paths (repeat for several; "
+             "docs/results-real.md)")] = None,
+    manifest: Annotated[str | None, typer.Option(
+        help="real: a clip manifest JSON instead of the shipped one")] = None,
+    only: Annotated[str | None, typer.Option(
+        help="real: these clips only (comma-separated names)")] = None,
+    every: Annotated[str, typer.Option(
+        help="real: novel-view rows, reconstructing from every k-th frame (comma-separated; "
+             "'' for none)")] = "2,4",
+    colmap_size: Annotated[int, typer.Option(
+        min=32, help="real: the long side of the images COLMAP sees")] = 640,
+    colmap_mask: Annotated[ColmapMask, typer.Option(
+        help="real: COLMAP's features everywhere (none) or off the prior's human mask "
+             "(prior)")] = ColmapMask.none,
+    cache: Annotated[str | None, typer.Option(
+        help="real: where COLMAP references are cached (default: "
+             "~/.cache/gush3r/colmap; '' for none)")] = None,
+    figures: Annotated[str | None, typer.Option(
+        help="real: write one picture per clip (and all of them in one) into this "
+             "folder")] = None,
     fmt: Annotated[DataFormat, typer.Option(
         "--format", help="layout of --data: synth (gush3r sequences), neuman, emdb, bedlam")]
         = DataFormat.synth,
@@ -74,7 +103,8 @@ def evaluate(
     refine: Annotated[str | None, typer.Option(
         metavar="SECONDS", help="nvs: also refine each window on its input frames for these "
                                 "budgets (comma-separated, e.g. 10,30,60: one run, scored at "
-                                "each) and score the refined results")] = None,
+                                "each) and score the refined results; real: one budget, a "
+                                "further row per novel-view row")] = None,
     refine_cameras: Annotated[bool, typer.Option(
         help="nvs --refine: also refine the input cameras")] = False,
     align: Annotated[DepthAlign, typer.Option(help="depth: per-sequence alignment")]
@@ -130,6 +160,16 @@ def evaluate(
         check_new_file(p, overwrite=overwrite)
     with output_lock(out_path, "gush3r eval"):
         proto = Protocol(protocol).value
+        if proto == "real":
+            return _real(out_path, clips=clips, manifest=manifest, only=only, every=every,
+                         colmap_size=colmap_size, colmap_mask=ColmapMask(colmap_mask).value,
+                         cache=cache, figures=figures, refine=refine, max_frames=max_frames,
+                         spec=ModelSpec(prior=model, body_model_name=BodyModelName(
+                             body_model).value, smplx=smplx, device=Device(device).value,
+                             seed=seed, image_size=image_size, pretrained=not random_weights,
+                             precision=Precision(precision).value, decoders=decoders))
+        if data is None:
+            raise ValueError(f"eval {proto}: give --data (a dataset folder)")
         seqs = open_dataset(data, DataFormat(fmt).value)
         if limit:
             seqs = seqs[:limit]
@@ -174,6 +214,59 @@ def evaluate(
         return 0
 
 
+
+
+def _real(out_path: Path, *, clips, manifest, only, every, colmap_size, colmap_mask, cache,
+          figures, refine, max_frames, spec) -> int:
+    """``gush3r eval real``: the real-footage protocol over the clips found."""
+    import json
+
+    from gush3r import __version__
+    from gush3r.cache import cache_root
+    from gush3r.eval.clips import find_clips
+    from gush3r.eval.colmap import ColmapConfig, colmap_version
+    from gush3r.eval.real import RealConfig, real
+    from gush3r.eval.real_figure import sheet
+    from gush3r.eval.report import real_table
+    from gush3r.io.atomic import atomic_write_bytes
+    from gush3r.stream.model import load_model
+
+    if not clips:
+        raise ValueError("eval real: give --clips DIR (a folder holding the clips at the "
+                         "manifest's paths; docs/results-real.md)")
+    colmap = colmap_version()  # pycolmap installed? (an error naming the extra otherwise)
+    names = [n.strip() for n in only.split(",") if n.strip()] if only else None
+    found, missing = find_clips(clips, manifest, names)
+    for c, why in missing:
+        print(f"gush3r eval real: skipping {c.name}: {why}")
+    if not found:
+        raise ValueError(f"eval real: none of the manifest's clips is in {', '.join(clips)}")
+    budgets = _budgets(refine)
+    if len(budgets) > 1:
+        raise ValueError(f"eval real: --refine takes one budget, got {refine}")
+    ks = tuple(int(k) for k in every.split(",") if k.strip()) if every else ()
+    cache_dir = (str(cache_root() / "colmap") if cache is None else cache) or None
+    cfg = RealConfig(every=ks, max_frames=max_frames,
+                     colmap=ColmapConfig(size=colmap_size, mask=colmap_mask),
+                     cache=cache_dir, refine=budgets[0] if budgets else 0.0,
+                     figures=figures)
+    m = load_model(spec)
+    t0 = time.perf_counter()
+    result = real(m, found, cfg, missing, progress=print)
+    result |= {"clips_dirs": [str(c) for c in clips], "versions": {
+        "gush3r": __version__, "torch": torch.__version__, "colmap": colmap},
+        "threads": torch.get_num_threads(), "seconds": time.perf_counter() - t0}
+    if figures:
+        pics = [Path(r["figure"]) for r in result["clips"] if r.get("figure")]
+        if pics:
+            result["sheet"] = str(sheet(pics, Path(figures) / "real_clips.png"))
+    report = real_table(result)
+    atomic_write_bytes(out_path, [json.dumps(result, indent=1, default=float).encode()])
+    md = atomic_write_bytes(out_path.with_suffix(".md"), [report.encode()])
+    print(report)
+    print(f"gush3r eval real: {len(found)} clips in {result['seconds']:.1f} s -> {out_path}, "
+          f"{md}")
+    return 0
 
 
 def _budgets(text: str | None) -> tuple[float, ...]:

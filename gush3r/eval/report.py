@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 
-__all__ = ["depth_table", "geometry_table", "nvs_table", "speed_table", "table"]
+__all__ = ["depth_table", "geometry_table", "nvs_table", "real_table", "speed_table", "table"]
 
 
 def _f(x, digits: int) -> str:
@@ -74,6 +74,106 @@ def speed_table(rows: list[dict]) -> str:
         lines.append(f"| {r['model']} | " + " | ".join(_f(t[s], 4) for s in stages)
                      + f" | {_f(r['fps'], 2)} | {r['peak_rss_mb']:.0f} |")
     return "\n".join(lines)
+
+
+def _reg(r: dict) -> str:
+    ref = r.get("reference")
+    if not ref:
+        return "-"
+    mark = "" if ref["enough"] else " (too few: left out)"
+    return f"{ref['registered']}/{r['frames']}{mark}"
+
+
+def real_table(result: dict) -> str:
+    """The real-footage protocol's report (:func:`gush3r.eval.real.real`): cameras against
+    COLMAP, depth at its points, held-out views, people and speed, one row per clip, and the
+    summary."""
+    rows = [r for r in result["clips"] if "error" not in r]
+    out = [f"Model: {result['model']}. Clips: {len(rows)} evaluated"
+           + (f", {len(result['missing'])} not found ("
+              + ", ".join(m["clip"] for m in result["missing"]) + ")"
+              if result.get("missing") else "") + "."]
+    for r in result["clips"]:
+        if "error" in r:
+            out.append(f"- {r['clip']}: failed: {r['error']}")
+        elif r.get("note"):
+            out.append(f"- {r['clip']}: {r['note']}")
+    out += ["", "Cameras against COLMAP (rotation relative to the first frame; ATE after "
+                "sim(3), as a fraction of COLMAP's path):", "",
+            "| Clip | camera | frames | COLMAP registered | rot. err. median (°) | max (°) | "
+            "total rot. ours (°) | COLMAP (°) | ATE / path | focal ours / COLMAP |",
+            "|" + "---|" * 10]
+    for r in rows:
+        c = r.get("cameras") or {}
+        scored = c.get("scored")
+
+        def cell(k: str, d: int = 2, c=c, scored=scored) -> str:
+            return _f(c.get(k), d) if scored else "-"
+
+        out.append(f"| {r['clip']} | {r['manifest']['camera']} | {r['frames']} | {_reg(r)} | "
+                   f"{cell('rot_err_median_deg')} | {cell('rot_err_max_deg')} | "
+                   f"{cell('total_rot_deg')} | {cell('ref_total_rot_deg')} | "
+                   f"{cell('ate_fraction', 3)} | {_f(c.get('focal_ratio'), 2)} |")
+    out += ["", "Depth of the prior at COLMAP's points, off the people (one median scale per "
+                "clip; the metric scale cannot be checked):", "",
+            "| Clip | points | AbsRel ↓ | δ < 1.25 ↑ | per-frame scale spread (log) | "
+            "camera scale / depth scale |", "|" + "---|" * 6]
+    for r in rows:
+        d = r.get("depth")
+        if not d:
+            out.append(f"| {r['clip']} | - | - | - | - | - |")
+            continue
+        out.append(f"| {r['clip']} | {d['points']} | {_f(d['abs_rel'], 3)} | "
+                   f"{_f(d['delta_1.25'], 3)} | {_f(d['frame_scale_spread'], 3)} | "
+                   f"{_f(d.get('scale_ratio'), 2)} |")
+    out += ["", "Held-out frames rendered from COLMAP's cameras (reconstruct from every k-th "
+                "frame; static: off the people):", "",
+            "| Clip | k | PSNR ↑ | SSIM ↑ | LPIPS ↓ | static PSNR ↑ | SSIM ↑ | LPIPS ↓ | "
+            "input PSNR ↑ | input, own cameras ↑ | frames |", "|" + "---|" * 11]
+    for r in rows:
+        for n in r.get("nvs", []):
+            if "error" in n:
+                out.append(f"| {r['clip']} | {n['every']} | {n['error']} |" + " |" * 8)
+                continue
+            variants = [("", n)] + ([(f" + refine {n['refined']['seconds']:g} s "
+                                       f"({n['refined']['steps']} steps)", n["refined"])]
+                                    if "refined" in n else [])
+            for label, v in variants:
+                t, st = v["target"]["full"], v["target"]["static"]
+                out.append(f"| {r['clip']}{label} | {n['every']} | {_f(t['psnr'], 2)} | "
+                           f"{_f(t['ssim'], 3)} | {_f(t['lpips'], 3)} | {_f(st['psnr'], 2)} | "
+                           f"{_f(st['ssim'], 3)} | {_f(st['lpips'], 3)} | "
+                           f"{_f(v['input']['full']['psnr'], 2)} | "
+                           f"{_f(v.get('input_own_camera_psnr'), 2) if not label else '-'} | "
+                           f"{t['frames']} |")
+    out += ["", "People (tracks against the manifest's count) and speed (the stream, per "
+                "stage, median s/frame):", "",
+            "| Clip | people | tracks | phantom | missed | tracks / person | frames counted "
+            "right | median lifetime (frames) | FPS | prior (s) | scene (s) | humans (s) |",
+            "|" + "---|" * 12]
+    for r in rows:
+        p, sp = r["people"], r["speed"]
+        t = sp["seconds_per_frame"]
+        out.append(f"| {r['clip']} | {p['people']} | {p['tracks']} | {p['phantom_tracks']} | "
+                   f"{p['missed_people']} | {_f(p['tracks_per_person'], 1)} | "
+                   f"{_f(p['frames_count_right'], 2)} | {_f(p['lifetime_median'], 0)} | "
+                   f"{_f(sp['fps'], 2)} | {_f(t.get('prior'), 3)} | "
+                   f"{_f(t.get('scene decoder', 0) + t.get('filter+merge', 0), 3)} | "
+                   f"{_f(t.get('humans'), 3)} |")
+    s = result.get("summary") or {}
+    if s:
+        nv = "; ".join(f"every {k.split('_')[1]}{' refined' if k.endswith('refined') else ''}: "
+                       f"held-out PSNR {_f(v['full'], 2)} (static {_f(v['static'], 2)})"
+                       for k, v in s.items() if k.startswith("every_"))
+        out += ["", f"Summary (medians over clips): rotation error "
+                    f"{_f(s['rot_err_median_deg'], 2)}° over {s['camera_clips']} clips with "
+                    f"cameras, total rotation ours / COLMAP "
+                    f"{_f(s['total_rot_ratio'], 3)}, ATE / path {_f(s['ate_fraction'], 3)}; depth "
+                    f"AbsRel {_f(s['depth_abs_rel'], 3)}, δ {_f(s['depth_delta'], 3)}; {nv}; "
+                    f"{s['tracks']} tracks for {s['people']} people ({s['phantom_tracks']} "
+                    f"phantom at least, {s['missed_people']} missed); {_f(s['fps'], 2)} "
+                    f"frames/s."]
+    return "\n".join(out) + "\n"
 
 
 def table(protocol: str, rows: list[dict]) -> str:

@@ -1,0 +1,169 @@
+"""The real-footage clips of ``gush3r eval real``: a manifest (what each clip is, where it came
+from, its licence, the frames used and the people in them) and the folder that holds them.
+
+The clips are third-party videos and are never part of the package or fetched by it. The
+manifest (:data:`MANIFEST`, ``gush3r/eval/real_clips.json``) names each clip's file relative to
+a clips folder, the layout of the project's ``shared/data`` folder
+(``gvhmr-tennis/tennis.mp4`` ...): put the files there by hand (the manifest says where each
+one is published) and point ``gush3r eval real --clips DIR`` at the folder. A folder may
+carry its own ``clips.json`` (the same layout) that adds clips or replaces entries by name.
+
+A manifest entry::
+
+    {"name": "runner", "file": "phalp-runner/runner.mp4",
+     "source": "brjathu/PHALP assets/videos/vid.mp4", "licence": "MIT",
+     "frames": [0, 180, 2], "people": 1, "camera": "pan", "setting": "indoor",
+     "description": "one woman running across a sports hall, the camera panning after her"}
+
+``frames`` is ``[start, stop, step]`` of the source's frames (``stop`` exclusive; null: to the
+end); ``people`` the number of people visible in those frames (the count the people rows are
+scored against; 0 for a clip with none); ``background_people`` optional, people too small or
+far to count (they are neither required nor phantom: see :mod:`gush3r.eval.real`).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+__all__ = ["CAMERA_MOTIONS", "MANIFEST", "Clip", "find_clips", "load_manifest"]
+
+MANIFEST = Path(__file__).with_name("real_clips.json")
+"""The shipped manifest of the real-footage benchmark's clips."""
+
+CAMERA_MOTIONS = ("still", "handheld", "pan", "orbit", "forward", "tracking")
+_SETTINGS = ("indoor", "outdoor")
+
+
+@dataclass(frozen=True)
+class Clip:
+    """One clip of the benchmark (see the module docstring for the fields)."""
+
+    name: str
+    file: str
+    source: str
+    licence: str
+    frames: tuple[int, int | None, int] = (0, None, 1)
+    people: int = 0
+    camera: str = "handheld"
+    setting: str = "outdoor"
+    description: str = ""
+    background_people: int = 0
+    notes: str = ""
+    path: Path | None = field(default=None, compare=False)
+
+    def __post_init__(self) -> None:
+        where = f"clip {self.name!r}"
+        if not self.name or "/" in self.name:
+            raise ValueError(f"{where}: a name must be non-empty, without '/'")
+        start, stop, step = self.frames
+        if not (isinstance(start, int) and start >= 0 and isinstance(step, int) and step >= 1
+                and (stop is None or (isinstance(stop, int) and stop > start))):
+            raise ValueError(f"{where}: frames must be [start >= 0, stop > start or null, "
+                             f"step >= 1], got {list(self.frames)}")
+        if not isinstance(self.people, int) or self.people < 0:
+            raise ValueError(f"{where}: people must be an int >= 0, got {self.people!r}")
+        if self.camera not in CAMERA_MOTIONS:
+            raise ValueError(f"{where}: camera must be one of {CAMERA_MOTIONS}, got "
+                             f"{self.camera!r}")
+        if self.setting not in _SETTINGS:
+            raise ValueError(f"{where}: setting must be one of {_SETTINGS}, got "
+                             f"{self.setting!r}")
+
+    def frame_indices(self, num_frames: int) -> list[int]:
+        """The source frames this clip uses, of a source with ``num_frames`` frames."""
+        start, stop, step = self.frames
+        stop = num_frames if stop is None else min(stop, num_frames)
+        return list(range(start, stop, step))
+
+    def to_json(self) -> dict:
+        """The manifest entry (without the resolved ``path``)."""
+        out = {"name": self.name, "file": self.file, "source": self.source,
+               "licence": self.licence, "frames": list(self.frames), "people": self.people,
+               "background_people": self.background_people, "camera": self.camera,
+               "setting": self.setting, "description": self.description}
+        if self.notes:
+            out["notes"] = self.notes
+        return out
+
+
+def _clip(entry: dict, where: str) -> Clip:
+    if not isinstance(entry, dict):
+        raise ValueError(f"{where}: each clip must be an object, got {type(entry).__name__}")
+    known = {f for f in Clip.__dataclass_fields__ if f != "path"}
+    bad = sorted(set(entry) - known)
+    if bad:
+        raise ValueError(f"{where}: clip {entry.get('name')!r}: unknown field(s) {bad}")
+    missing = [k for k in ("name", "file", "source", "licence") if k not in entry]
+    if missing:
+        raise ValueError(f"{where}: clip {entry.get('name')!r} has no {', '.join(missing)}")
+    d = dict(entry)
+    if "frames" in d:
+        fr = d["frames"]
+        if not isinstance(fr, list) or len(fr) != 3:
+            raise ValueError(f"{where}: clip {d['name']!r}: frames must be [start, stop, step]")
+        d["frames"] = tuple(fr)
+    return Clip(**d)
+
+
+def load_manifest(path: str | Path = MANIFEST) -> list[Clip]:
+    """The clips of a manifest file (a JSON list of entries, or ``{"clips": [...]}``)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"clip manifest {path} does not exist")
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"clip manifest {path}: not JSON ({e})") from None
+    entries = data.get("clips") if isinstance(data, dict) else data
+    if not isinstance(entries, list):
+        raise ValueError(f"clip manifest {path}: expected a list of clips")
+    clips = [_clip(e, str(path)) for e in entries]
+    names = [c.name for c in clips]
+    dup = sorted({n for n in names if names.count(n) > 1})
+    if dup:
+        raise ValueError(f"clip manifest {path}: names repeat: {dup}")
+    return clips
+
+
+def find_clips(clips_dir: str | Path | list[str | Path], manifest: str | Path | None = None,
+               only: list[str] | None = None) -> tuple[list[Clip], list[tuple[Clip, str]]]:
+    """The manifest's clips found in ``clips_dir``.
+
+    Args:
+        clips_dir: the folder (or folders, searched in order) holding the clip files at the
+            manifest's relative paths.
+        manifest: a manifest file (default: the shipped one, then each folder's
+            ``clips.json`` if present, whose entries add to or replace the shipped ones by
+            name).
+        only: clip names to keep (an unknown name is an error naming the known ones).
+
+    Returns:
+        ``(found, missing)``: the clips whose file exists (``path`` set), and
+        ``(clip, reason)`` for the others.
+    """
+    roots = [Path(d) for d in (clips_dir if isinstance(clips_dir, (list, tuple))
+                               else [clips_dir])]
+    for root in roots:
+        if not root.is_dir():
+            raise FileNotFoundError(f"--clips {root}: no such folder")
+    clips = {c.name: c for c in load_manifest(manifest or MANIFEST)}
+    for root in roots:
+        local = root / "clips.json"
+        if manifest is None and local.is_file():
+            clips.update({c.name: c for c in load_manifest(local)})
+    if only:
+        unknown = [n for n in only if n not in clips]
+        if unknown:
+            raise ValueError(f"unknown clip(s) {unknown}; the manifest has {sorted(clips)}")
+        clips = {n: clips[n] for n in only}
+    found, missing = [], []
+    for c in clips.values():
+        p = next((r / c.file for r in roots if (r / c.file).exists()), None)
+        if p is not None:
+            found.append(Clip(**{**c.__dict__, "path": p}))
+        else:
+            where = " or ".join(str(r / c.file) for r in roots)
+            missing.append((c, f"{where} not found (published at {c.source})"))
+    return found, missing
