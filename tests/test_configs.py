@@ -20,7 +20,9 @@ from gush3r.data.sequence_schema import SequenceMeta
 from gush3r.decoders.adapter import GaussianRanges
 from gush3r.decoders.human import HumanDecoderConfig
 from gush3r.decoders.scene import SceneDecoderConfig
+from gush3r.eval.colmap import ColmapConfig
 from gush3r.eval.nvs import NVSConfig
+from gush3r.eval.real import RealConfig
 from gush3r.foundation.config import BodyHeadLayout, Human3RConfig
 from gush3r.foundation.human3r import StreamConfig
 from gush3r.render.settings import RasterConfig
@@ -104,10 +106,10 @@ def _required(cls: type) -> dict[str, Any]:
 
 
 #: every settings dataclass the package saves or reads as JSON
-CONFIGS = [BodyHeadLayout, DecoderTaskConfig, GaussianRanges, HumanDecoderConfig, Human3RConfig,
-           ModelSpec, NVSConfig, PriorTaskConfig, RasterConfig, ReconstructConfig, RefineConfig,
-           ReconstructorConfig, SceneDecoderConfig, SceneMapConfig, SequenceMeta, StreamConfig,
-           TrackerConfig, TrainConfig]
+CONFIGS = [BodyHeadLayout, ColmapConfig, DecoderTaskConfig, GaussianRanges, HumanDecoderConfig,
+           Human3RConfig, ModelSpec, NVSConfig, PriorTaskConfig, RasterConfig, RealConfig,
+           ReconstructConfig, RefineConfig, ReconstructorConfig, SceneDecoderConfig,
+           SceneMapConfig, SequenceMeta, StreamConfig, TrackerConfig, TrainConfig]
 
 
 @pytest.mark.parametrize("cls", CONFIGS, ids=lambda c: c.__name__)

@@ -48,7 +48,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from gush3r.camera import Camera, world_to_camera
+from gush3r.camera import Camera
 from gush3r.eval.clips import Clip
 from gush3r.eval.colmap import ColmapConfig, ColmapReference, cached_reference
 from gush3r.eval.metrics import LPIPS, masked_lpips, psnr, ssim
@@ -57,7 +57,6 @@ from gush3r.eval.real_metrics import (
     depth_metrics,
     fit_reference_sim3,
     people_metrics,
-    transform_reference,
 )
 from gush3r.eval.speed import SPEED_STAGES, wrap_stream_stages
 from gush3r.gaussians import Gaussians
@@ -515,23 +514,3 @@ def real(model: Gush3rModel, clips: list[Clip], cfg: RealConfig | None = None,
     return {"protocol": "real", "model": model.name, "settings": asdict(cfg),
             "clips": rows, "missing": [{"clip": c.name, "reason": why} for c, why in missing],
             "summary": _summary(good)}
-
-
-def camera_paths(ours: np.ndarray, ref: ColmapReference, scale: float
-                 ) -> tuple[np.ndarray, np.ndarray]:
-    """Our ``(F, 4, 4)`` cameras mapped into the reference world (registered frames) by the
-    camera fit with the given scale, and the reference's: for the top view."""
-    idx = np.flatnonzero(ref.registered)
-    s, R, t = fit_reference_sim3(ours[idx], ref.c2w[idx], scale=scale)
-    return transform_reference(ours[idx], s, R, t), ref.c2w[idx]
-
-
-def reference_depth_scale(ref: ColmapReference) -> float:
-    """A typical distance from the reference cameras to their points (for drawing)."""
-    d = []
-    for f in np.flatnonzero(ref.registered)[:: max(1, ref.num_frames // 10)]:
-        xyz, _ = ref.frame_points(int(f))
-        if len(xyz):
-            w2c = world_to_camera(torch.from_numpy(ref.c2w[f])).numpy()
-            d.append(float(np.median((xyz @ w2c[:3, :3].T + w2c[:3, 3])[:, 2])))
-    return float(np.median(d)) if d else 1.0

@@ -11,7 +11,11 @@ import numpy as np
 import torch
 from torch import Tensor
 
-__all__ = ["clip_figure", "sheet", "top_view"]
+__all__ = ["camera_paths", "clip_figure", "reference_depth_scale", "sheet", "top_view"]
+
+from gush3r.camera import world_to_camera
+from gush3r.eval.colmap import ColmapReference
+from gush3r.eval.real_metrics import fit_reference_sim3, transform_reference
 
 OURS = (230, 60, 50)
 REFERENCE = (40, 170, 70)
@@ -67,7 +71,6 @@ def clip_figure(path: Path, clip, frames, full: dict, ref, row: dict, factor: in
     """Write the clip's picture (see the module docstring) to ``path`` (PNG) and return it."""
     from PIL import Image
 
-    from gush3r.eval.real import camera_paths, reference_depth_scale
     from gush3r.io.atomic import atomic_write_bytes
     from gush3r.io.panels import label_panels
 
@@ -127,3 +130,23 @@ def sheet(paths: list[Path], out: Path, width: int | None = None) -> Path:
     canvas.save(buf, format="PNG", optimize=True)
     atomic_write_bytes(out, [buf.getvalue()])
     return out
+
+
+def camera_paths(ours: np.ndarray, ref: ColmapReference, scale: float
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Our ``(F, 4, 4)`` cameras mapped into the reference world (registered frames) by the
+    camera fit with the given scale, and the reference's: for the top view."""
+    idx = np.flatnonzero(ref.registered)
+    s, R, t = fit_reference_sim3(ours[idx], ref.c2w[idx], scale=scale)
+    return transform_reference(ours[idx], s, R, t), ref.c2w[idx]
+
+
+def reference_depth_scale(ref: ColmapReference) -> float:
+    """A typical distance from the reference cameras to their points (for drawing)."""
+    d = []
+    for f in np.flatnonzero(ref.registered)[:: max(1, ref.num_frames // 10)]:
+        xyz, _ = ref.frame_points(int(f))
+        if len(xyz):
+            w2c = world_to_camera(torch.from_numpy(ref.c2w[f])).numpy()
+            d.append(float(np.median((xyz @ w2c[:3, :3].T + w2c[:3, 3])[:, 2])))
+    return float(np.median(d)) if d else 1.0
