@@ -298,6 +298,13 @@ def test_people_metrics_count_tracks_against_the_manifest():
     assert empty["tracks"] == 0 and empty["missed_people"] == 2
     with pytest.raises(ValueError, match="people"):
         people_metrics({}, [0], -1)
+    # people in the background may be tracked: neither missed nor phantom
+    bg = people_metrics(tracks, det, 1, background=1)
+    assert bg["phantom_tracks"] == 1 and bg["missed_people"] == 0
+    assert bg["frames_count_right"] == 1.0 and bg["frames_over"] == 0.0
+    assert people_metrics(tracks, det, 1, background=5)["phantom_tracks"] == 0
+    with pytest.raises(ValueError, match="background"):
+        people_metrics({}, [0], 1, background=-1)
 
 
 # -- the manifest --------------------------------------------------------------------------------

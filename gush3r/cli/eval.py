@@ -223,7 +223,7 @@ def _real(out_path: Path, *, clips, manifest, only, every, colmap_size, colmap_m
 
     from gush3r import __version__
     from gush3r.cache import cache_root
-    from gush3r.eval.clips import find_clips
+    from gush3r.eval.clips import file_problems, find_clips
     from gush3r.eval.colmap import ColmapConfig, colmap_version
     from gush3r.eval.real import RealConfig, real
     from gush3r.eval.real_figure import sheet
@@ -241,6 +241,10 @@ def _real(out_path: Path, *, clips, manifest, only, every, colmap_size, colmap_m
         print(f"gush3r eval real: skipping {c.name}: {why}")
     if not found:
         raise ValueError(f"eval real: none of the manifest's clips is in {', '.join(clips)}")
+    differs = {c.name: p for c in found if (p := file_problems(c))}
+    for name, p in differs.items():
+        print(f"gush3r eval real: {name} is not the manifest's file, its numbers are not "
+              f"comparable with docs/results-real.md: {'; '.join(p)}")
     budgets = _budgets(refine)
     if len(budgets) > 1:
         raise ValueError(f"eval real: --refine takes one budget, got {refine}")
@@ -253,7 +257,7 @@ def _real(out_path: Path, *, clips, manifest, only, every, colmap_size, colmap_m
     m = load_model(spec)
     t0 = time.perf_counter()
     result = real(m, found, cfg, missing, progress=print)
-    result |= {"clips_dirs": [str(c) for c in clips], "versions": {
+    result |= {"clips_dirs": [str(c) for c in clips], "files_differ": differs, "versions": {
         "gush3r": __version__, "torch": torch.__version__, "colmap": colmap},
         "threads": torch.get_num_threads(), "seconds": time.perf_counter() - t0}
     if figures:

@@ -18,22 +18,56 @@ A manifest entry::
 ``frames`` is ``[start, stop, step]`` of the source's frames (``stop`` exclusive; null: to the
 end); ``people`` the number of people visible in those frames (the count the people rows are
 scored against; 0 for a clip with none); ``background_people`` optional, people too small or
-far to count (they are neither required nor phantom: see :mod:`gush3r.eval.real`).
+far to count (they are neither required nor phantom: see :mod:`gush3r.eval.real`);
+``download`` the clip's files, each ``{"file", "url", "sha256", "bytes"}`` (a URL at a pinned
+commit of the repository that publishes it), what :func:`fetch_clips` (``gush3r fetch clips``,
+the one place that reaches the network for clips, and only when asked) downloads and checks.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
+import os
+import urllib.request
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 
-__all__ = ["CAMERA_MOTIONS", "MANIFEST", "Clip", "find_clips", "load_manifest"]
+__all__ = ["CAMERA_MOTIONS", "MANIFEST", "Clip", "ClipFile", "fetch_clips", "file_problems",
+           "find_clips", "load_manifest"]
 
 MANIFEST = Path(__file__).with_name("real_clips.json")
 """The shipped manifest of the real-footage benchmark's clips."""
 
 CAMERA_MOTIONS = ("still", "handheld", "pan", "orbit", "forward", "tracking")
 _SETTINGS = ("indoor", "outdoor")
+
+
+@dataclass(frozen=True)
+class ClipFile:
+    """One file of a clip: where it goes under the clips folder, where it is published, and
+    its SHA-256 and size (a file that differs is another clip)."""
+
+    file: str
+    url: str
+    sha256: str
+    bytes: int
+
+    def __post_init__(self) -> None:
+        rel = PurePosixPath(self.file)
+        if not self.file or rel.is_absolute() or ".." in rel.parts:
+            raise ValueError(f"download file {self.file!r} must be a relative path inside the "
+                             f"clips folder")
+        if len(self.sha256) != 64 or any(c not in "0123456789abcdef" for c in self.sha256):
+            raise ValueError(f"download {self.file}: sha256 must be 64 lowercase hex digits, "
+                             f"got {self.sha256!r}")
+        if not isinstance(self.bytes, int) or self.bytes <= 0:
+            raise ValueError(f"download {self.file}: bytes must be a positive int, got "
+                             f"{self.bytes!r}")
+        if not self.url.startswith(("https://", "http://", "file://")):
+            raise ValueError(f"download {self.file}: url must be https://, http:// or "
+                             f"file://, got {self.url!r}")
 
 
 @dataclass(frozen=True)
@@ -51,6 +85,7 @@ class Clip:
     description: str = ""
     background_people: int = 0
     notes: str = ""
+    download: tuple[ClipFile, ...] = ()
     path: Path | None = field(default=None, compare=False)
 
     def __post_init__(self) -> None:
@@ -85,6 +120,8 @@ class Clip:
                "setting": self.setting, "description": self.description}
         if self.notes:
             out["notes"] = self.notes
+        if self.download:
+            out["download"] = [dict(f.__dict__) for f in self.download]
         return out
 
 
@@ -104,6 +141,17 @@ def _clip(entry: dict, where: str) -> Clip:
         if not isinstance(fr, list) or len(fr) != 3:
             raise ValueError(f"{where}: clip {d['name']!r}: frames must be [start, stop, step]")
         d["frames"] = tuple(fr)
+    if "download" in d:
+        dl = d["download"]
+        if not isinstance(dl, list) or not all(isinstance(f, dict) for f in dl):
+            raise ValueError(f"{where}: clip {d['name']!r}: download must be a list of "
+                             f"{{file, url, sha256, bytes}}")
+        try:
+            d["download"] = tuple(ClipFile(**f) for f in dl)
+        except TypeError as e:
+            raise ValueError(f"{where}: clip {d['name']!r}: download: {e}") from None
+        except ValueError as e:
+            raise ValueError(f"{where}: clip {d['name']!r}: {e}") from None
     return Clip(**d)
 
 
@@ -167,3 +215,97 @@ def find_clips(clips_dir: str | Path | list[str | Path], manifest: str | Path | 
             where = " or ".join(str(r / c.file) for r in roots)
             missing.append((c, f"{where} not found (published at {c.source})"))
     return found, missing
+
+
+def _sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def file_problems(clip: Clip, root: str | Path | None = None) -> list[str]:
+    """What differs between the clip's files under ``root`` (default: the folder
+    :func:`find_clips` found it in) and its manifest ``download`` entries (missing files,
+    other sizes or SHA-256): empty when they are the manifest's, or it gives no download."""
+    if root is None:
+        if clip.path is None:
+            raise ValueError(f"clip {clip.name}: give root (find_clips sets its path)")
+        root = Path(clip.path).parents[len(PurePosixPath(clip.file).parts) - 1]
+    out = []
+    for f in clip.download:
+        p = Path(root) / f.file
+        if not p.is_file():
+            out.append(f"{p}: missing")
+        elif p.stat().st_size != f.bytes:
+            out.append(f"{p}: {p.stat().st_size} bytes, the manifest's has {f.bytes}")
+        elif _sha256_file(p) != f.sha256:
+            out.append(f"{p}: SHA-256 differs from the manifest's ({f.sha256[:12]}...)")
+    return out
+
+
+def fetch_clips(clips: list[Clip], root: str | Path, *,
+                progress: Callable[[str], None] | None = None,
+                open_url: Callable | None = None) -> dict[str, list[str]]:
+    """Download the clips' files into ``root`` at their manifest paths, each checked against
+    its SHA-256 and size before it is renamed into place (a partial or wrong download never
+    stands as a clip).
+
+    A file already there with the manifest's SHA-256 is kept; one that differs is the user's
+    and is neither replaced nor deleted: it is reported in ``refused``. Each clip's folder gets
+    a ``SOURCE.txt`` (source, licence, URLs) when it has none.
+
+    Returns:
+        ``{"fetched": [...], "present": [...], "refused": [...], "failed": [...]}``, file
+        paths (``refused`` and ``failed`` with the reason).
+    """
+    say = progress or (lambda s: None)
+    open_url = open_url or (lambda url: urllib.request.urlopen(url, timeout=60))
+    root = Path(root)
+    out: dict[str, list[str]] = {"fetched": [], "present": [], "refused": [], "failed": []}
+    for clip in clips:
+        if not clip.download:
+            out["failed"].append(f"{clip.name}: the manifest gives no download for it "
+                                 f"(published at {clip.source})")
+            continue
+        for f in clip.download:
+            dest = root / f.file
+            if dest.exists():
+                if dest.is_file() and _sha256_file(dest) == f.sha256:
+                    out["present"].append(str(dest))
+                else:
+                    out["refused"].append(f"{dest}: already there and not the manifest's file "
+                                          f"(SHA-256 {f.sha256[:12]}...); left as it is")
+                continue
+            dest.parent.mkdir(parents=True, exist_ok=True)
+            tmp = dest.with_name(f".{dest.name}.part-{os.getpid()}")
+            say(f"{clip.name}: {f.url} ({f.bytes / 1e6:.1f} MB)")
+            try:
+                h = hashlib.sha256()
+                n = 0
+                with open_url(f.url) as r, open(tmp, "wb") as w:
+                    for chunk in iter(lambda: r.read(1 << 20), b""):
+                        h.update(chunk)
+                        n += len(chunk)
+                        w.write(chunk)
+                    w.flush()
+                    os.fsync(w.fileno())
+                if n != f.bytes or h.hexdigest() != f.sha256:
+                    raise ValueError(f"got {n} bytes with SHA-256 {h.hexdigest()[:12]}..., "
+                                     f"expected {f.bytes} bytes, {f.sha256[:12]}...")
+                os.replace(tmp, dest)
+                out["fetched"].append(str(dest))
+            except (OSError, ValueError) as e:
+                out["failed"].append(f"{dest}: {f.url}: {e}")
+            finally:
+                tmp.unlink(missing_ok=True)
+        src = (root / clip.file).parent / "SOURCE.txt"
+        if not src.exists() and all((root / f.file).is_file() for f in clip.download):
+            lines = [f"clip: {clip.name}", f"source: {clip.source}",
+                     f"licence: {clip.licence}", f"description: {clip.description}"]
+            lines += [f"url: {f.url} sha256: {f.sha256}" for f in clip.download]
+            tmp = src.with_name(f".SOURCE.txt.part-{os.getpid()}")
+            tmp.write_text("\n".join(lines) + "\n")
+            os.replace(tmp, src)
+    return out

@@ -403,7 +403,8 @@ def evaluate_clip(model: Gush3rModel, clip: Clip, cfg: RealConfig | None = None,
         for k in ids:
             track_frames.setdefault(k, []).append(p)
     row["people"] = people_metrics(track_frames, [len(i) for i in full["ids"]], clip.people,
-                                   min_frames=max(2, n // 10))
+                                   min_frames=max(2, n // 10),
+                                   background=clip.background_people)
     # 2. the reference
     size = (frames.reference[0].shape[1], frames.reference[0].shape[0])
     masks = (_reference_masks(full["masks"], frames.crop, size)

@@ -172,42 +172,53 @@ def depth_metrics(pred: np.ndarray, ref: np.ndarray, frame: np.ndarray,
 
 
 def people_metrics(track_frames: dict[int, list[int]], detections: list[int], people: int,
-                   min_frames: int = 1) -> dict:
+                   min_frames: int = 1, background: int = 0) -> dict:
     """Tracks and per-frame detections against the number of people visible in a clip.
 
     Without per-person ground truth a track cannot be told real or phantom one by one; the
     counts bound them: at most ``people`` tracks can be real, so ``phantom_tracks =
     max(0, tracks - people)``, and a person no frame's detections reach is missed:
-    ``missed_people = max(0, people - max_f detections_f)``.
+    ``missed_people = max(0, people - max_f detections_f)``. People in the background (too
+    small or far to require, the manifest's ``background_people``) may be tracked or not:
+    they are neither missed nor phantom, so ``phantom_tracks = max(0, tracks - people -
+    background)`` and a frame counts right with ``people`` to ``people + background``
+    detections.
 
     Args:
         track_frames: track id -> the frames (clip positions) it was seen in.
         detections: people tracked in each frame of the clip.
         people: the people visible in the clip (the manifest's count).
         min_frames: tracks seen in fewer frames are counted apart (``short_tracks``) too.
+        background: people in the background that may or may not be tracked.
 
     Returns:
-        ``people``, ``tracks``, ``phantom_tracks``, ``missed_people``, ``tracks_per_person``
-        (NaN without people), ``mean_detections`` (per frame), ``frames_count_right`` (the
-        fraction of frames with exactly ``people`` detections), ``frames_over`` /
-        ``frames_under`` (fractions with more / fewer), ``lifetime_median`` (frames from a
-        track's first to its last sighting, inclusive), ``short_tracks``, ``lifetimes``
+        ``people``, ``background``, ``tracks``, ``phantom_tracks``, ``missed_people``,
+        ``tracks_per_person`` (NaN without people), ``mean_detections`` (per frame),
+        ``frames_count_right`` (the fraction of frames with ``people`` to ``people +
+        background`` detections), ``frames_over`` / ``frames_under`` (fractions with more /
+        fewer), ``lifetime_median`` (frames from a track's first to its last sighting,
+        inclusive), ``short_tracks``, ``lifetimes``
         (``{track: [first, last, frames seen]}``).
     """
     if people < 0:
         raise ValueError(f"people must be >= 0, got {people}")
+    if background < 0:
+        raise ValueError(f"background people must be >= 0, got {background}")
     det = np.asarray(detections, dtype=np.int64)
     n = len(det)
     life = {int(k): [int(min(v)), int(max(v)), len(set(v))] for k, v in track_frames.items()
             if len(v)}
     tracks = len(life)
     spans = [b - a + 1 for a, b, _ in life.values()]
-    return {"people": people, "tracks": tracks, "phantom_tracks": max(0, tracks - people),
+    top = people + background
+    return {"people": people, "background": background, "tracks": tracks,
+            "phantom_tracks": max(0, tracks - top),
             "missed_people": max(0, people - (int(det.max()) if n else 0)),
             "tracks_per_person": tracks / people if people else math.nan,
             "mean_detections": float(det.mean()) if n else math.nan,
-            "frames_count_right": float((det == people).mean()) if n else math.nan,
-            "frames_over": float((det > people).mean()) if n else math.nan,
+            "frames_count_right": (float(((det >= people) & (det <= top)).mean()) if n
+                                   else math.nan),
+            "frames_over": float((det > top).mean()) if n else math.nan,
             "frames_under": float((det < people).mean()) if n else math.nan,
             "lifetime_median": float(np.median(spans)) if spans else math.nan,
             "short_tracks": sum(1 for _, _, k in life.values() if k < min_frames),

@@ -154,7 +154,8 @@ def real_table(result: dict) -> str:
     for r in rows:
         p, sp = r["people"], r["speed"]
         t = sp["seconds_per_frame"]
-        out.append(f"| {r['clip']} | {p['people']} | {p['tracks']} | {p['phantom_tracks']} | "
+        bg = f" (+{p['background']} far)" if p.get("background") else ""
+        out.append(f"| {r['clip']} | {p['people']}{bg} | {p['tracks']} | {p['phantom_tracks']} | "
                    f"{p['missed_people']} | {_f(p['tracks_per_person'], 1)} | "
                    f"{_f(p['frames_count_right'], 2)} | {_f(p['lifetime_median'], 0)} | "
                    f"{_f(sp['fps'], 2)} | {_f(t.get('prior'), 3)} | "
