@@ -17,6 +17,7 @@ from gush3r.eval.clips import MANIFEST, Clip, find_clips, load_manifest
 from gush3r.eval.colmap import ColmapConfig, ColmapReference
 from gush3r.eval.real_metrics import (
     camera_metrics,
+    camera_motion,
     depth_metrics,
     fit_reference_sim3,
     path_extent,
@@ -102,6 +103,25 @@ def test_camera_metrics_measure_a_known_rotation_error():
     assert m["ref_total_rot_deg"] == pytest.approx(
         float(rotation_angle_deg(torch.from_numpy(P[0, :3, :3].T @ P[-1, :3, :3]))), abs=1e-9)
     assert m["rot_err_max_deg"] == pytest.approx(m["ref_max_rot_deg"], abs=1e-9)
+
+
+def test_camera_motion_of_a_known_path():
+    rng = np.random.default_rng(5)
+    P = _path(7, rng)
+    m = camera_motion(P)
+    angles = [float(rotation_angle_deg(torch.from_numpy(P[0, :3, :3].T @ p[:3, :3])))
+              for p in P]
+    steps = [float(rotation_angle_deg(torch.from_numpy(a[:3, :3].T @ b[:3, :3])))
+             for a, b in zip(P[:-1], P[1:], strict=True)]
+    assert m["total_rot_deg"] == pytest.approx(angles[-1], abs=1e-9) and angles[-1] > 5
+    assert m["max_rot_deg"] == pytest.approx(max(angles), abs=1e-9)
+    assert m["step_rot_median_deg"] == pytest.approx(float(np.median(steps)), abs=1e-9)
+    assert m["path_extent"] == pytest.approx(path_extent(P)) and m["frames"] == 7
+    still = np.tile(np.eye(4), (5, 1, 1))
+    assert camera_motion(still)["total_rot_deg"] < 1e-9
+    assert camera_motion(still)["path_extent"] == 0.0
+    with pytest.raises(ValueError, match="at least 2"):
+        camera_motion(still[:1])
 
 
 def test_camera_ate_is_the_sim3_ate_over_the_extent():
@@ -276,6 +296,38 @@ def test_reference_camera_renders_what_the_true_camera_does(demo_dir):
     assert (a - b).abs().max() < 2e-3
 
 
+def test_novel_views_leave_out_input_frames_the_reference_did_not_register(demo_dir):
+    """An input frame COLMAP did not register (NaN pose) is streamed but not scored: the
+    row has the registered inputs' scores, not a camera error."""
+    from gush3r.eval.metrics import LPIPS
+    from gush3r.eval.real import RealConfig, _nvs_row
+    from gush3r.stream.model import load_model
+
+    rng = np.random.default_rng(8)
+    frames, _, masks, _, ref, _ = _synthetic_clip(demo_dir, rng)
+    model = load_model()
+    frames.prepared = [model.prior.prepare(seq_rgb) for seq_rgb in _demo_rgb(demo_dir)]
+    frames.images = [p.rgb01()[0].permute(1, 2, 0).float() for p in frames.prepared]
+    masks = [torch.zeros(im.shape[:2], dtype=torch.bool) for im in frames.images]
+    ref.registered[2] = False
+    ref.c2w[2] = np.nan
+    row = _nvs_row(model, frames, ref, 2, masks, RealConfig(every=(2,)), LPIPS("alex"), set())
+    assert "error" not in row, row.get("error")
+    assert row["inputs"] == 3 and row["target"]["full"]["frames"] == 3  # frames 1, 3, 5
+    assert row["input"]["full"]["frames"] == 2  # frames 0 and 4; 2 is not registered
+    scored = sorted(r["frame"] for r in row["frames"]["input"])
+    assert scored == [0, 4]
+    assert math.isfinite(row["target"]["full"]["psnr"])
+
+
+def _demo_rgb(demo_dir) -> list:
+    from gush3r.data.sequence import Sequence
+
+    (path,) = sorted((demo_dir / "input").iterdir())
+    seq = Sequence(path)
+    return [seq.frame(i).rgb for i in range(len(seq))]
+
+
 # -- people --------------------------------------------------------------------------------------
 
 
@@ -404,6 +456,14 @@ def test_reference_save_load_and_intrinsics(tmp_path):
     assert len(xyz) == int((ref.obs_frame == 2).sum()) == len(uv)
     with pytest.raises(ValueError, match="mask must be"):
         ColmapConfig(mask="people")
+    # the field of view across the long side: 64 px at f = 100 -> 2 atan(32 / 100)
+    assert ref.fov_deg == pytest.approx(math.degrees(2 * math.atan(0.32)))
+    tall = ColmapReference(ref.c2w, ref.registered, np.array(
+        [[50.0, 0, 24], [0, 32.0, 32], [0, 0, 1]]), 48, 64, ref.points, ref.obs_frame,
+        ref.obs_point, ref.obs_uv)
+    assert tall.fov_deg == pytest.approx(90.0)  # portrait: fy over the height, 2 atan(1)
+    tall.K[1, 1] = np.nan
+    assert math.isnan(tall.fov_deg)
 
 
 def test_reference_masks_follow_the_network_crop():
@@ -460,7 +520,12 @@ def test_eval_real_end_to_end_on_a_shared_clip(tmp_path):
         assert 5 < nv["target"][region]["psnr"] < 40
     assert run["people"]["people"] == 1 and run["people"]["tracks"] >= 0
     assert run["speed"]["fps"] > 0 and "prior" in run["speed"]["seconds_per_frame"]
+    om = run["own_motion"]
+    assert om["frames"] == 8 and om["max_rot_deg"] >= om["total_rot_deg"] >= 0
+    if run["reference"]["registered"] == 8:  # the same first and last frames
+        assert om["total_rot_deg"] == pytest.approx(c["total_rot_deg"], abs=1e-6)
     frozen = rows["frozen"]
+    assert math.isfinite(frozen["own_motion"]["total_rot_deg"])
     assert frozen["reference"]["registered_fraction"] < 0.9
     assert not frozen["reference"]["enough"] and "cameras" not in frozen
     assert "no camera" in frozen["note"]
@@ -468,6 +533,7 @@ def test_eval_real_end_to_end_on_a_shared_clip(tmp_path):
     assert frozen["people"]["phantom_tracks"] == frozen["people"]["tracks"]
     md = out.with_suffix(".md").read_text()
     assert "| runner |" in md and "too few: left out" in md and "frozen" in md
+    assert md.count("| frozen | still |") == 2  # the camera rows and our cameras alone
     assert (tmp_path / "fig" / "runner.png").is_file()
     assert (tmp_path / "fig" / "real_clips.png").is_file()
     # again: the references come from the cache, the numbers are the same
@@ -491,3 +557,20 @@ def test_eval_real_says_what_is_missing(tmp_path, capsys):
     err = capsys.readouterr()
     assert "none of the manifest's clips" in err.err and "published at" in err.out
     assert not out.exists()
+
+
+def test_the_registration_cell_says_why_a_reference_is_left_out():
+    from gush3r.eval.report import _reg
+
+    def row(**ref):
+        return {"frames": 40, "reference": {"registered": 40, "registered_fraction": 1.0,
+                                            "fov_deg": 60.0, "enough": True, "left_out": None,
+                                            **ref}}
+
+    assert _reg(row()) == "40/40"
+    assert _reg(row(relaxed=True)) == "40/40 (relaxed)"
+    assert _reg(row(registered=3, registered_fraction=0.075, enough=False,
+                    left_out="too few")) == "3/40 (too few: left out)"
+    assert _reg(row(relaxed=True, fov_deg=8.2, enough=False, left_out="field of view")) == \
+        "40/40 (relaxed, field of view 8°: left out)"
+    assert _reg({"frames": 3}) == "-"

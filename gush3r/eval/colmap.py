@@ -122,6 +122,17 @@ class ColmapReference:
     def registered_fraction(self) -> float:
         return float(self.registered.mean()) if self.num_frames else 0.0
 
+    @property
+    def fov_deg(self) -> float:
+        """The field of view across the long side of the image, from the reference's focal
+        length (NaN without a model): a camera COLMAP could not pin down drifts to a very
+        long focal length (a few degrees), the sign of a degenerate reference."""
+        long_side, f = ((self.width, self.K[0, 0]) if self.width >= self.height
+                        else (self.height, self.K[1, 1]))
+        if not (np.isfinite(f) and f > 0):
+            return float("nan")
+        return float(np.degrees(2 * np.arctan(0.5 * long_side / f)))
+
     def intrinsics_at(self, width: int, height: int) -> np.ndarray:
         """``(3, 3)`` intrinsics for the same frames at ``width x height`` (a resize, no
         crop)."""

@@ -8,9 +8,11 @@ For each clip (its manifest frames, at most :attr:`RealConfig.max_frames`):
    the prior's depth and human mask per frame, the people's tracks and the time of each stage
    (:func:`gush3r.eval.speed.wrap_stream_stages`; medians over frames after the first).
 2. **The reference** (:mod:`gush3r.eval.colmap`, cached) registers the frames. A clip whose
-   reference registers fewer than :attr:`RealConfig.min_registered` of its frames is reported
-   as such and left out of the camera rows; with fewer than 3 registered frames it is left
-   out of the depth and novel-view rows too.
+   reference registers fewer than :attr:`RealConfig.min_registered` of its frames, or whose
+   focal length gives a field of view outside :attr:`RealConfig.fov_range`, is reported
+   as such and left out of the camera, depth and novel-view rows (a reference that fails
+   is not a reference: its few frames, often from a relaxed start, would be scored against
+   cameras nobody can vouch for); its people, speed and own-motion rows stand.
 3. **Cameras** (:func:`gush3r.eval.real_metrics.camera_metrics`): rotation relative to the
    first frame, total rotation, ATE after sim(3) as a fraction of the path.
 4. **Depth** (:func:`~gush3r.eval.real_metrics.depth_metrics`): the prior's depth at the
@@ -54,6 +56,7 @@ from gush3r.eval.colmap import ColmapConfig, ColmapReference, cached_reference
 from gush3r.eval.metrics import LPIPS, masked_lpips, psnr, ssim
 from gush3r.eval.real_metrics import (
     camera_metrics,
+    camera_motion,
     depth_metrics,
     fit_reference_sim3,
     people_metrics,
@@ -82,7 +85,10 @@ class RealConfig:
         colmap: the reference's settings.
         cache: where references are cached (None: not cached).
         min_registered: the fraction of frames the reference must register for the clip's
-            camera rows.
+            camera, depth and novel-view rows.
+        fov_range: the reference's field of view (degrees, across the long side) must lie in
+            this range for those rows too: outside it COLMAP's focal length has drifted (a
+            camera with too little parallax), and its cameras cannot be trusted either.
         static_dilate: pixels (network image) the people's masks grow by for the static
             region and the depth points.
         refine: seconds of test-time refinement of each novel-view reconstruction (0: none).
@@ -95,6 +101,7 @@ class RealConfig:
     colmap: ColmapConfig = field(default_factory=ColmapConfig)
     cache: str | None = None
     min_registered: float = 0.9
+    fov_range: tuple[float, float] = (20.0, 140.0)
     static_dilate: int = 4
     refine: float = 0.0
     lpips_net: str = "alex"
@@ -107,6 +114,10 @@ class RealConfig:
             raise ValueError(f"max_frames must be >= 3, got {self.max_frames}")
         if not 0 < self.min_registered <= 1:
             raise ValueError(f"min_registered must be in (0, 1], got {self.min_registered}")
+        lo, hi = self.fov_range
+        if not 0 <= lo < hi <= 180:
+            raise ValueError(f"fov_range must be 0 <= low < high <= 180 degrees, got "
+                             f"{self.fov_range}")
         if self.refine < 0:
             raise ValueError(f"refine must be >= 0 seconds, got {self.refine}")
 
@@ -296,12 +307,12 @@ def _mean(rows: list[dict]) -> dict:
 def _render_views(recon, T: Tensor, ref: ColmapReference, frames: ClipFrames,
                   inputs: list[int], targets: list[int], masks_all: list[Tensor],
                   dilate: int, lp: LPIPS, keep: set[int] = frozenset()) -> dict:
-    """Render ``targets`` and ``inputs`` with the reference's cameras (our world mapped by
-    ``T``) and score them; ``keep``: frames whose renders are returned too."""
+    """Render ``targets`` and the registered ``inputs`` with the reference's cameras (our
+    world mapped by ``T``) and score them; ``keep``: frames whose renders are returned too."""
     scene = recon.scene_gaussians().transform(T)
     rows = {"input": [], "target": []}
     kept = {}
-    for p in sorted(inputs + targets):
+    for p in sorted([q for q in inputs if ref.registered[q]] + targets):
         t = max(j for j, q in enumerate(inputs) if q <= p)  # the latest input frame
         people = [g.transform(T) for g in recon.humans_at(t).values()]
         cam = _reference_camera(ref, frames, p)
@@ -397,6 +408,7 @@ def evaluate_clip(model: Gush3rModel, clip: Clip, cfg: RealConfig | None = None,
                     "fps": 1.0 / med["total"] if med["total"] > 0 else math.inf,
                     "threads": torch.get_num_threads()}
     say(f"{clip.name}: {n} frames streamed at {row['speed']['fps']:.2f} frames/s")
+    row["own_motion"] = camera_motion(full["c2w"].numpy())
     # 6. people
     track_frames: dict[int, list[int]] = {}
     for p, ids in enumerate(full["ids"]):
@@ -417,22 +429,31 @@ def evaluate_clip(model: Gush3rModel, clip: Clip, cfg: RealConfig | None = None,
 
         ref, hit = colmap_reference(frames.reference, cfg.colmap, masks, log=say), False
     reg = ref.registered
+    fov = ref.fov_deg
+    lo, hi = cfg.fov_range
+    plausible = bool(lo <= fov <= hi)
+    few = ref.registered_fraction < cfg.min_registered
     row["reference"] = {**ref.info, "cached": hit, "registered": int(reg.sum()),
-                        "registered_fraction": ref.registered_fraction,
-                        "enough": ref.registered_fraction >= cfg.min_registered}
+                        "registered_fraction": ref.registered_fraction, "fov_deg": fov,
+                        "plausible": plausible, "enough": not few and plausible,
+                        "left_out": ("too few" if few else None if plausible else
+                                     "field of view")}
     say(f"{clip.name}: COLMAP registered {int(reg.sum())}/{n} frames"
         + (" (cached)" if hit else ""))
     idx = np.flatnonzero(reg)
-    if len(idx) < 3:
-        row["note"] = (f"the reference registered {len(idx)} of {n} frames: no camera, depth "
-                       f"or novel-view rows")
+    if len(idx) < 3 or not row["reference"]["enough"]:
+        why = (f"registered {len(idx)} of {n} frames (fewer than {cfg.min_registered:.0%})"
+               if few else
+               f"registered {len(idx)} of {n} frames, but its focal length gives a "
+               f"{fov:.1f}° field of view (outside {lo:g}-{hi:g}°: a degenerate camera)")
+        row["note"] = f"the reference {why}: no camera, depth or novel-view rows"
         row["seconds"] = time.perf_counter() - t_clip
         return row
     # 3. cameras
     ours = full["c2w"].numpy()
     cam = camera_metrics(ours[idx], ref.c2w[idx])
     K_ref = _reference_camera(ref, frames, int(idx[0])).K
-    row["cameras"] = cam | {"scored": bool(row["reference"]["enough"]),
+    row["cameras"] = cam | {"scored": True,
                             "focal": float(full["K"][0, 0]), "ref_focal": float(K_ref[0, 0]),
                             "focal_ratio": float(full["K"][0, 0] / K_ref[0, 0])}
     # 4. depth

@@ -28,8 +28,8 @@ from gush3r.eval.depth import abs_rel, delta
 from gush3r.eval.trajectory import _aligned, rotation_angle_deg, transform_poses
 from gush3r.sim3 import umeyama_sim3
 
-__all__ = ["camera_metrics", "depth_metrics", "fit_reference_sim3", "path_extent",
-           "people_metrics", "relative_rotations"]
+__all__ = ["camera_metrics", "camera_motion", "depth_metrics", "fit_reference_sim3",
+           "path_extent", "people_metrics", "relative_rotations"]
 
 
 def _poses(x, name: str) -> np.ndarray:
@@ -55,6 +55,29 @@ def path_extent(c2w) -> float:
         return 0.0
     d = np.linalg.norm(c[:, None] - c[None], axis=-1)
     return float(d.max())
+
+
+def camera_motion(c2w) -> dict:
+    """How far one camera path turns and moves, without a reference: what a clip whose
+    reference fails still tells (a camera on a tripod should show about 0).
+
+    Args:
+        c2w: ``(F, 4, 4)`` poses, ``F >= 2``.
+
+    Returns:
+        ``total_rot_deg`` (first to last frame), ``max_rot_deg`` (the farthest any frame
+        turns from the first), ``step_rot_median_deg`` (the median turn between consecutive
+        frames), ``path_extent`` (the path's units) and ``frames``.
+    """
+    P = _poses(c2w, "c2w")
+    if len(P) < 2:
+        raise ValueError(f"camera_motion needs at least 2 frames, got {len(P)}")
+    ang = rotation_angle_deg(torch.from_numpy(relative_rotations(P))).numpy()
+    R = P[:, :3, :3]
+    steps = rotation_angle_deg(torch.from_numpy(
+        np.einsum("fji,fjk->fik", R[:-1], R[1:]))).numpy()
+    return {"frames": len(P), "total_rot_deg": float(ang[-1]), "max_rot_deg": float(ang.max()),
+            "step_rot_median_deg": float(np.median(steps)), "path_extent": path_extent(P)}
 
 
 def camera_metrics(pred_c2w, ref_c2w) -> dict:

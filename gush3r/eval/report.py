@@ -80,7 +80,11 @@ def _reg(r: dict) -> str:
     ref = r.get("reference")
     if not ref:
         return "-"
-    mark = "" if ref["enough"] else " (too few: left out)"
+    notes = ["relaxed"] if ref.get("relaxed") else []
+    if not ref["enough"]:
+        notes.append(f"field of view {ref['fov_deg']:.0f}°: left out"
+                     if ref.get("left_out") == "field of view" else "too few: left out")
+    mark = f" ({', '.join(notes)})" if notes else ""
     return f"{ref['registered']}/{r['frames']}{mark}"
 
 
@@ -114,6 +118,16 @@ def real_table(result: dict) -> str:
                    f"{cell('rot_err_median_deg')} | {cell('rot_err_max_deg')} | "
                    f"{cell('total_rot_deg')} | {cell('ref_total_rot_deg')} | "
                    f"{cell('ate_fraction', 3)} | {_f(c.get('focal_ratio'), 2)} |")
+    out += ["", "Our cameras alone, every clip (a still camera should show about 0; the "
+                "manifest's camera motion beside):", "",
+            "| Clip | camera | total rot. (°) | max rot. from the first (°) | median step (°) | "
+            "path extent (m) |", "|" + "---|" * 6]
+    for r in rows:
+        m = r.get("own_motion")
+        if m:
+            out.append(f"| {r['clip']} | {r['manifest']['camera']} | "
+                       f"{_f(m['total_rot_deg'], 2)} | {_f(m['max_rot_deg'], 2)} | "
+                       f"{_f(m['step_rot_median_deg'], 3)} | {_f(m['path_extent'], 3)} |")
     out += ["", "Depth of the prior at COLMAP's points, off the people (one median scale per "
                 "clip; the metric scale cannot be checked):", "",
             "| Clip | points | AbsRel ↓ | δ < 1.25 ↑ | per-frame scale spread (log) | "
