@@ -137,7 +137,6 @@ def evaluate(
     overwrite: Annotated[bool, typer.Option(
         help="replace an existing --out JSON (and its .md)")] = False,
 ) -> int:
-    import json
 
     from tqdm import tqdm
 
@@ -147,7 +146,6 @@ def evaluate(
     from gush3r.eval.report import table
     from gush3r.eval.speed import speed
     from gush3r.eval.video_depth import video_depth
-    from gush3r.io.atomic import atomic_write_bytes
     from gush3r.io.outputs import check_new_file, output_lock
     from gush3r.stream.model import ModelSpec, load_model
 
@@ -206,9 +204,7 @@ def evaluate(
                       "gush3r": __version__, "torch": torch.__version__},
                   "threads": torch.get_num_threads(), "seconds": time.perf_counter() - t0,
                   "rows": rows}
-        atomic_write_bytes(out_path, [json.dumps(result, indent=1, default=float).encode()])
-        md = atomic_write_bytes(out_path.with_suffix(".md"), [report.encode()])
-        print(report)
+        md = _write_result(out_path, result, report)
         print(f"gush3r eval: {len(seqs)} sequences, {len(rows)} rows in "
               f"{result['seconds']:.1f} s -> {out_path}, {md}")
         return 0
@@ -219,7 +215,6 @@ def evaluate(
 def _real(out_path: Path, *, clips, manifest, only, every, colmap_size, colmap_mask, cache,
           figures, refine, max_frames, spec) -> int:
     """``gush3r eval real``: the real-footage protocol over the clips found."""
-    import json
 
     from gush3r import __version__
     from gush3r.cache import cache_root
@@ -228,7 +223,6 @@ def _real(out_path: Path, *, clips, manifest, only, every, colmap_size, colmap_m
     from gush3r.eval.real import RealConfig, real
     from gush3r.eval.real_figure import sheet
     from gush3r.eval.report import real_table
-    from gush3r.io.atomic import atomic_write_bytes
     from gush3r.stream.model import load_model
 
     if not clips:
@@ -265,12 +259,23 @@ def _real(out_path: Path, *, clips, manifest, only, every, colmap_size, colmap_m
         if pics:
             result["sheet"] = str(sheet(pics, Path(figures) / "real_clips.png"))
     report = real_table(result)
-    atomic_write_bytes(out_path, [json.dumps(result, indent=1, default=float).encode()])
-    md = atomic_write_bytes(out_path.with_suffix(".md"), [report.encode()])
-    print(report)
+    md = _write_result(out_path, result, report)
     print(f"gush3r eval real: {len(found)} clips in {result['seconds']:.1f} s -> {out_path}, "
           f"{md}")
     return 0
+
+
+def _write_result(out_path: Path, result: dict, report: str) -> Path:
+    """The JSON at ``out_path`` and the markdown beside it (each written aside, then renamed);
+    the report printed. Returns the markdown's path."""
+    import json
+
+    from gush3r.io.atomic import atomic_write_bytes
+
+    atomic_write_bytes(out_path, [json.dumps(result, indent=1, default=float).encode()])
+    md = atomic_write_bytes(out_path.with_suffix(".md"), [report.encode()])
+    print(report)
+    return md
 
 
 def _budgets(text: str | None) -> tuple[float, ...]:

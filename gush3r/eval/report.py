@@ -88,6 +88,12 @@ def _reg(r: dict) -> str:
     return f"{ref['registered']}/{r['frames']}{mark}"
 
 
+def _section(out: list[str], title: str, header: str) -> None:
+    """Append a titled markdown table's head: a blank line, the title, a blank line, the
+    header row and its separator (as many columns as the header has)."""
+    out += ["", title, "", header, "|" + "---|" * (header.count("|") - 1)]
+
+
 def real_table(result: dict) -> str:
     """The real-footage protocol's report (:func:`gush3r.eval.real.real`): cameras against
     COLMAP, depth at its points, held-out views, people and speed, one row per clip, and the
@@ -102,11 +108,10 @@ def real_table(result: dict) -> str:
             out.append(f"- {r['clip']}: failed: {r['error']}")
         elif r.get("note"):
             out.append(f"- {r['clip']}: {r['note']}")
-    out += ["", "Cameras against COLMAP (rotation relative to the first frame; ATE after "
-                "sim(3), as a fraction of COLMAP's path):", "",
-            "| Clip | camera | frames | COLMAP registered | rot. err. median (°) | max (°) | "
-            "total rot. ours (°) | COLMAP (°) | ATE / path | focal ours / COLMAP |",
-            "|" + "---|" * 10]
+    _section(out, "Cameras against COLMAP (rotation relative to the first frame; ATE after "
+                  "sim(3), as a fraction of COLMAP's path):",
+             "| Clip | camera | frames | COLMAP registered | rot. err. median (°) | max (°) | "
+             "total rot. ours (°) | COLMAP (°) | ATE / path | focal ours / COLMAP |")
     for r in rows:
         c = r.get("cameras") or {}
         scored = c.get("scored")
@@ -118,20 +123,20 @@ def real_table(result: dict) -> str:
                    f"{cell('rot_err_median_deg')} | {cell('rot_err_max_deg')} | "
                    f"{cell('total_rot_deg')} | {cell('ref_total_rot_deg')} | "
                    f"{cell('ate_fraction', 3)} | {_f(c.get('focal_ratio'), 2)} |")
-    out += ["", "Our cameras alone, every clip (a still camera should show about 0; the "
-                "manifest's camera motion beside):", "",
-            "| Clip | camera | total rot. (°) | max rot. from the first (°) | median step (°) | "
-            "path extent (m) |", "|" + "---|" * 6]
+    _section(out, "Our cameras alone, every clip (a still camera should show about 0; the "
+                  "manifest's camera motion beside):",
+             "| Clip | camera | total rot. (°) | max rot. from the first (°) | median step (°) | "
+             "path extent (m) |")
     for r in rows:
         m = r.get("own_motion")
         if m:
             out.append(f"| {r['clip']} | {r['manifest']['camera']} | "
                        f"{_f(m['total_rot_deg'], 2)} | {_f(m['max_rot_deg'], 2)} | "
                        f"{_f(m['step_rot_median_deg'], 3)} | {_f(m['path_extent'], 3)} |")
-    out += ["", "Depth of the prior at COLMAP's points, off the people (one median scale per "
-                "clip; the metric scale cannot be checked):", "",
-            "| Clip | points | AbsRel ↓ | δ < 1.25 ↑ | per-frame scale spread (log) | "
-            "camera scale / depth scale |", "|" + "---|" * 6]
+    _section(out, "Depth of the prior at COLMAP's points, off the people (one median scale per "
+                  "clip; the metric scale cannot be checked):",
+             "| Clip | points | AbsRel ↓ | δ < 1.25 ↑ | per-frame scale spread (log) | "
+             "camera scale / depth scale |")
     for r in rows:
         d = r.get("depth")
         if not d:
@@ -140,10 +145,10 @@ def real_table(result: dict) -> str:
         out.append(f"| {r['clip']} | {d['points']} | {_f(d['abs_rel'], 3)} | "
                    f"{_f(d['delta_1.25'], 3)} | {_f(d['frame_scale_spread'], 3)} | "
                    f"{_f(d.get('scale_ratio'), 2)} |")
-    out += ["", "Held-out frames rendered from COLMAP's cameras (reconstruct from every k-th "
-                "frame; static: off the people):", "",
-            "| Clip | k | PSNR ↑ | SSIM ↑ | LPIPS ↓ | static PSNR ↑ | SSIM ↑ | LPIPS ↓ | "
-            "input PSNR ↑ | input, own cameras ↑ | frames |", "|" + "---|" * 11]
+    _section(out, "Held-out frames rendered from COLMAP's cameras (reconstruct from every k-th "
+                  "frame; static: off the people):",
+             "| Clip | k | PSNR ↑ | SSIM ↑ | LPIPS ↓ | static PSNR ↑ | SSIM ↑ | LPIPS ↓ | "
+             "input PSNR ↑ | input, own cameras ↑ | frames |")
     for r in rows:
         for n in r.get("nvs", []):
             if "error" in n:
@@ -160,11 +165,10 @@ def real_table(result: dict) -> str:
                            f"{_f(v['input']['full']['psnr'], 2)} | "
                            f"{_f(v.get('input_own_camera_psnr'), 2) if not label else '-'} | "
                            f"{t['frames']} |")
-    out += ["", "People (tracks against the manifest's count) and speed (the stream, per "
-                "stage, median s/frame):", "",
-            "| Clip | people | tracks | phantom | missed | tracks / person | frames counted "
-            "right | median lifetime (frames) | FPS | prior (s) | scene (s) | humans (s) |",
-            "|" + "---|" * 12]
+    _section(out, "People (tracks against the manifest's count) and speed (the stream, per "
+                  "stage, median s/frame):",
+             "| Clip | people | tracks | phantom | missed | tracks / person | frames counted "
+             "right | median lifetime (frames) | FPS | prior (s) | scene (s) | humans (s) |")
     for r in rows:
         p, sp = r["people"], r["speed"]
         t = sp["seconds_per_frame"]
