@@ -264,6 +264,17 @@ def test_depth_at_reference_points_of_a_similar_world_is_exact(demo_dir):
     # the people's dilated masks take points away, never add
     n_off = len(_depth_pairs(ref, frames, list(range(len(frames))), depth, masks, 6)[0])
     assert n_off <= len(ours)
+    # a failed triangulation (a point almost at its camera's centre) is not a depth
+    import dataclasses
+
+    c2w = ref.c2w[0]
+    near = c2w[:3, :3] @ np.array([0.0, 0.0, 1e-9]) + c2w[:3, 3]
+    bad = dataclasses.replace(
+        ref, points=np.concatenate([ref.points, near[None]]),
+        obs_frame=np.append(ref.obs_frame, 0), obs_point=np.append(ref.obs_point, len(ref.points)),
+        obs_uv=np.concatenate([ref.obs_uv, [[ref.width / 2, ref.height / 2]]]))
+    o2, t2, w2 = _depth_pairs(bad, frames, list(range(len(frames))), depth, masks, 0)
+    assert len(o2) == len(ours) and depth_metrics(o2, t2, w2)["abs_rel"] < 1e-5
 
 
 def test_reference_camera_renders_what_the_true_camera_does(demo_dir):

@@ -72,6 +72,10 @@ from gush3r.stream.reconstructor import StreamingReconstructor
 __all__ = ["ClipFrames", "RealConfig", "evaluate_clip", "load_clip_frames", "real"]
 
 REGIONS = ("full", "static")
+DEPTH_FLOOR = 0.01
+"""A reference point nearer its camera than this fraction of the frame's median point depth
+is a failed triangulation, not a depth (COLMAP leaves a few at 1e-10 of the median, each of
+which alone would put AbsRel in the thousands): the depth rows leave it out."""
 METRICS = ("psnr", "ssim", "lpips")
 
 
@@ -244,7 +248,8 @@ def _depth_pairs(ref: ColmapReference, frames: ClipFrames, positions: list[int],
                  depth: list[Tensor], masks: list[Tensor], dilate: int
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(ours, reference, frame)`` depth at the reference points each registered frame of
-    ``positions`` sees, inside the network crop and off the (dilated) human mask."""
+    ``positions`` sees, inside the network crop, off the (dilated) human mask and farther
+    than :data:`DEPTH_FLOOR` of the frame's median point depth."""
     crop = frames.crop
     H0, W0 = frames.source_size
     Hn, Wn = crop.size
@@ -263,6 +268,7 @@ def _depth_pairs(ref: ColmapReference, frames: ClipFrames, positions: list[int],
         ok &= z[:, 2] > 0
         if not ok.any():
             continue
+        ok &= z[:, 2] > DEPTH_FLOOR * np.median(z[ok, 2])  # triangulation failures
         u, v = uvn[ok, 0], uvn[ok, 1]
         off = ~_dilate(masks[j], dilate)[v, u].numpy()
         d = depth[j][v, u].numpy().astype(np.float64)
