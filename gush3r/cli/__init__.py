@@ -12,9 +12,11 @@ function a user can also call from Python.
   frames to one PLY each.
 - ``gush3r synth``: synthetic sequences (:func:`gush3r.data.synth.generate_sequences`).
 - ``gush3r eval nvs|depth|speed``: the paper's protocols (:mod:`gush3r.eval.nvs`,
-  :mod:`gush3r.eval.video_depth`, :mod:`gush3r.eval.speed`).
+  :mod:`gush3r.eval.video_depth`, :mod:`gush3r.eval.speed`); ``gush3r eval real``: real
+  clips against COLMAP (:mod:`gush3r.eval.real`).
 - ``gush3r train prior|scene|human|export``: training (:mod:`gush3r.train`).
-- ``gush3r fetch lpips-vgg``: data gush3r does not ship.
+- ``gush3r fetch lpips-vgg|clips``: data gush3r does not ship (LPIPS weights, the real
+  benchmark's clips).
 
 :func:`main` runs the command line on a list of arguments and returns the exit code: 0 on
 success, 2 (after printing ``gush3r CMD: error: ...``, one line naming the problem) when a
