@@ -585,3 +585,17 @@ def test_the_registration_cell_says_why_a_reference_is_left_out():
     assert _reg(row(relaxed=True, fov_deg=8.2, enough=False, left_out="field of view")) == \
         "40/40 (relaxed, field of view 8°: left out)"
     assert _reg({"frames": 3}) == "-"
+
+
+def test_the_picture_shows_an_input_frame_and_a_held_out_one_after_it():
+    from gush3r.eval.real_figure import figure_frame
+
+    for n in range(3, 80):
+        for every in [(), (2,), (4,), (2, 4), (3, 2)]:
+            f = figure_frame(n, every)
+            assert 0 <= f < n and abs(f - n // 2) < max([1, *[math.lcm(*every)] * bool(every)])
+            if every and f + 1 < n and f >= math.lcm(*every):
+                assert all(f % k == 0 for k in every)  # an input of every stream ...
+                assert all((f + 1) % k != 0 for k in every)  # ... and the next one held out
+    assert figure_frame(50, (2, 4)) == 24 and figure_frame(50) == 25
+    assert figure_frame(5, (4,)) == 2  # too short to move back: the middle

@@ -54,6 +54,7 @@ from gush3r.camera import Camera
 from gush3r.eval.clips import Clip
 from gush3r.eval.colmap import ColmapConfig, ColmapReference, cached_reference
 from gush3r.eval.metrics import LPIPS, masked_lpips, psnr, ssim
+from gush3r.eval.real_figure import figure_frame
 from gush3r.eval.real_metrics import (
     camera_metrics,
     camera_motion,
@@ -467,7 +468,7 @@ def evaluate_clip(model: Gush3rModel, clip: Clip, cfg: RealConfig | None = None,
                               cfg.static_dilate)
     row["depth"] = depth_metrics(pd, rd, fr, camera_scale=cam["scale"])
     # 5. novel views
-    mid = n // 2
+    mid = figure_frame(n, cfg.every)
     keep = {mid, mid + 1, mid - 1}
     row["nvs"] = []
     for k in cfg.every:

@@ -5,13 +5,15 @@ several clips' pictures into one."""
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
 import torch
 from torch import Tensor
 
-__all__ = ["camera_paths", "clip_figure", "reference_depth_scale", "sheet", "top_view"]
+__all__ = ["camera_paths", "clip_figure", "figure_frame", "reference_depth_scale", "sheet",
+           "top_view"]
 
 from gush3r.camera import world_to_camera
 from gush3r.eval.colmap import ColmapReference
@@ -63,6 +65,15 @@ def top_view(ours: np.ndarray, ref: np.ndarray, size: int, tick: float) -> Tenso
     return torch.from_numpy(np.asarray(img).astype(np.float32) / 255)
 
 
+def figure_frame(n: int, every: tuple[int, ...] = ()) -> int:
+    """The clip frame a clip's picture shows as its input: the middle one, moved back to an
+    input frame of every novel-view stream (a multiple of each ``k``), so that the frame
+    after it is a held-out one and the picture shows two different frames."""
+    step = math.lcm(*every) if every else 1
+    mid = n // 2
+    return mid - mid % step if mid >= step else mid
+
+
 def _upscale(im: Tensor, factor: int) -> Tensor:
     return im.repeat_interleave(factor, 0).repeat_interleave(factor, 1) if factor > 1 else im
 
@@ -74,8 +85,7 @@ def clip_figure(path: Path, clip, frames, full: dict, ref, row: dict, factor: in
     from gush3r.io.atomic import atomic_write_bytes
     from gush3r.io.panels import label_panels
 
-    n = len(frames)
-    mid = n // 2
+    mid = figure_frame(len(frames), tuple(r["every"] for r in row.get("nvs", [])))
     rec = full["rec"].reconstruction
     with torch.no_grad():
         own = rec.render(rec.camera(mid), mid, background=torch.zeros(3)).rgb.clamp(0, 1)
@@ -85,7 +95,7 @@ def clip_figure(path: Path, clip, frames, full: dict, ref, row: dict, factor: in
     if nvs is not None:
         held = [p for p in sorted(nvs["_renders"]) if p % nvs["every"] != 0]
         if held:
-            p = held[0]
+            p = min(held, key=lambda q: (abs(q - mid), -q))  # the nearest, after it on a tie
             panels += [frames.images[p], nvs["_renders"][p]]
             labels += [f"held-out frame {frames.indices[p]}", f"ours, COLMAP camera "
                                                               f"(every {nvs['every']})"]
