@@ -1,5 +1,5 @@
-"""PSNR and SSIM of images, and a mask's bounding box (pure torch; the image metrics below
-the evaluation, which the stream's refinement uses as losses and crops;
+"""PSNR and SSIM of images, a mask's bounding box and its dilation (pure torch; the image
+metrics below the evaluation, which the stream's refinement uses as losses and crops;
 :mod:`gush3r.eval.metrics` re-exports them with LPIPS).
 
 Images are ``(H, W, 3)`` or ``(B, H, W, 3)`` float in ``[0, 1]`` (the layout
@@ -15,7 +15,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-__all__ = ["SSIM_C1", "SSIM_C2", "gaussian_window", "mask_box", "psnr", "ssim"]
+__all__ = ["SSIM_C1", "SSIM_C2", "dilate_mask", "gaussian_window", "mask_box", "psnr", "ssim"]
 
 #: SSIM constants of Wang et al. 2004 for a data range of 1 (as 3DGS uses them)
 SSIM_C1 = 0.01**2
@@ -141,6 +141,15 @@ def ssim(pred: Tensor, target: Tensor, mask: Tensor | None = None, *, padding: s
         m = m[:, r:m.shape[1] - r, r:m.shape[2] - r]
     w = m.to(smap.dtype)
     return _unbatch((smap * w).flatten(1).sum(1) / w.flatten(1).sum(1), batched)
+
+
+def dilate_mask(mask: Tensor, r: int) -> Tensor:
+    """A ``(H, W)`` bool mask grown by ``r`` pixels (a square window: every pixel within ``r``
+    of a True one, in each axis, becomes True); ``r <= 0`` returns the mask as it is."""
+    if r <= 0:
+        return mask
+    m = mask.float()[None, None]
+    return F.max_pool2d(m, 2 * r + 1, stride=1, padding=r)[0, 0] > 0.5
 
 
 def mask_box(mask: Tensor) -> tuple[int, int, int, int] | None:

@@ -348,3 +348,17 @@ def test_body_region_boxes_from_joints():
         body_region_boxes(uv[:, :5], names)
     with pytest.raises(ValueError, match="no head/neck"):
         body_region_boxes(uv[:, :3], ["a", "b", "c"])
+
+
+@pytest.mark.parametrize("r", [0, 1, 3])
+def test_dilate_mask_is_the_square_window_by_brute_force(r):
+    from gush3r.image_metrics import dilate_mask
+
+    g = torch.Generator().manual_seed(11 + r)
+    m = torch.rand(17, 23, generator=g) > 0.93
+    out = dilate_mask(m, r)
+    want = torch.zeros_like(m)
+    for y, x in torch.nonzero(m).tolist():
+        want[max(0, y - r):y + r + 1, max(0, x - r):x + r + 1] = True
+    assert m.any() and out.dtype == torch.bool and torch.equal(out, want)
+    assert not dilate_mask(torch.zeros(5, 6, dtype=torch.bool), r).any()

@@ -31,6 +31,9 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
+import torch
+
+from gush3r.image_metrics import dilate_mask
 
 __all__ = ["ColmapConfig", "ColmapReference", "cached_reference", "colmap_reference",
            "colmap_version", "require_pycolmap"]
@@ -191,16 +194,6 @@ def colmap_version() -> str:
     return f"pycolmap {pc.__version__} ({getattr(pc, 'COLMAP_version', 'COLMAP ?')})"
 
 
-def _dilate(mask: np.ndarray, r: int) -> np.ndarray:
-    if r <= 0 or not mask.any():
-        return mask
-    import torch
-    import torch.nn.functional as F
-
-    m = torch.from_numpy(mask.astype(np.float32))[None, None]
-    return (F.max_pool2d(m, 2 * r + 1, stride=1, padding=r)[0, 0] > 0.5).numpy()
-
-
 def colmap_reference(images: list[np.ndarray], cfg: ColmapConfig | None = None,
                      masks: list[np.ndarray] | None = None, *, work_dir: Path | None = None,
                      log=None) -> ColmapReference:
@@ -243,7 +236,8 @@ def colmap_reference(images: list[np.ndarray], cfg: ColmapConfig | None = None,
         for i, im in enumerate(images):
             Image.fromarray(im).save(img_dir / names[i])
             if cfg.mask == "prior":
-                keep = ~_dilate(np.asarray(masks[i], bool), cfg.mask_dilate)
+                keep = ~dilate_mask(torch.from_numpy(np.asarray(masks[i], bool)),
+                                    cfg.mask_dilate).numpy()
                 Image.fromarray((keep * 255).astype(np.uint8)).save(
                     mask_dir / f"{names[i]}.png")
         reader = pc.ImageReaderOptions()

@@ -47,7 +47,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import Tensor
 
 from gush3r.camera import Camera
@@ -64,6 +63,7 @@ from gush3r.eval.real_metrics import (
 )
 from gush3r.eval.speed import SPEED_STAGES, wrap_stream_stages
 from gush3r.gaussians import Gaussians
+from gush3r.image_metrics import dilate_mask
 from gush3r.profiling import StageTimer
 from gush3r.render import rasterize
 from gush3r.sim3 import sim3_to_matrix
@@ -194,13 +194,6 @@ def load_clip_frames(clip: Clip, prior, colmap_size: int, max_frames: int | None
     return out
 
 
-def _dilate(mask: Tensor, r: int) -> Tensor:
-    if r <= 0:
-        return mask
-    m = mask.float()[None, None]
-    return F.max_pool2d(m, 2 * r + 1, stride=1, padding=r)[0, 0] > 0.5
-
-
 def _stream(model: Gush3rModel, frames: ClipFrames, positions: list[int], timer=None) -> dict:
     """A fresh stream over ``positions`` of the clip: the reconstructor and, per streamed
     frame, our camera, the prior's depth and human mask, the track ids."""
@@ -271,7 +264,7 @@ def _depth_pairs(ref: ColmapReference, frames: ClipFrames, positions: list[int],
             continue
         ok &= z[:, 2] > DEPTH_FLOOR * np.median(z[ok, 2])  # triangulation failures
         u, v = uvn[ok, 0], uvn[ok, 1]
-        off = ~_dilate(masks[j], dilate)[v, u].numpy()
+        off = ~dilate_mask(masks[j], dilate)[v, u].numpy()
         d = depth[j][v, u].numpy().astype(np.float64)
         ours.append(d[off])
         theirs.append(z[ok, 2][off])
@@ -332,7 +325,7 @@ def _render_views(recon, T: Tensor, ref: ColmapReference, frames: ClipFrames,
                               sh_degree=recon.sh_degree).alpha
                 sil = a.cpu() > 0.5
         pred = out.rgb.clamp(0, 1).float().cpu()
-        static = ~_dilate(masks_all[p] | sil, dilate)
+        static = ~dilate_mask(masks_all[p] | sil, dilate)
         row = _scores(lp, pred, frames.images[p], static)
         row["frame"] = p
         rows["input" if p in inputs else "target"].append(row)

@@ -50,14 +50,13 @@ from typing import Protocol
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import Tensor
 
 from gush3r.body.skinning import closest_rotation, pose_gaussians
 from gush3r.camera import Camera, world_to_camera
 from gush3r.data.transforms import crop_intrinsics
 from gush3r.gaussians import Gaussians
-from gush3r.image_metrics import mask_box, ssim
+from gush3r.image_metrics import dilate_mask, mask_box, ssim
 from gush3r.image_metrics import psnr as psnr_of
 from gush3r.render import rasterize
 from gush3r.rotation import normalize_quat, quat_multiply, quat_to_rotmat, rotmat_to_quat
@@ -339,13 +338,6 @@ def _move(g: Gaussians, A: Tensor) -> Gaussians:
                      quats=normalize_quat(quat_multiply(rotmat_to_quat(R)[None], g.quats)))
 
 
-def _dilate(mask: Tensor, r: int) -> Tensor:
-    if r <= 0:
-        return mask
-    m = mask.float()[None, None]
-    return F.max_pool2d(m, 2 * r + 1, stride=1, padding=r)[0, 0] > 0.5
-
-
 def _crop_camera(cam: Camera, box: tuple[int, int, int, int]) -> Camera:
     x0, y0, x1, y1 = box
     return Camera(crop_intrinsics(cam.K, x0, y0), cam.c2w, x1 - x0, y1 - y0)
@@ -610,7 +602,7 @@ class _Refiner:
                     a = rasterize(people, self.camera(t), mode="alpha",
                                   sh_degree=0, check_inputs=False).alpha
                 m |= a > 0.5
-            md = _dilate(m, self.cfg.mask_dilate)
+            md = dilate_mask(m, self.cfg.mask_dilate)
             got = (pack_mask(m), pack_mask(md))
             self._masks[t] = got
         return unpack_mask(got[0], W, H), unpack_mask(got[1], W, H)
