@@ -264,6 +264,13 @@ def test_depth_at_reference_points_of_a_similar_world_is_exact(demo_dir):
     # the people's dilated masks take points away, never add
     n_off = len(_depth_pairs(ref, frames, list(range(len(frames))), depth, masks, 6)[0])
     assert n_off <= len(ours)
+    # each frame's point depths are the points' z in that camera (by the inverse pose)
+    for f in (0, len(frames) - 1):
+        z, uv = ref.frame_depths(f)
+        xyz, uv2 = ref.frame_points(f)
+        w2c = np.linalg.inv(ref.c2w[f])
+        assert np.allclose(z, (xyz @ w2c[:3, :3].T + w2c[:3, 3])[:, 2], rtol=1e-12, atol=1e-12)
+        assert np.array_equal(uv, uv2) and len(z) > 10
     # a failed triangulation (a point almost at its camera's centre) is not a depth
     import dataclasses
 

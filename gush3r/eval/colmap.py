@@ -151,6 +151,13 @@ class ColmapReference:
         sel = self.obs_frame == f
         return self.points[self.obs_point[sel]], self.obs_uv[sel]
 
+    def frame_depths(self, f: int) -> tuple[np.ndarray, np.ndarray]:
+        """The depth of the points frame ``f`` sees in its camera and where it sees them:
+        ``(z (n,), uv (n, 2))`` (uv at the reference size; ``f`` must be registered)."""
+        xyz, uv = self.frame_points(f)
+        R, c = self.c2w[f, :3, :3], self.c2w[f, :3, 3]
+        return (xyz - c) @ R[:, 2], uv
+
     def save(self, folder: Path) -> None:
         """``reference.npz`` and ``reference.json`` in ``folder`` (written aside, then
         renamed)."""

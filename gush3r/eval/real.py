@@ -251,23 +251,21 @@ def _depth_pairs(ref: ColmapReference, frames: ClipFrames, positions: list[int],
     for j, p in enumerate(positions):
         if not ref.registered[p]:
             continue
-        xyz, uv = ref.frame_points(p)
-        if not len(xyz):
+        z, uv = ref.frame_depths(p)
+        if not len(z):
             continue
-        w2c = np.linalg.inv(ref.c2w[p])
-        z = xyz @ w2c[:3, :3].T + w2c[:3, 3]
         uv_src = torch.from_numpy(uv * [W0 / ref.width, H0 / ref.height])
         uvn = crop.map_pixels(uv_src).floor().long()
         ok = ((uvn[:, 0] >= 0) & (uvn[:, 0] < Wn) & (uvn[:, 1] >= 0) & (uvn[:, 1] < Hn)).numpy()
-        ok &= z[:, 2] > 0
+        ok &= z > 0
         if not ok.any():
             continue
-        ok &= z[:, 2] > DEPTH_FLOOR * np.median(z[ok, 2])  # triangulation failures
+        ok &= z > DEPTH_FLOOR * np.median(z[ok])  # triangulation failures
         u, v = uvn[ok, 0], uvn[ok, 1]
         off = ~dilate_mask(masks[j], dilate)[v, u].numpy()
         d = depth[j][v, u].numpy().astype(np.float64)
         ours.append(d[off])
-        theirs.append(z[ok, 2][off])
+        theirs.append(z[ok][off])
         which.append(np.full(int(off.sum()), p))
     if not ours:
         return np.zeros(0), np.zeros(0), np.zeros(0, np.int64)

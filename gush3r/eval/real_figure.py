@@ -15,7 +15,6 @@ from torch import Tensor
 __all__ = ["camera_paths", "clip_figure", "figure_frame", "reference_depth_scale", "sheet",
            "top_view"]
 
-from gush3r.camera import world_to_camera
 from gush3r.eval.colmap import ColmapReference
 from gush3r.eval.real_metrics import fit_reference_sim3, transform_reference
 
@@ -155,8 +154,7 @@ def reference_depth_scale(ref: ColmapReference) -> float:
     """A typical distance from the reference cameras to their points (for drawing)."""
     d = []
     for f in np.flatnonzero(ref.registered)[:: max(1, ref.num_frames // 10)]:
-        xyz, _ = ref.frame_points(int(f))
-        if len(xyz):
-            w2c = world_to_camera(torch.from_numpy(ref.c2w[f])).numpy()
-            d.append(float(np.median((xyz @ w2c[:3, :3].T + w2c[:3, 3])[:, 2])))
+        z, _ = ref.frame_depths(int(f))
+        if len(z):
+            d.append(float(np.median(z)))
     return float(np.median(d)) if d else 1.0
