@@ -28,11 +28,12 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import urllib.request
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
+
+from gush3r.io.atomic import atomic_write_bytes
 
 __all__ = ["CAMERA_MOTIONS", "MANIFEST", "Clip", "ClipFile", "fetch_clips", "file_problems",
            "find_clips", "load_manifest"]
@@ -245,6 +246,22 @@ def file_problems(clip: Clip, root: str | Path | None = None) -> list[str]:
     return out
 
 
+def _checked_download(open_url: Callable, f: ClipFile) -> Iterator[bytes]:
+    """The bytes at ``f.url`` in chunks; after the last one, a ValueError unless their size
+    and SHA-256 are the manifest's (so :func:`~gush3r.io.atomic.atomic_write_bytes` drops
+    the file instead of renaming it into place)."""
+    h = hashlib.sha256()
+    n = 0
+    with open_url(f.url) as r:
+        for chunk in iter(lambda: r.read(1 << 20), b""):
+            h.update(chunk)
+            n += len(chunk)
+            yield chunk
+    if n != f.bytes or h.hexdigest() != f.sha256:
+        raise ValueError(f"got {n} bytes with SHA-256 {h.hexdigest()[:12]}..., expected "
+                         f"{f.bytes} bytes, {f.sha256[:12]}...")
+
+
 def fetch_clips(clips: list[Clip], root: str | Path, *,
                 progress: Callable[[str], None] | None = None,
                 open_url: Callable | None = None) -> dict[str, list[str]]:
@@ -279,33 +296,16 @@ def fetch_clips(clips: list[Clip], root: str | Path, *,
                                           f"(SHA-256 {f.sha256[:12]}...); left as it is")
                 continue
             dest.parent.mkdir(parents=True, exist_ok=True)
-            tmp = dest.with_name(f".{dest.name}.part-{os.getpid()}")
             say(f"{clip.name}: {f.url} ({f.bytes / 1e6:.1f} MB)")
             try:
-                h = hashlib.sha256()
-                n = 0
-                with open_url(f.url) as r, open(tmp, "wb") as w:
-                    for chunk in iter(lambda: r.read(1 << 20), b""):
-                        h.update(chunk)
-                        n += len(chunk)
-                        w.write(chunk)
-                    w.flush()
-                    os.fsync(w.fileno())
-                if n != f.bytes or h.hexdigest() != f.sha256:
-                    raise ValueError(f"got {n} bytes with SHA-256 {h.hexdigest()[:12]}..., "
-                                     f"expected {f.bytes} bytes, {f.sha256[:12]}...")
-                os.replace(tmp, dest)
+                atomic_write_bytes(dest, _checked_download(open_url, f))
                 out["fetched"].append(str(dest))
             except (OSError, ValueError) as e:
                 out["failed"].append(f"{dest}: {f.url}: {e}")
-            finally:
-                tmp.unlink(missing_ok=True)
         src = (root / clip.file).parent / "SOURCE.txt"
         if not src.exists() and all((root / f.file).is_file() for f in clip.download):
             lines = [f"clip: {clip.name}", f"source: {clip.source}",
                      f"licence: {clip.licence}", f"description: {clip.description}"]
             lines += [f"url: {f.url} sha256: {f.sha256}" for f in clip.download]
-            tmp = src.with_name(f".SOURCE.txt.part-{os.getpid()}")
-            tmp.write_text("\n".join(lines) + "\n")
-            os.replace(tmp, src)
+            atomic_write_bytes(src, [("\n".join(lines) + "\n").encode()])
     return out
