@@ -122,3 +122,14 @@ def test_cli_fetch_clips(tmp_path, capsys):
     assert "unknown clip" in capsys.readouterr().err
     assert main(["fetch", "clips", "--manifest", str(man)]) == 2
     assert "--out" in capsys.readouterr().err
+
+
+def test_select_clips_by_name_in_the_order_given():
+    from gush3r.eval.clips import select_clips
+
+    clips = load_manifest(MANIFEST)
+    assert select_clips(clips, None) == clips and select_clips(clips, []) == clips
+    got = select_clips(clips, ["room", "runner", "room"])
+    assert [c.name for c in got] == ["room", "runner"]
+    with pytest.raises(ValueError, match=r"unknown clip\(s\) \['nope'\]; the manifest has"):
+        select_clips(clips, ["runner", "nope"])

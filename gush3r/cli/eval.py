@@ -137,7 +137,6 @@ def evaluate(
     overwrite: Annotated[bool, typer.Option(
         help="replace an existing --out JSON (and its .md)")] = False,
 ) -> int:
-
     from tqdm import tqdm
 
     from gush3r import __version__
@@ -215,7 +214,6 @@ def evaluate(
 def _real(out_path: Path, *, clips, manifest, only, every, colmap_size, colmap_mask, cache,
           figures, refine, max_frames, spec) -> int:
     """``gush3r eval real``: the real-footage protocol over the clips found."""
-
     from gush3r import __version__
     from gush3r.cache import cache_root
     from gush3r.eval.clips import file_problems, find_clips

@@ -48,19 +48,12 @@ def fetch(
 def _clips(out: str | None, only: str | None, manifest: str | None) -> int:
     from pathlib import Path
 
-    from gush3r.eval.clips import MANIFEST, fetch_clips, load_manifest
+    from gush3r.eval.clips import MANIFEST, fetch_clips, load_manifest, select_clips
 
     if not out:
         raise ValueError("fetch clips: give --out DIR, the folder to put the clips in")
-    clips = load_manifest(manifest or MANIFEST)
-    if only:
-        names = [n.strip() for n in only.split(",") if n.strip()]
-        known = {c.name for c in clips}
-        unknown = [n for n in names if n not in known]
-        if unknown:
-            raise ValueError(f"fetch clips: unknown clip(s) {unknown}; the manifest has "
-                             f"{sorted(known)}")
-        clips = [c for c in clips if c.name in names]
+    names = [n.strip() for n in only.split(",") if n.strip()] if only else None
+    clips = select_clips(load_manifest(manifest or MANIFEST), names)
     root = Path(out)
     if root.exists() and not root.is_dir():
         raise ValueError(f"fetch clips: --out {root} is a file, not a folder")

@@ -36,7 +36,7 @@ from pathlib import Path, PurePosixPath
 from gush3r.io.atomic import atomic_write_bytes
 
 __all__ = ["CAMERA_MOTIONS", "MANIFEST", "Clip", "ClipFile", "fetch_clips", "file_problems",
-           "find_clips", "load_manifest"]
+           "find_clips", "load_manifest", "select_clips"]
 
 MANIFEST = Path(__file__).with_name("real_clips.json")
 """The shipped manifest of the real-footage benchmark's clips."""
@@ -176,6 +176,18 @@ def load_manifest(path: str | Path = MANIFEST) -> list[Clip]:
     return clips
 
 
+def select_clips(clips: list[Clip], only: list[str] | None) -> list[Clip]:
+    """The clips named in ``only``, in its order and each once (None or empty: all of them);
+    an unknown name is an error naming the known ones."""
+    if not only:
+        return list(clips)
+    by_name = {c.name: c for c in clips}
+    unknown = [n for n in only if n not in by_name]
+    if unknown:
+        raise ValueError(f"unknown clip(s) {unknown}; the manifest has {sorted(by_name)}")
+    return [by_name[n] for n in dict.fromkeys(only)]
+
+
 def find_clips(clips_dir: str | Path | list[str | Path], manifest: str | Path | None = None,
                only: list[str] | None = None) -> tuple[list[Clip], list[tuple[Clip, str]]]:
     """The manifest's clips found in ``clips_dir``.
@@ -202,13 +214,8 @@ def find_clips(clips_dir: str | Path | list[str | Path], manifest: str | Path | 
         local = root / "clips.json"
         if manifest is None and local.is_file():
             clips.update({c.name: c for c in load_manifest(local)})
-    if only:
-        unknown = [n for n in only if n not in clips]
-        if unknown:
-            raise ValueError(f"unknown clip(s) {unknown}; the manifest has {sorted(clips)}")
-        clips = {n: clips[n] for n in only}
     found, missing = [], []
-    for c in clips.values():
+    for c in select_clips(list(clips.values()), only):
         p = next((r / c.file for r in roots if (r / c.file).exists()), None)
         if p is not None:
             found.append(Clip(**{**c.__dict__, "path": p}))
