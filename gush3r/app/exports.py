@@ -50,7 +50,8 @@ def cameras_json(rec: Reconstruction, *, every: int = 1, fps: float = 30.0,
     Returns:
         ``{"convention", "world", "network_crop", "frames": [{"frame", "source_index",
         "timestamp_s", "width", "height", "fx", "fy", "cx", "cy", "K" (3x3), "K_source",
-        "c2w" (4x4)}]}``; ``K``, ``width`` and ``height`` are the network image's.
+        "c2w" (4x4), "camera_source" ("prior" or "track")}]}``; ``K``, ``width`` and
+        ``height`` are the network image's.
     """
     frames = []
     for t in range(len(rec)):
@@ -64,6 +65,7 @@ def cameras_json(rec: Reconstruction, *, every: int = 1, fps: float = 30.0,
         if crop is not None:
             row["K_source"] = source_intrinsics(K.numpy(), crop).tolist()
         row["c2w"] = cam.c2w.double().tolist()
+        row["camera_source"] = rec.frame(t).camera_source
         frames.append(row)
     return {"convention": "OpenCV: x right, y down, z forward; c2w maps camera to world "
                           "coordinates; pixel centres at +0.5; K is the network image's "

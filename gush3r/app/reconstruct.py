@@ -152,7 +152,7 @@ def _reconstruct(source, out: Path, settings: ReconstructConfig | None, *, resum
     timer = StageTimer()  # the seconds in the prior's step (summary.json's fps per stage)
     timer.wrap(model.prior, "step", "prior")
     if resume:
-        stream = StreamingReconstructor.resume(out, model.prior, model.scene_decoder,
+        stream = StreamingReconstructor.resume(out, model.prior_for(None), model.scene_decoder,
                                                model.human_decoder, model.config,
                                                model.body_model, save_every=settings.save_every,
                                                posed_ply=settings.posed_ply)

@@ -81,6 +81,25 @@ def _people_stats(rec) -> dict:
             "mean_per_frame": sum(counts) / max(len(counts), 1)}
 
 
+def _camera_stats(stream, rec, settings: ReconstructConfig) -> dict:
+    """summary.json's ``cameras``: the source asked for, frames per source (from the
+    frames' records), and with the tracker its fallbacks (frame, reason), keyframes and cost
+    (the stream's camera stage; after a resume, of every run so far)."""
+    from gush3r.stream.cameras import CameraStageState
+
+    by: dict[str, int] = {}
+    for t in range(len(rec)):
+        src = rec.frame(t).camera_source
+        by[src] = by.get(src, 0) + 1
+    state = getattr(stream, "prior_state", None)
+    block = {"source": settings.cameras, "frames_by_source": by}
+    if isinstance(state, CameraStageState):
+        s = state.summary(settings.cameras)
+        block.update({k: s[k] for k in ("fallbacks", "fallback_count", "keyframes",
+                                        "tracker_ms_per_frame")})
+    return block
+
+
 def write_outputs(stream, out: Path, frames: FrameSource, settings: ReconstructConfig,
                    notes: list[str], timing: dict, *, complete: bool, t_start: float,
                    error: BaseException | None, log, progress: bool = False,
@@ -135,6 +154,7 @@ def write_outputs(stream, out: Path, frames: FrameSource, settings: ReconstructC
                         "total": time.perf_counter() - t_start},
             "scene_gaussians": rec.num_scene_gaussians, "scene_map": _map_stats(rec.scene_map),
             "refine": (extra or {}).get("refine"),
+            "cameras": _camera_stats(stream, rec, settings),
             "people": _people_stats(rec),
             "settings": asdict(settings), "notes": notes,
             "warnings": checks.get("warnings", []),

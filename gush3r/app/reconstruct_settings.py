@@ -57,6 +57,10 @@ class ReconstructConfig:
         refine: seconds of test-time refinement on the frames once the stream is done
             (:mod:`gush3r.stream.refine`; 0: none, the feed-forward result).
         refine_cameras: the refinement also corrects the cameras and people's translations.
+        cameras: where the stream's cameras come from: ``"track"`` (the camera tracker on
+            the prior's depth, :mod:`gush3r.stream.camera_tracker`) or ``"prior"`` (the
+            prior's pose head); the default is the one that measures better
+            (docs/results-real.md).
     """
 
     model: str = "tiny"
@@ -78,6 +82,7 @@ class ReconstructConfig:
     max_scene_gaussians: int = 3_000_000
     refine: float = 0.0
     refine_cameras: bool = False
+    cameras: str = "track"
 
     def __post_init__(self) -> None:
         for name in ("every", "save_every"):
@@ -109,6 +114,11 @@ class ReconstructConfig:
         if isinstance(self.refine, bool) or not isinstance(self.refine, (int, float)) \
                 or not self.refine >= 0:
             raise ValueError(f"--refine must be a number of seconds >= 0, got {self.refine!r}")
+        from gush3r.stream.cameras import CAMERA_SOURCES
+
+        if self.cameras not in CAMERA_SOURCES:
+            raise ValueError(f"--cameras must be one of {', '.join(CAMERA_SOURCES)}, got "
+                             f"{self.cameras!r}")
         if self.orbit_frames < 0:
             raise ValueError(f"--orbit-frames must be >= 0, got {self.orbit_frames}")
         from gush3r.app.videos import check_video_size
@@ -195,7 +205,8 @@ def _load_model(settings: ReconstructConfig) -> Gush3rModel:
                                 image_size=settings.size, decoders=settings.decoders,
                                 precision=settings.precision,
                                 scene_unconfirmed_after=settings.drop_unconfirmed,
-                                scene_max_gaussians=settings.max_scene_gaussians))
+                                scene_max_gaussians=settings.max_scene_gaussians,
+                                cameras=settings.cameras))
 
 
 def _gaussian_bytes(sh_degree: int) -> int:

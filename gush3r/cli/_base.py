@@ -155,6 +155,16 @@ class Precision(str, Enum):
     bf16 = "bf16"
 
 
+class CameraSource(str, Enum):
+    """Where the stream's cameras come from (gush3r.stream.cameras.CAMERA_SOURCES)."""
+    track = "track"
+    prior = "prior"
+
+
+CAMERAS_HELP = ("the stream's cameras: track (the camera tracker on the prior's depth) or "
+                "prior (the prior's pose head)")
+
+
 SizeOption = Annotated[str, typer.Option(parser=parse_size, metavar="WxH", help="image size WxH")]
 
 

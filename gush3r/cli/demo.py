@@ -6,7 +6,7 @@ from typing import Annotated
 
 import typer
 
-from gush3r.cli._base import SizeOption, cli_command, parse_size
+from gush3r.cli._base import CAMERAS_HELP, CameraSource, SizeOption, cli_command, parse_size
 
 
 @cli_command("demo", help="the method end to end on the shipped model: generate a short "
@@ -23,11 +23,13 @@ def demo(
                                       help="which test-split sequence (>= 0)")] = 0,
     overwrite: Annotated[bool, typer.Option(
         help="replace a previous demo in --out (only the demo's own files)")] = False,
+    cameras: Annotated[CameraSource, typer.Option(help=CAMERAS_HELP)] = CameraSource.track,
     progress: Annotated[bool, typer.Option(help="show progress bars")] = True,
 ) -> int:
-    from gush3r.app import DemoConfig, run_demo
+    from gush3r.app import DemoConfig, ReconstructConfig, run_demo
 
     w, h = parse_size(size)
     run_demo(out, DemoConfig(frames=frames, width=w, height=h, people=people, seed=seed),
+             model=ReconstructConfig(cameras=CameraSource(cameras).value),
              overwrite=overwrite, progress=progress)
     return 0

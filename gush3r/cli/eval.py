@@ -12,7 +12,9 @@ import torch
 import typer
 
 from gush3r.cli._base import (
+    CAMERAS_HELP,
     BodyModelName,
+    CameraSource,
     Device,
     Precision,
     cli_command,
@@ -134,6 +136,7 @@ def evaluate(
     seed: Annotated[int, typer.Option(help="seed of any random initialisation")] = 0,
     precision: Annotated[Precision, typer.Option(
         help="fp32, or bf16 (bfloat16 autocast in the prior and decoders)")] = Precision.fp32,
+    cameras: Annotated[CameraSource, typer.Option(help=CAMERAS_HELP)] = CameraSource.track,
     overwrite: Annotated[bool, typer.Option(
         help="replace an existing --out JSON (and its .md)")] = False,
 ) -> int:
@@ -164,7 +167,8 @@ def evaluate(
                          spec=ModelSpec(prior=model, body_model_name=BodyModelName(
                              body_model).value, smplx=smplx, device=Device(device).value,
                              seed=seed, image_size=image_size, pretrained=not random_weights,
-                             precision=Precision(precision).value, decoders=decoders))
+                             precision=Precision(precision).value, decoders=decoders,
+                             cameras=CameraSource(cameras).value))
         if data is None:
             raise ValueError(f"eval {proto}: give --data (a dataset folder)")
         seqs = open_dataset(data, DataFormat(fmt).value)
@@ -187,7 +191,8 @@ def evaluate(
                                      body_model_name=BodyModelName(body_model).value,
                                      smplx=smplx, device=Device(device).value, seed=seed,
                                      image_size=image_size, pretrained=not random_weights,
-                                     precision=Precision(precision).value, decoders=decoders))
+                                     precision=Precision(precision).value, decoders=decoders,
+                                     cameras=CameraSource(cameras).value))
             bar = tqdm(seqs, desc=f"{proto}: {m.name}", unit="seq")
             if proto == "nvs":
                 rows.append(nvs(m, bar, cfg, progress=bar.write))

@@ -6,7 +6,14 @@ from typing import Annotated
 
 import typer
 
-from gush3r.cli._base import BodyModelName, Device, Precision, cli_command
+from gush3r.cli._base import (
+    CAMERAS_HELP,
+    BodyModelName,
+    CameraSource,
+    Device,
+    Precision,
+    cli_command,
+)
 
 
 @cli_command("reconstruct", help="reconstruct a video (any FFmpeg format), an image folder or "
@@ -70,6 +77,7 @@ def reconstruct(
     refine_cameras: Annotated[bool, typer.Option(
         help="the refinement also corrects each frame's camera and people's "
              "translations")] = False,
+    cameras: Annotated[CameraSource, typer.Option(help=CAMERAS_HELP)] = CameraSource.track,
     overwrite: Annotated[bool, typer.Option(
         help="replace the previous result in --out (only gush3r's files; it stays whole "
              "until the first save)")] = False,
@@ -91,7 +99,7 @@ def reconstruct(
         orbit_frames=orbit_frames, precision=Precision(precision).value,
         video_size=video_size, drop_unconfirmed=drop_unconfirmed,
         max_scene_gaussians=max_scene_gaussians, refine=refine,
-        refine_cameras=refine_cameras)
+        refine_cameras=refine_cameras, cameras=CameraSource(cameras).value)
     if resume:
         if overwrite:
             raise ValueError("give --resume (continue the run in --out) or --overwrite "

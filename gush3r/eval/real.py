@@ -197,7 +197,7 @@ def load_clip_frames(clip: Clip, prior, colmap_size: int, max_frames: int | None
 def _stream(model: Gush3rModel, frames: ClipFrames, positions: list[int], timer=None) -> dict:
     """A fresh stream over ``positions`` of the clip: the reconstructor and, per streamed
     frame, our camera, the prior's depth and human mask, the track ids."""
-    rec = StreamingReconstructor.from_model(model, model.prior)
+    rec = StreamingReconstructor.from_model(model, model.prior_for(None))
     if timer is not None:
         wrap_stream_stages(timer, rec)
     c2w, depth, masks, ids, per_frame = [], [], [], [], []

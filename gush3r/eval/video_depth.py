@@ -141,7 +141,7 @@ def video_depth(model: Gush3rModel, sequences: Iterable, *, align: str = "scale"
                                    errs)
         gt = torch.stack(gd)
         if n >= 3:
-            cams.append(trajectory_metrics(torch.stack(pc), torch.stack(gc)))
+            cams.append(_camera_row(torch.stack(pc), torch.stack(gc)))
         if not (gt > 0).any():
             if progress:
                 progress(f"skip {seq.path}: no ground-truth depth")
@@ -186,6 +186,21 @@ def video_depth(model: Gush3rModel, sequences: Iterable, *, align: str = "scale"
             out["people"][k] = float(torch.cat(v).mean()) if v else math.nan
         out["people"]["matched"] = sum(len(v) for v in errs["mpjpe"])
     return out
+
+
+def _camera_row(pred: Tensor, gt: Tensor) -> dict:
+    """One sequence's camera scores: ATE / RPE after sim(3) (:func:`trajectory_metrics`)
+    and, as the real-footage protocol reports them, each frame's rotation relative to the
+    first against the truth's (median, degrees) and the total rotation, ours and the truth's
+    (:func:`~gush3r.eval.real_metrics.camera_metrics`)."""
+    from gush3r.eval.real_metrics import camera_metrics
+
+    row = trajectory_metrics(pred, gt)
+    gt_rel = torch.linalg.inv(gt[0])[None] @ gt  # the truth's world may not be its first camera
+    m = camera_metrics(pred.numpy(), gt_rel.numpy())
+    row.update({"rot_err_median_deg": m["rot_err_median_deg"],
+                "total_rot_deg": m["total_rot_deg"], "gt_total_rot_deg": m["ref_total_rot_deg"]})
+    return row
 
 
 def _people_errors(pf: PriorFrame, gt: dict, bm: BodyModel, crop: NetworkCrop, det: dict,

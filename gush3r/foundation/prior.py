@@ -96,6 +96,9 @@ class PriorFrame:
         detection_scores: ``(1, n, n)`` DINOv2-cell scores after NMS.
         reset_after: True when the model's state was reset after this frame.
         crop: how the frame given to the prior became the network image (None: not known).
+        camera_info: where the camera came from, set by the camera stage
+            (:class:`~gush3r.stream.cameras.CameraStage`): ``{"source": "prior" | "track",
+            "model": ..., ...}``; None: the prior's own, no stage.
     """
 
     index: int
@@ -117,6 +120,7 @@ class PriorFrame:
     detection_scores: Float[Tensor, "1 n n"]
     reset_after: bool = False
     crop: NetworkCrop | None = None
+    camera_info: dict | None = None
 
     @property
     def size(self) -> tuple[int, int]:

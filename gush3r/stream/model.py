@@ -34,18 +34,21 @@ from gush3r.decoders import (
 from gush3r.foundation.preprocess import NetworkCrop
 from gush3r.foundation.prior import Prior
 from gush3r.precision import SlowPrecisionWarning, bf16_warning, check_precision
+from gush3r.stream.cameras import CAMERA_SOURCES, CameraConfig, CameraStage
 from gush3r.stream.config import ReconstructorConfig, reconstructor_config_from_dict
 from gush3r.stream.decode import FrameDecoder
 from gush3r.stream.oracle import OraclePrior
 
-__all__ = ["BODY_MODEL_NAMES", "DECODERS_FRESH", "DECODERS_SHIPPED", "Gush3rModel", "ModelSpec",
-           "load_body_model", "load_model"]
+__all__ = ["BODY_MODEL_NAMES", "DECODERS_FRESH", "DECODERS_SHIPPED", "DEFAULT_CAMERAS",
+           "Gush3rModel", "ModelSpec", "load_body_model", "load_model"]
 
 #: ``ModelSpec.decoders``: the decoders that ship for the preset (an error if there are none)
 DECODERS_SHIPPED = "shipped"
 #: ``ModelSpec.decoders``: freshly initialised decoders (seeded by ``ModelSpec.seed``)
 DECODERS_FRESH = "fresh"
 BODY_MODEL_NAMES = ("anny", "smplx")
+#: the cameras a model streams with unless told (chosen by measurement: docs/results-real.md)
+DEFAULT_CAMERAS = "track"
 
 
 @dataclass(frozen=True)
@@ -80,6 +83,11 @@ class ModelSpec:
         scene_unconfirmed_after, scene_max_gaussians: the scene map's memory bound
             (:class:`~gush3r.stream.config.ReconstructorConfig`'s), overriding the decoders
             file's (None: the file's, or the default).
+        cameras: where the stream's cameras come from (:data:`~gush3r.stream.cameras.
+            CAMERA_SOURCES`): ``"track"`` (the camera tracker on the prior's depth, the
+            default: it measures better on the synthetic test split and on real clips,
+            docs/results-real.md) or ``"prior"`` (the pose head's). The oracle's cameras are
+            the ground truth whatever this says.
     """
 
     prior: str = "tiny"
@@ -98,9 +106,13 @@ class ModelSpec:
     conf_threshold: float | None = None
     scene_unconfirmed_after: int | None = None
     scene_max_gaussians: int | None = None
+    cameras: str = DEFAULT_CAMERAS
 
     def __post_init__(self) -> None:
         check_precision(self.precision)
+        if self.cameras not in CAMERA_SOURCES:
+            raise ValueError(f"cameras must be one of {list(CAMERA_SOURCES)}, got "
+                             f"{self.cameras!r}")
         if self.body_model_name not in BODY_MODEL_NAMES:
             raise ValueError(f"body must be one of {list(BODY_MODEL_NAMES)}, got "
                              f"{self.body_model_name!r}")
@@ -119,6 +131,8 @@ class Gush3rModel:
             bodies and masks; the prior gives tokens) instead of the prior's own.
         config: the reconstructor's settings.
         name: the row label in result tables.
+        cameras: the camera stage's settings (:class:`~gush3r.stream.cameras.CameraConfig`):
+            which source gives the stream's cameras.
     """
 
     prior: Prior
@@ -128,17 +142,23 @@ class Gush3rModel:
     oracle: bool = False
     config: ReconstructorConfig = field(default_factory=ReconstructorConfig)
     name: str = "gush3r"
+    cameras: CameraConfig = field(default_factory=lambda: CameraConfig(DEFAULT_CAMERAS))
 
     @property
     def foundation(self) -> Prior:
         """The prior (the name of earlier versions; kept for one release)."""
         return self.prior
 
-    def prior_for(self, sequence) -> Prior:
-        """The prior that streams ``sequence``: the model's own, or an oracle over the
-        sequence's ground truth (which must have bodies of this body model and depth)."""
+    def prior_for(self, sequence=None) -> Prior:
+        """The prior that streams ``sequence`` (None: a video without ground truth): the
+        model's own behind the camera stage (:attr:`cameras`), or an oracle over the
+        sequence's ground truth (which must have bodies of this body model and depth; its
+        cameras are the ground truth's)."""
         if not self.oracle:
-            return self.prior
+            return CameraStage(self.prior, self.cameras)
+        if sequence is None:
+            raise ValueError(f"{self.name}: the oracle prior streams a dataset sequence, "
+                             f"not a video without ground truth")
         if not sequence.has_bodies and sequence.meta.num_people:
             raise ValueError(f"{sequence.path}: the oracle prior needs body parameters")
         ours = getattr(self.body_model, "name", None)
@@ -291,4 +311,7 @@ def load_model(spec: ModelSpec | None = None, *, body_model: BodyModel | None = 
     if spec.precision != "fp32":
         label += f", {spec.precision}"
     name = f"gush3r {label}" + (" + GT prior" if spec.oracle else "")
-    return Gush3rModel(prior, sd, hd, bm, oracle=spec.oracle, config=config, name=name)
+    if spec.cameras != "prior" and not spec.oracle:
+        name += f", {spec.cameras} cameras"
+    return Gush3rModel(prior, sd, hd, bm, oracle=spec.oracle, config=config, name=name,
+                       cameras=CameraConfig(spec.cameras))

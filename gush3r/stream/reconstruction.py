@@ -74,11 +74,16 @@ class FrameRecord:
     """One frame: its camera (float64, CPU), the people seen in it and, when the stream
     recorded it, the prior's human mask (``human_mask``: the ``(H * W,)`` bools of
     :func:`pack_mask`, bit-packed row-major at the camera's size; None for a result saved
-    before masks were kept). :mod:`gush3r.stream.refine` keeps the scene off those pixels."""
+    before masks were kept). :mod:`gush3r.stream.refine` keeps the scene off those pixels.
+    ``camera_source``: where the camera came from (``"prior"`` or ``"track"``, the camera
+    stage's; ``"prior"`` for results of earlier versions), ``depth_scale`` the factor the
+    stage multiplied the prior's depth by."""
 
     camera: Camera
     humans: list[FrameHuman]
     human_mask: np.ndarray | None = None
+    camera_source: str = "prior"
+    depth_scale: float = 1.0
 
     def mask(self) -> Tensor | None:
         """The human mask ``(H, W)`` bool, or None."""
@@ -215,9 +220,12 @@ class Reconstruction:
 
     # -- building -------------------------------------------------------------------------------
     def add_frame(self, camera: Camera, humans: list[FrameHuman],
-                  human_mask: Tensor | None = None) -> int:
+                  human_mask: Tensor | None = None, camera_info: dict | None = None) -> int:
         """Append a frame; returns its index. ``human_mask``: the prior's ``(H, W)`` mask
-        at the camera's size (bool or a probability; kept bit-packed), or None."""
+        at the camera's size (bool or a probability; kept bit-packed), or None;
+        ``camera_info``: the camera stage's record of the frame
+        (:attr:`PriorFrame.camera_info <gush3r.foundation.prior.PriorFrame.camera_info>`;
+        None: the prior's camera)."""
         cam = Camera(camera.K.detach().double().cpu(), camera.c2w.detach().double().cpu(),
                      camera.width, camera.height)
         hs = [FrameHuman(h.track_id, h.body.to(device="cpu")) for h in humans]
@@ -227,7 +235,9 @@ class Reconstruction:
                 raise ValueError(f"add_frame: the human mask is {tuple(human_mask.shape)}, "
                                  f"the camera {cam.height}x{cam.width}")
             bits = pack_mask(human_mask)
-        self._frames.append(FrameRecord(cam, hs, bits))
+        info = camera_info or {}
+        self._frames.append(FrameRecord(cam, hs, bits, str(info.get("source", "prior")),
+                                        float(info.get("depth_scale", 1.0))))
         return len(self) - 1
 
     def set_track(self, track_id: int, canonical: Gaussians, memory: Tensor | None,
@@ -450,4 +460,6 @@ def _frame_record(z: dict, i: int, t: int, model: str | None) -> FrameRecord:
                             for k in ("rotations", "shape", "expression", "translation")),
                           model=model or "")
         humans.append(FrameHuman(int(z["track"][r]), body))
-    return FrameRecord(cam, humans, bits)
+    source = str(z["camera_source"][i]) if "camera_source" in z else "prior"
+    scale = float(z["depth_scale"][i]) if "depth_scale" in z else 1.0
+    return FrameRecord(cam, humans, bits, source, scale)

@@ -183,7 +183,9 @@ class StreamingReconstructor:
     def from_model(cls, model: Gush3rModel, prior: Prior | None = None, *,
                    config: ReconstructorConfig | None = None, **kw) -> StreamingReconstructor:
         """A fresh reconstructor with an assembled model's decoders, body model and settings
-        (or ``config``), over ``prior`` (default: the model's own prior; an evaluation passes
+        (or ``config``), over ``prior`` (default: the model's own prior behind its camera
+        stage, :meth:`Gush3rModel.prior_for(None) <gush3r.stream.model.Gush3rModel.prior_for>`;
+        an evaluation passes
         :meth:`Gush3rModel.prior_for <gush3r.stream.model.Gush3rModel.prior_for>`'s).
         Keyword arguments go to the constructor (``out=``, ``save_every=``, ...).
 
@@ -191,7 +193,8 @@ class StreamingReconstructor:
             ValueError: a prior-only model (no decoders).
         """
         sd, hd = model.decoders()
-        return cls(model.prior if prior is None else prior, sd, hd, config or model.config,
+        return cls(model.prior_for(None) if prior is None else prior, sd, hd,
+                   config or model.config,
                    body_model=model.body_model, **kw)
 
     @classmethod
@@ -308,7 +311,8 @@ class StreamingReconstructor:
             for k, tid in enumerate(track_ids):
                 rec.set_track(tid, decoded.canonical[k], decoded.memory[k], t)
                 humans.append(FrameHuman(tid, decoded.body.select(k).detach()))
-        rec.add_frame(decoded.camera, humans, _mask_at(prior.human_mask, decoded.camera))
+        rec.add_frame(decoded.camera, humans, _mask_at(prior.human_mask, decoded.camera),
+                      prior.camera_info)
         canon = {h.track_id: rec.canonical(h.track_id) for h in humans}
         c2w = decoded.camera.c2w
         scene_map, merges = rec.scene_map, rec.scene_map.merges
@@ -396,6 +400,13 @@ class StreamingReconstructor:
         if self.out is not None:
             self.save(complete=True)
         return self.reconstruction
+
+    @property
+    def prior_state(self):
+        """The prior's state after the last frame (None before the first): with a camera
+        stage, a :class:`~gush3r.stream.cameras.CameraStageState`, whose ``summary`` is
+        summary.json's ``cameras`` block."""
+        return self._prior_state
 
     # -- queries (the reconstruction's) ---------------------------------------------------------
     def scene_gaussians(self) -> Gaussians:

@@ -761,7 +761,8 @@ class _Refiner:
                 humans = [FrameHuman(h.track_id, replace(
                     h.body, translation=h.body.translation + s["dt"][(t, h.track_id)]
                     .to(h.body.translation)[None])) for h in r.humans]
-                frames[t] = FrameRecord(cam, humans, r.human_mask)
+                frames[t] = FrameRecord(cam, humans, r.human_mask, r.camera_source,
+                                        r.depth_scale)
         return RefinedState(scene, tracks, frames)
 
     @torch.no_grad()

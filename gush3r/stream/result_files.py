@@ -236,12 +236,15 @@ def chunk_arrays(frames: list, start: int) -> dict[str, np.ndarray]:
     cameras ``K (F, 3, 3)``, ``c2w (F, 4, 4)``, ``size (F, 2)`` as ``[W, H]``, one row per
     person and frame: ``frame (N,)``, ``track (N,)`` and the body parameters, and, when a
     frame has one, the prior's human masks: ``has_mask (F,)`` bool and ``human_mask (F, B)``
-    uint8 (bit-packed, row-major; zero rows for frames without)."""
+    uint8 (bit-packed, row-major; zero rows for frames without); where each camera came
+    from, ``camera_source (F,)`` (strings) and ``depth_scale (F,)``."""
     K = np.stack([f.camera.K.numpy() for f in frames])
     c2w = np.stack([f.camera.c2w.numpy() for f in frames])
     size = np.array([[f.camera.width, f.camera.height] for f in frames], dtype=np.int64)
     rows = [(start + i, h) for i, f in enumerate(frames) for h in f.humans]
     out = {"K": K, "c2w": c2w, "size": size,
+           "camera_source": np.array([f.camera_source for f in frames], dtype="<U8"),
+           "depth_scale": np.array([f.depth_scale for f in frames], dtype=np.float64),
            "frame": np.array([t for t, _ in rows], dtype=np.int64),
            "track": np.array([h.track_id for _, h in rows], dtype=np.int64)}
     if rows:
