@@ -38,6 +38,7 @@ VARIANTS = {
     "track": CameraTrackerConfig(),
     "track, no two-view": CameraTrackerConfig(two_view=False),
     "track, no window BA": CameraTrackerConfig(window=1),
+    "track, the first frame's focal": CameraTrackerConfig(fixed_intrinsics=True),
 }
 
 

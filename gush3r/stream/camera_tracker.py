@@ -91,6 +91,10 @@ class CameraTrackerConfig:
         ba: the bundle adjustment's noise model and budget.
         max_scale_step: the depth scale may change by at most this factor from one frame to
             the next (a guard against a bad fit; the median ratio is clamped to it).
+        fixed_intrinsics: track every frame with the first frame's intrinsics (the prior
+            estimates a focal length per frame; False, the default: each frame's own, which
+            measured better on the real clips' total rotation and ATE, worse on their
+            rotation error: scripts/camera_sources.py, docs/results-real.md).
         relocalise: after a frame the tracker cannot follow, the next ones are tracked from
             the last frame it followed (its tracks and map), for at most this many frames
             in a row; then the map starts again from the current frame (0: at once).
@@ -118,6 +122,7 @@ class CameraTrackerConfig:
     window: int = 5
     ba: WindowBAConfig = field(default_factory=WindowBAConfig)
     max_scale_step: float = 1.25
+    fixed_intrinsics: bool = False
     relocalise: int = 3
 
     def __post_init__(self) -> None:
@@ -174,6 +179,8 @@ class CameraTrackerState:
         restarts: how many times the map started again.
         lost: frames in a row the tracker could not follow (``gray`` and the tracks are
             then the last followed frame's).
+        K: ``(3, 3)`` float64, the intrinsics tracked with (``fixed_intrinsics``: the first
+            frame's).
     """
 
     frames: int = 0
@@ -195,6 +202,7 @@ class CameraTrackerState:
     keyframes: int = 0
     restarts: int = 0
     lost: int = 0
+    K: Tensor | None = None
 
 
 @dataclass(frozen=True)
@@ -357,6 +365,8 @@ class CameraTracker:
             raise ValueError(f"CameraTracker.step: image {gray.shape} and depth {depth.shape} "
                              f"must be the same (H, W)")
         valid = self.static_mask(depth, human, conf)
+        if self.config.fixed_intrinsics and state.K is not None:
+            K = _np(state.K)
         if state.frames == 0 or state.gray is None:
             return self._start(state, gray, depth, valid, K, prior_c2w, prior_c2w,
                                model="first", source="track", reason=None, scale=1.0)
@@ -386,7 +396,8 @@ class CameraTracker:
             point_depth=_t(d), kf_c2w=_t(c2w[None]), kf_ids=_t(np.zeros(1, dtype=np.int64)),
             kf_obs=[_t(np.concatenate([np.arange(n)[:, None], uv], 1).astype(np.float64))],
             kf_tracks=n, kf_frame=state.frames, keyframes=state.keyframes + 1,
-            restarts=state.restarts + (1 if state.frames else 0))
+            restarts=state.restarts + (1 if state.frames else 0),
+            K=state.K if state.K is not None else _t(K))
         est = CameraEstimate(c2w, float(scale), source, model, n, 0, True, reason)
         return est, st
 
