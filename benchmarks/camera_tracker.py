@@ -27,7 +27,7 @@ from gush3r.data.sequence import Sequence
 from gush3r.data.synth.generator import generate_sequences
 from gush3r.foundation import Human3R, StreamConfig
 from gush3r.stream.camera_tracker import CameraTracker
-from gush3r.stream.cameras import _gray
+from gush3r.stream.cameras import network_gray
 
 
 def _size(s: str) -> tuple[int, int]:
@@ -49,7 +49,7 @@ def run(size: tuple[int, int], frames: int, seed: int, folder: str) -> dict:
             t0 = time.perf_counter()
             pf, state = prior.step(prep, state)
             prior_ms.append(1000 * (time.perf_counter() - t0))
-            outs.append((_gray(pf.image), pf.pts_self[0, ..., 2].double().numpy(),
+            outs.append((network_gray(pf.image), pf.pts_self[0, ..., 2].double().numpy(),
                          pf.K[0].double().numpy(), pf.c2w[0].double().numpy(),
                          pf.human_mask[0].float().numpy(), pf.conf_self[0].float().numpy()))
     tr = CameraTracker()

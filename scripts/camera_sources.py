@@ -31,7 +31,7 @@ from gush3r.eval.colmap import ColmapConfig, cached_reference
 from gush3r.eval.real import load_clip_frames
 from gush3r.eval.real_metrics import camera_metrics
 from gush3r.stream.camera_tracker import CameraTracker, CameraTrackerConfig
-from gush3r.stream.cameras import _gray
+from gush3r.stream.cameras import network_gray
 from gush3r.stream.model import ModelSpec, load_model
 
 VARIANTS = {
@@ -49,7 +49,7 @@ def prior_outputs(prior, inputs) -> list[dict]:
     with torch.no_grad():
         for inp in inputs:
             pf, state = prior.step(inp, state)
-            out.append({"gray": _gray(pf.image),
+            out.append({"gray": network_gray(pf.image),
                         "depth": pf.pts_self[0, ..., 2].double().numpy(),
                         "human": pf.human_mask[0].float().numpy(),
                         "conf": pf.conf_self[0].float().numpy(),

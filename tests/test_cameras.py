@@ -12,7 +12,13 @@ import torch
 
 from gush3r.io.image import load_image
 from gush3r.io.state import load_state, save_state
-from gush3r.stream.cameras import CameraConfig, CameraStage, CameraStageState, with_camera
+from gush3r.stream.cameras import (
+    CameraConfig,
+    CameraStage,
+    CameraStageState,
+    network_gray,
+    with_camera,
+)
 from gush3r.stream.model import ModelSpec, load_model
 from gush3r.stream.window_ba import rodrigues
 
@@ -112,6 +118,16 @@ def test_track_source_anchors_the_first_camera_and_resumes(model, frames, tmp_pa
     for i in range(3, len(frames)):
         pf, st2 = stage.step(frames[i], st2)
         torch.testing.assert_close(pf.c2w, out[i].c2w, atol=1e-9, rtol=0)
+
+
+def test_network_gray_is_the_rounded_luma():
+    rng = np.random.default_rng(20)
+    img = torch.from_numpy(rng.uniform(-0.1, 1.1, (1, 3, 7, 9))).float()
+    ref = np.clip(img[0].double().numpy(), 0, 1)
+    ref = np.floor((0.299 * ref[0] + 0.587 * ref[1] + 0.114 * ref[2]) * 255 + 0.5)
+    out = network_gray(img)
+    assert out.dtype == np.uint8 and out.shape == (7, 9)
+    assert np.abs(out.astype(int) - ref).max() <= 1  # float32 rounding at the half
 
 
 def test_camera_config_refuses_an_unknown_source():

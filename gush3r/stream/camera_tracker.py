@@ -283,6 +283,18 @@ def _project(K: np.ndarray, c2w: np.ndarray, X: np.ndarray) -> tuple[np.ndarray,
     return uv, z
 
 
+def _seen_by_last_keyframe(state: CameraTrackerState, pid: np.ndarray
+                           ) -> tuple[np.ndarray, np.ndarray]:
+    """Which of the tracks ``pid (N,)`` the last keyframe observed: their indices into
+    ``pid`` (in its order) and where the keyframe saw them, ``(n, 2)``."""
+    obs = _np(state.kf_obs[-1])
+    kf_pt = obs[:, 0].astype(np.int64)  # one row per point
+    idx = np.flatnonzero(np.isin(pid, kf_pt))
+    order = np.argsort(kf_pt)
+    rows = order[np.searchsorted(kf_pt, pid[idx], sorter=order)]
+    return idx, obs[rows, 1:3]
+
+
 def _sample(img: np.ndarray, uv: np.ndarray) -> np.ndarray:
     """Nearest-pixel values of ``img (H, W)`` at ``uv (N, 2)`` (clamped to the image)."""
     H, W = img.shape
@@ -516,15 +528,10 @@ class CameraTracker:
         explains the correspondences as well as an essential matrix; else None."""
         cv2 = _cv2()
         c = self.config
-        obs = _np(state.kf_obs[-1])
-        kf_pt = obs[:, 0].astype(np.int64)
-        where = {int(p): i for i, p in enumerate(kf_pt)}
-        rows = [(i, where[int(p)]) for i, p in enumerate(pid) if int(p) in where]
-        if len(rows) < c.min_inliers:
+        b, p_kf = _seen_by_last_keyframe(state, pid)
+        if len(b) < c.min_inliers:
             return None
-        a = np.array([r[1] for r in rows])
-        b = np.array([r[0] for r in rows])
-        p_kf, p_cur = obs[a, 1:3], uv[b]
+        p_cur = uv[b]
         Hm, h_in = cv2.findHomography(p_kf, p_cur, cv2.RANSAC, c.ransac_px)
         try:
             _, e_in = cv2.findEssentialMat(p_kf, p_cur, K, cv2.RANSAC, 0.999, c.ransac_px)
@@ -605,14 +612,10 @@ class CameraTracker:
             return True
         if len(uv) < c.keyframe_tracks * max(state.kf_tracks, 1):
             return True
-        obs = _np(state.kf_obs[-1])
-        where = {int(p): i for i, p in enumerate(obs[:, 0].astype(np.int64))}
-        idx = [(i, where[int(p)]) for i, p in enumerate(pid) if int(p) in where]
-        if not idx:
+        a, kf_uv = _seen_by_last_keyframe(state, pid)
+        if not len(a):
             return True
-        a = np.array([i for i, _ in idx])
-        b = np.array([j for _, j in idx])
-        moved = np.median(np.linalg.norm(uv[a] - obs[b, 1:3], axis=1))
+        moved = np.median(np.linalg.norm(uv[a] - kf_uv, axis=1))
         return bool(moved > c.keyframe_parallax)
 
     def _keyframe(self, st: CameraTrackerState, gray, depth, valid, K, pose, uv, pid,

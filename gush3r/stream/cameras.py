@@ -37,7 +37,7 @@ from gush3r.stream.camera_tracker import (
 )
 
 __all__ = ["CAMERA_SOURCES", "CameraConfig", "CameraStage", "CameraStageState",
-           "camera_config_from_dict", "with_camera"]
+           "camera_config_from_dict", "network_gray", "with_camera"]
 
 #: where a frame's camera comes from
 CAMERA_SOURCES = ("prior", "track")
@@ -97,7 +97,7 @@ class CameraStageState:
                 "tracker_ms_per_frame": round(1000 * self.seconds / n, 2)}
 
 
-def _gray(image: Tensor) -> np.ndarray:
+def network_gray(image: Tensor) -> np.ndarray:
     """``(1, 3, H, W)`` in [0, 1] -> ``(H, W)`` uint8 luma."""
     rgb = image[0].detach().float().clamp(0, 1).cpu()
     y = 0.299 * rgb[0] + 0.587 * rgb[1] + 0.114 * rgb[2]
@@ -192,7 +192,7 @@ class CameraStage:
         conf = prior_frame.conf_self[0].detach().float().cpu().numpy()
         K = prior_frame.K[0].detach().double().cpu().numpy()
         prior_c2w = prior_frame.c2w[0].detach().double().cpu().numpy()
-        return self.tracker.step(state, _gray(prior_frame.image), depth, K, prior_c2w,
+        return self.tracker.step(state, network_gray(prior_frame.image), depth, K, prior_c2w,
                                  human=human, conf=conf)
 
 

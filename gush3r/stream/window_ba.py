@@ -218,29 +218,6 @@ def _jacobian(x: np.ndarray, problem: WindowProblem, n_free: int, cfg: WindowBAC
     return coo_matrix((v, (r, c)), shape=(2 * O + P, 6 * n_free + P)).tocsr()
 
 
-def _sparsity(problem: WindowProblem, n_free: int) -> coo_matrix:
-    """Which parameters each residual depends on (a 0/1 matrix)."""
-    P, O = len(problem.host), len(problem.obs_point)
-    col = -np.ones(len(problem.poses), dtype=np.int64)
-    col[np.flatnonzero(problem.free)] = np.arange(n_free)
-    rows, cols = [], []
-    obs_rows = np.stack([2 * np.arange(O), 2 * np.arange(O) + 1], axis=1)  # (O, 2)
-    for frames in (problem.obs_frame, problem.host[problem.obs_point]):
-        c = col[frames]
-        ok = c >= 0
-        r = np.repeat(obs_rows[ok], 6, axis=1)  # (n, 12): each row 6 times
-        cc = np.tile(6 * c[ok, None] + np.arange(6), (1, 2))
-        rows.append(r.reshape(-1))
-        cols.append(cc.reshape(-1))
-    rows.append(obs_rows.reshape(-1))
-    cols.append(np.repeat(6 * n_free + problem.obs_point, 2))
-    rows.append(2 * O + np.arange(P))
-    cols.append(6 * n_free + np.arange(P))
-    r, c = np.concatenate(rows), np.concatenate(cols)
-    return coo_matrix((np.ones(len(r), dtype=np.int8), (r, c)),
-                      shape=(2 * O + P, 6 * n_free + P)).tocsr()
-
-
 def solve_window(problem: WindowProblem, cfg: WindowBAConfig | None = None
                  ) -> tuple[np.ndarray, np.ndarray, dict]:
     """Adjust the free poses and every point's depth.
