@@ -311,7 +311,7 @@ def load_model(spec: ModelSpec | None = None, *, body_model: BodyModel | None = 
     if spec.precision != "fp32":
         label += f", {spec.precision}"
     name = f"gush3r {label}" + (" + GT prior" if spec.oracle else "")
-    if spec.cameras != "prior" and not spec.oracle:
+    if spec.cameras != DEFAULT_CAMERAS and not spec.oracle:
         name += f", {spec.cameras} cameras"
     return Gush3rModel(prior, sd, hd, bm, oracle=spec.oracle, config=config, name=name,
                        cameras=CameraConfig(spec.cameras))
