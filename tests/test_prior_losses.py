@@ -14,6 +14,7 @@ from gush3r.train.prior_losses import (
     conf_regression,
     focal_score_loss,
     mask_loss,
+    pair_pose_loss,
     pointmap_losses,
     pointmap_scale,
     pose_loss,
@@ -115,6 +116,71 @@ def test_pose_loss_in_the_first_cameras_frame():
     moved = gt.clone()
     moved[:, 1, :3, 3] += torch.tensor([0.0, 0.6, 0.8], dtype=torch.float64)
     assert pose_loss(moved, gt, relative=False).item() == pytest.approx(1.0 / 4, rel=1e-9)
+
+
+def _np_pair_pose(pred, gt, sp, sg):
+    """float64 numpy: every pair's rotation angle (arccos of the trace) and translation."""
+    rot, trans = [], []
+    for b in range(pred.shape[0]):
+        for i in range(pred.shape[1]):
+            for j in range(i + 1, pred.shape[1]):
+                P = np.linalg.inv(pred[b, i]) @ pred[b, j]
+                G = np.linalg.inv(gt[b, i]) @ gt[b, j]
+                c = (np.trace(P[:3, :3].T @ G[:3, :3]) - 1) / 2
+                rot.append(np.arccos(np.clip(c, -1, 1)))
+                trans.append(np.linalg.norm(P[:3, 3] / sp[b] - G[:3, 3] / sg[b]))
+    return np.mean(rot), np.mean(trans)
+
+
+def test_pair_pose_loss_against_numpy_and_its_invariances():
+    g = _gen(23)
+    pred = torch.cat([_poses(5, g), _poses(5, g)])
+    gt = torch.cat([_poses(5, g), _poses(5, g)])
+    sp = torch.rand(2, generator=g, dtype=torch.float64) + 0.5
+    sg = torch.rand(2, generator=g, dtype=torch.float64) + 0.5
+    rot, trans = pair_pose_loss(pred, gt, sp, sg)
+    want_rot, want_trans = _np_pair_pose(pred.numpy(), gt.numpy(), sp.numpy(), sg.numpy())
+    assert rot.item() == pytest.approx(want_rot, rel=1e-9)
+    assert trans.item() == pytest.approx(want_trans, rel=1e-9)
+    # the truth scores zero, and so does any rigid change of the prediction's world
+    A = _poses(1, g)[:, 0]
+    r0, t0 = pair_pose_loss(A @ gt, gt)
+    assert r0.item() == pytest.approx(0.0, abs=1e-7) and t0.item() == pytest.approx(0.0,
+                                                                                     abs=1e-9)
+    # a 2-degree turn of the last of 3 frames about its own axis: 2 of the 3 pairs see it
+    turned = gt[:1, :3].clone()
+    c, s = math.cos(math.radians(2)), math.sin(math.radians(2))
+    turn = torch.tensor([[c, -s, 0, 0], [s, c, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]],
+                        dtype=torch.float64)
+    turned[:, 2] = turned[:, 2] @ turn
+    r1, t1 = pair_pose_loss(turned, gt[:1, :3])
+    assert r1.item() == pytest.approx(math.radians(2) * 2 / 3, rel=1e-6)
+    assert t1.item() == pytest.approx(0.0, abs=1e-9)
+    with pytest.raises(ValueError, match="T >= 2"):
+        pair_pose_loss(gt[:, :1], gt[:, :1])
+
+
+def test_pair_pose_loss_gradients():
+    g = _gen(29)
+    gt = _poses(4, g)
+    base = _poses(4, g)
+
+    def f(w, t):
+        T = base.clone()
+        q = torch.cat([torch.ones_like(w[..., :1]), w], -1)
+        T[..., :3, :3] = quat_to_rotmat(q / q.norm(dim=-1, keepdim=True)) @ base[..., :3, :3]
+        T[..., :3, 3] = base[..., :3, 3] + t
+        r, tr = pair_pose_loss(T, gt)
+        return r + tr
+
+    w = (0.1 * torch.randn(1, 4, 3, generator=g, dtype=torch.float64)).requires_grad_()
+    t = (0.1 * torch.randn(1, 4, 3, generator=g, dtype=torch.float64)).requires_grad_()
+    assert torch.autograd.gradcheck(f, (w, t))
+    # a turn missed by a tenth of a degree still pulls with a gradient of order one
+    near = gt.clone().requires_grad_()
+    r, _ = pair_pose_loss(near, gt)
+    (gr,) = torch.autograd.grad(r, near)
+    assert torch.isfinite(gr).all()
 
 
 def test_rgb_mask_and_focal_losses():

@@ -14,6 +14,8 @@ Facts from the official code (CUT3R ``src/dust3r/losses.py``: ``ConfLoss``, ``Re
   un-normalised metric term too (:func:`pointmap_losses`), since our synthetic data is metric.
 - **Camera pose** (:func:`pose_loss`): camera-to-world poses relative to the first frame,
   ``|t_hat / s_pr - t / s_gt|_2 + |q_hat - q|_2`` with unit quaternions of non-negative ``w``.
+- **Pairwise motion** (:func:`pair_pose_loss`, gush3r's, off unless weighted): the geodesic
+  angle and the scaled translation distance of every frame pair's relative motion.
 - **RGB** (:func:`rgb_loss`): mean squared error of the colour head.
 - **Depth edges** (:func:`depth_gradient_loss`, gush3r's, off unless weighted): L1 on the
   horizontal and vertical differences of log depth between neighbouring valid pixels, at
@@ -49,6 +51,7 @@ __all__ = [
     "mask_loss",
     "pointmap_losses",
     "pointmap_scale",
+    "pair_pose_loss",
     "pose_loss",
     "relative_poses",
     "rgb_loss",
@@ -163,6 +166,44 @@ def pose_loss(pred_c2w: Tensor, gt_c2w: Tensor, scale_pred: Tensor | None = None
     if scale_gt is not None:
         tg = tg / scale_gt.view(-1, 1, 1)
     return (tp - tg).norm(dim=-1).mean() + (qp - qg).norm(dim=-1).mean()
+
+
+def pair_pose_loss(pred_c2w: Tensor, gt_c2w: Tensor, scale_pred: Tensor | None = None,
+                   scale_gt: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    """The relative motion of every pair of a clip's frames (gush3r's, for [cameras]).
+
+    For each pair ``i < j`` the motion ``P_ij = c2w_i^-1 c2w_j`` of the prediction against the
+    truth's: the geodesic angle between their rotations (radians; an L1 on the angle, so a
+    small turn missed still has a gradient of one, where the quaternion distance of
+    :func:`pose_loss` measures ``~theta / 2`` from the first frame only) and the distance of
+    their translations, each divided by its sample's scale (default 1).
+
+    Args:
+        pred_c2w, gt_c2w: ``(B, T, 4, 4)``, ``T >= 2``.
+        scale_pred, scale_gt: ``(B,)``.
+
+    Returns:
+        ``(rotation, translation)``: means over the ``B T (T - 1) / 2`` pairs.
+    """
+    _check(pred_c2w, (4, 4), "pred_c2w")
+    if pred_c2w.shape != gt_c2w.shape or pred_c2w.ndim != 4 or pred_c2w.shape[1] < 2:
+        raise ValueError(f"pair_pose_loss: pred_c2w {tuple(pred_c2w.shape)} and gt_c2w "
+                         f"{tuple(gt_c2w.shape)} must both be (B, T >= 2, 4, 4)")
+    T = pred_c2w.shape[1]
+    i, j = torch.triu_indices(T, T, 1, device=pred_c2w.device)
+
+    def pairs(c2w: Tensor, scale: Tensor | None) -> tuple[Tensor, Tensor]:
+        R, t = c2w[..., :3, :3], c2w[..., :3, 3]
+        if scale is not None:
+            t = t / scale.view(-1, 1, 1)
+        Ri = R[:, i]
+        rel_R = Ri.transpose(-1, -2) @ R[:, j]
+        rel_t = (Ri.transpose(-1, -2) @ (t[:, j] - t[:, i]).unsqueeze(-1)).squeeze(-1)
+        return rel_R, rel_t
+
+    Rp, tp = pairs(pred_c2w, scale_pred)
+    Rg, tg = pairs(gt_c2w.to(pred_c2w.dtype), scale_gt)
+    return _geodesic(Rp, Rg).mean(), (tp - tg).norm(dim=-1).mean()
 
 
 def depth_gradient_loss(pred: Tensor, gt: Tensor, valid: Tensor, scales: int = 3,

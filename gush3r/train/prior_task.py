@@ -11,11 +11,11 @@ visible person gets a body and the outputs line up with the targets; the score m
 trained by the focal loss, the sub-cell offset by L1.
 
 The loss is ``w_pointmap (self + world) + w_metric (self_metric + world_metric) + w_pose pose
-+ w_rgb rgb + w_edges edges + w_score score + w_offset offset + w_mask mask + sum_k w_body_k
++ w_pair_rot pair_rot + w_pair_trans pair_trans + w_rgb rgb + w_edges edges + w_score score + w_offset offset + w_mask mask + sum_k w_body_k
 body_k`` with the
 terms of :mod:`~gush3r.train.prior_losses` (confidence-weighted pointmap regression normalised
 by the ground truth's scale and in metres, camera pose in the first camera's frame, colour
-MSE, CenterNet focal detection, mask BCE, and through :class:`~gush3r.body.AnnyBody` the body
+MSE, every frame pair's relative motion (off unless weighted), CenterNet focal detection, mask BCE, and through :class:`~gush3r.body.AnnyBody` the body
 terms: geodesic rotations, phenotype, root and head translation, joints and vertices, 2D).
 """
 
@@ -38,6 +38,7 @@ from gush3r.train.prior_losses import (
     focal_score_loss,
     mask_loss,
     pointmap_losses,
+    pair_pose_loss,
     pose_loss,
     rgb_loss,
 )
@@ -73,6 +74,9 @@ class PriorTaskConfig:
     w_pointmap: float = 1.0
     w_metric: float = 0.5
     w_pose: float = 1.0
+    # every pair's relative rotation (radians) and translation; off in the shipped recipe
+    w_pair_rot: float = 0.0
+    w_pair_trans: float = 0.0
     w_rgb: float = 1.0
     w_edges: float = 0.0
     # detection weighs as much as the four camera-frame position terms together, which
@@ -191,6 +195,9 @@ class PriorTask(nn.Module):
             "rgb": rgb_loss(stack(runs, "rgb"), stack(batch, "img").permute(0, 1, 3, 4, 2)),
             "mask": mask_loss(stack(runs, "mask"), stack(batch, "mask")),
         }
+        if (c.w_pair_rot or c.w_pair_trans) and T >= 2:
+            terms["pair_rot"], terms["pair_trans"] = pair_pose_loss(
+                stack(runs, "c2w"), stack(batch, "c2w"), pm["scale_gt"], pm["scale_gt"])
         if c.w_edges:  # off by default: no pass over the depth maps when unweighted
             terms["edges"] = depth_gradient_loss(stack(runs, "pts_self")[..., 2],
                                                  stack(batch, "pts_self")[..., 2],
@@ -212,6 +219,8 @@ class PriorTask(nn.Module):
                 + c.w_metric * (terms["self_metric"] + terms["world_metric"])
                 + c.w_pose * terms["pose"] + c.w_rgb * terms["rgb"]
                 + c.w_score * terms["score"] + c.w_mask * terms["mask"])
+        if "pair_rot" in terms:
+            loss = loss + c.w_pair_rot * terms["pair_rot"] + c.w_pair_trans * terms["pair_trans"]
         if c.w_edges:
             loss = loss + c.w_edges * terms["edges"]
         if people:
