@@ -19,6 +19,8 @@ from gush3r.stream.refine import (
     RefineConfig,
     TensorFrames,
     _move,
+    _Refiner,
+    next_step_fits,
     photometric_loss,
     refine,
     refined_label,
@@ -166,6 +168,73 @@ def test_the_scene_is_not_trained_on_the_human_pixels():
     assert rec.refined is None  # run_refinement leaves the reconstruction as it was
 
 
+def test_refinement_at_a_working_size_shrinks_frames_masks_and_cameras_alike():
+    # the geometry of the test above at twice the size, refined at its size: the same rules
+    K = torch.tensor([[80.0, 0, 64], [0, 80.0, 32], [0, 0, 1]])
+    cam = Camera(K, torch.eye(4), 128, 64)
+    left = _scene(200, seed=8, x_range=(-0.7, -0.45))
+    right = _scene(200, seed=9, x_range=(0.25, 0.7))
+    g = Gaussians.cat([left, right])
+    mask = torch.zeros(64, 128, dtype=torch.bool)
+    mask[:, :80] = True
+    rec = _rec(g, [cam], [mask])
+    big = torch.rand(64, 128, 3, generator=torch.Generator().manual_seed(1))
+    cfg = RefineConfig(seconds=60, max_steps=15, densify_every=0, working_size=64)
+    rep, st = run_refinement(rec, TensorFrames({0: big}), cfg, progress=False)
+    assert rep.size == [64, 32] and rep.steps == 15
+    torch.testing.assert_close(st.scene.sh[:200], rec.scene_gaussians().sh[:200])
+    assert (st.scene.sh[200:] - rec.scene_gaussians().sh[200:]).abs().max() > 1e-3
+    # what a step sees: the frame averaged 2x2, the mask by area, the camera halved
+    yy, xx = torch.meshgrid(torch.arange(64.0), torch.arange(128.0), indexing="ij")
+    smooth = torch.stack([xx / 128, yy / 64, 0.5 + 0.3 * torch.sin(xx / 9 + yy / 7)], -1)
+    r = _Refiner(rec, TensorFrames({0: smooth}), cfg)
+    want = smooth.reshape(32, 2, 64, 2, 3).mean((1, 3))
+    torch.testing.assert_close(r.image(0)[1:-1, 1:-1], want[1:-1, 1:-1], atol=5e-3, rtol=0)
+    m, _ = r.masks(0)
+    assert m.shape == (32, 64) and bool(m[:, :40].all()) and not bool(m[:, 40:].any())
+    torch.testing.assert_close(r.camera(0).K, cam.scaled(0.5).K)
+    # at its own size (None) or a larger working size nothing shrinks
+    for ws in (None, 512):
+        assert _Refiner(rec, TensorFrames({0: big}),
+                        RefineConfig(working_size=ws)).camera(0).width == 128
+    with pytest.raises(ValueError, match="working_size"):
+        RefineConfig(working_size=8)
+
+
+def test_a_step_that_would_overrun_the_budget_is_not_started(monkeypatch):
+    assert next_step_fits(0.0, 2.0, [], 1.5) and not next_step_fits(0.6, 2.0, [], 1.5)
+    # the median of the last five steps: one slow step does not stop it, three do
+    assert next_step_fits(7.0, 10.0, [1, 1, 1, 1, 9], 0.1)
+    assert not next_step_fits(7.0, 10.0, [1, 1, 9, 9, 9], 0.1)
+    # a fake clock: each step takes 1.5 s, the set-up 1 s, the probes nothing
+    now = [0.0]
+    real_init, real_step = _Refiner.__init__, _Refiner.step
+
+    def init(self, *a, **k):
+        real_init(self, *a, **k)
+        now[0] += 1.0
+
+    def step(self, t):
+        now[0] += 1.5
+        return real_step(self, t)
+
+    monkeypatch.setattr(_Refiner, "__init__", init)
+    monkeypatch.setattr(_Refiner, "step", step)
+    true = _scene(100, seed=14)
+    cams = [_camera()]
+    rep, _ = run_refinement(_rec(true, cams), _targets(true, cams),
+                            RefineConfig(seconds=10, densify_every=0), progress=False,
+                            clock=lambda: now[0])
+    # set-up 1 s + 6 steps = 10 s; the first step's guess (three probe renders) was 0 s
+    assert rep.steps == 6 and rep.seconds == pytest.approx(10.0) and rep.stopped == "time"
+    now[0] = 0.0
+    rep, _ = run_refinement(_rec(true, cams), _targets(true, cams),
+                            RefineConfig(seconds=2, densify_every=0), progress=False,
+                            clock=lambda: now[0])
+    assert rep.steps == 0 or rep.seconds <= 2.5  # the first step is guessed, then measured
+    assert rep.steps <= 1
+
+
 def test_density_control_prunes_and_never_passes_the_cap():
     true = _scene(300, seed=10)
     g = true.replace(opacities=true.opacities.clone())
@@ -285,8 +354,13 @@ def test_gush3r_refine_writes_a_new_folder_and_in_place(demo_dir, tmp_path, caps
     shutil.copytree(demo_dir / "reconstruction", src)
     before = read_json(src / "summary.json")
     new = tmp_path / "refined"
-    assert main(["refine", str(src), "--seconds", "2", "--out", str(new), "--no-progress"]) == 0
-    assert "gush3r refine:" in capsys.readouterr().out
+    assert main(["refine", str(src), "--seconds", "3", "--out", str(new), "--no-progress"]) == 0
+    said = capsys.readouterr().out
+    assert "gush3r refine:" in said
+    # the plan came first: the budget, the working size, what the videos will cost
+    plan = said.split("\n")[0]
+    assert plan.startswith("refine: 3 s of optimisation on 6 frames at 256x192; then the "
+                           "videos: about") and "--no-videos skips them" in plan
     s = read_json(new / "summary.json")
     assert s["refine"]["steps"] > 0 and s["complete"] and s["frames"] == before["frames"]
     assert (new / "render_input.mp4").is_file() and (new / "scene_refined.safetensors").is_file()
@@ -298,7 +372,7 @@ def test_gush3r_refine_writes_a_new_folder_and_in_place(demo_dir, tmp_path, caps
     assert ReconstructionViewer(new, ViewerConfig(port=0)).refined_text().startswith(
         "refined: yes")
     # in place: the same folder, refined, its outputs written again
-    assert main(["refine", str(src), "--seconds", "1", "--no-progress"]) == 0
+    assert main(["refine", str(src), "--seconds", "3", "--no-progress"]) == 0
     assert read_json(src / "manifest.json")["refined"]["steps"] > 0
     assert read_json(src / "summary.json")["refine"]["steps"] > 0
     assert main(["refine", str(tmp_path / "nothing"), "--no-progress"]) == 2
@@ -342,7 +416,7 @@ def test_reconstruct_with_refine_writes_a_refined_result(demo_frames, tmp_path):
                  "--no-videos", "--no-progress"]) == 0
     s = read_json(out / "summary.json")
     assert s["settings"]["refine"] == 2 and s["refine"]["steps"] > 0
-    assert s["refine"]["seconds"] == pytest.approx(2, abs=1.0)
+    assert s["refine"]["seconds"] <= s["refine"]["wall_seconds"]  # (the budget: a fake clock)
     rec = Reconstruction.load(out)
     assert rec.refined["steps"] == s["refine"]["steps"]
     assert rec.frame(0).human_mask is not None  # the prior's masks are in the chunks
@@ -351,6 +425,35 @@ def test_reconstruct_with_refine_writes_a_refined_result(demo_frames, tmp_path):
 
     with pytest.raises(ValueError, match="--refine"):
         ReconstructConfig(refine=-1)
+
+
+def test_gush3r_refine_at_a_working_size_without_videos(demo_dir, tmp_path, capsys):
+    import shutil
+
+    from gush3r.cli import main
+    from gush3r.io.jsonfile import read_json
+
+    src = tmp_path / "rec"
+    shutil.copytree(demo_dir / "reconstruction", src)
+    new = tmp_path / "small"
+    assert main(["refine", str(src), "--seconds", "3", "--out", str(new), "--working-size",
+                 "128", "--no-videos", "--no-progress"]) == 0
+    plan = capsys.readouterr().out.split("\n")[0]
+    assert plan == ("refine: 3 s of optimisation on 6 frames at 128x96; then the outputs (no "
+                    "videos: a few seconds)")
+    s = read_json(new / "summary.json")
+    assert s["refine"]["size"] == [128, 96] and s["refine"]["videos_estimate_s"] == 0.0
+    assert s["settings"]["videos"] is False and s["network_size"] == [256, 192]
+    assert not (new / "render_input.mp4").exists() and not (new / "orbit.mp4").exists()
+    # the refined scene renders at the network size as before (the same 3D Gaussians)
+    from gush3r.stream import Reconstruction
+
+    rec = Reconstruction.load(new)
+    assert rec.render(rec.camera(0), 0).rgb.shape == (192, 256, 3)
+    with pytest.raises(ValueError, match="working_size must be >= 16"):
+        from gush3r.app.refine import refine_result
+
+        refine_result(src, seconds=1, working_size=8, progress=False)
 
 
 def test_gush3r_refine_refuses_an_input_that_changed(demo_dir, tmp_path):

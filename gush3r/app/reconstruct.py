@@ -264,14 +264,16 @@ def _refine_stream(stream, out: Path, frames: FrameSource, settings: Reconstruct
                    progress: bool, log) -> dict:
     """``--refine``: refine the finished stream's reconstruction on its frames (read again
     from the source) and save it in place; returns summary.json's ``refine`` block."""
-    from gush3r.app.refine import refine_config, refine_on_source
+    from gush3r.app.refine import outputs_plan, refine_config, refine_on_source
 
     rec = stream.reconstruction
     cfg = refine_config(settings, settings.refine, cameras=settings.refine_cameras)
+    estimate, plan = outputs_plan(stream, frames, settings, cfg)
+    log(plan)
     report = refine_on_source(stream, frames, cfg, progress=progress)
     if report.stopped == "interrupted":
         log(f"refine interrupted after {report.steps} steps: keeping the state so far")
     rec.save(out)
     log(f"refined: {report.steps} steps in {report.seconds:.1f} s, PSNR on the frames "
         f"{report.psnr_before:.2f} -> {report.psnr_after:.2f} dB")
-    return report.to_json(curve_rows=200)
+    return report.to_json(curve_rows=200) | {"videos_estimate_s": estimate}

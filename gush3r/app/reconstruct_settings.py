@@ -57,6 +57,9 @@ class ReconstructConfig:
         refine: seconds of test-time refinement on the frames once the stream is done
             (:mod:`gush3r.stream.refine`; 0: none, the feed-forward result).
         refine_cameras: the refinement also corrects the cameras and people's translations.
+        refine_size: the long side (pixels) of the frames the refinement renders and
+            compares (larger network images are shrunk to it; 0: their own size); the
+            outputs are still rendered at ``video_size``.
         cameras: where the stream's cameras come from: ``"track"`` (the camera tracker on
             the prior's depth, :mod:`gush3r.stream.camera_tracker`) or ``"prior"`` (the
             prior's pose head); the default is the one that measures better
@@ -82,6 +85,7 @@ class ReconstructConfig:
     max_scene_gaussians: int = 3_000_000
     refine: float = 0.0
     refine_cameras: bool = False
+    refine_size: int = 512
     cameras: str = "track"
 
     def __post_init__(self) -> None:
@@ -114,6 +118,10 @@ class ReconstructConfig:
         if isinstance(self.refine, bool) or not isinstance(self.refine, (int, float)) \
                 or not self.refine >= 0:
             raise ValueError(f"--refine must be a number of seconds >= 0, got {self.refine!r}")
+        if isinstance(self.refine_size, bool) or not isinstance(self.refine_size, int) \
+                or not (self.refine_size == 0 or self.refine_size >= 16):
+            raise ValueError(f"--refine-size must be 0 (the frames' own size) or an integer "
+                             f">= 16 (the long side in pixels), got {self.refine_size!r}")
         from gush3r.stream.cameras import CAMERA_SOURCES
 
         if self.cameras not in CAMERA_SOURCES:

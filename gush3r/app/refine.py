@@ -17,6 +17,7 @@ its save's atomic rules leave it.
 
 from __future__ import annotations
 
+import dataclasses
 import shutil
 import tempfile
 import time
@@ -24,19 +25,53 @@ import warnings
 from pathlib import Path
 from types import SimpleNamespace
 
-__all__ = ["refine_config", "refine_on_source", "refine_result"]
+__all__ = ["outputs_plan", "refine_config", "refine_on_source", "refine_result"]
 
 
 def refine_config(settings, seconds: float, *, cameras: bool, max_frames: int | None = None,
-                  max_gaussians: int | None = None):
+                  max_gaussians: int | None = None, working_size: int | None = None):
     """The refinement's settings for a ``gush3r reconstruct`` run's ``settings``: the cap is
     ``max_gaussians``, else the run's ``--max-scene-gaussians`` (0, no cap there: the
-    refinement's default)."""
+    refinement's default); the working size ``working_size``, else the run's
+    ``--refine-size`` (0: the frames' own size)."""
     from gush3r.stream.refine import RefineConfig
 
+    size = settings.refine_size if working_size is None else working_size
     return RefineConfig(seconds=float(seconds), cameras=cameras, frames=max_frames,
                         max_gaussians=max_gaussians or settings.max_scene_gaussians
-                        or RefineConfig.max_gaussians)
+                        or RefineConfig.max_gaussians, working_size=size or None)
+
+
+def outputs_plan(stream, frames, settings, cfg) -> tuple[float, str]:
+    """What the refinement of ``stream.reconstruction`` and the outputs after it will cost:
+    the predicted seconds of the videos (:func:`~gush3r.app.videos.video_seconds`, one render
+    timed now) and a line saying it, before anything starts, with the options that cut it."""
+    from gush3r.app.reconstruct_outputs import _network_crop
+    from gush3r.app.videos import video_seconds, video_size
+
+    rec = stream.reconstruction
+    T = len(rec)
+    cam = rec.camera(0)
+    long = max(cam.width, cam.height)
+    s = 1.0 if cfg.working_size is None or long <= cfg.working_size else cfg.working_size / long
+    work = f"{round(cam.width * s)}x{round(cam.height * s)}"
+    head = (f"refine: {cfg.seconds:g} s of optimisation on {cfg.frames or T} frames at "
+            f"{work}")
+    if not settings.videos:
+        return 0.0, f"{head}; then the outputs (no videos: a few seconds)"
+    crop = _network_crop(stream, frames)
+    size = None if crop is None else video_size(*crop["source_size"], settings.video_size)
+    n = settings.orbit_frames or max(T, 24)
+    est = video_seconds(rec, T, n, crop, size)
+    W, H = size if size is not None else (cam.width, cam.height)
+    line = (f"{head}; then the videos: about {est:.0f} s (render_input.mp4 and orbit.mp4, "
+            f"{T} + {n} frames rendered at {W}x{H})")
+    if min(W, H) > 540:
+        line += (f"; --video-size 540 makes them about {est * 540 ** 2 / min(W, H) ** 2:.0f} s"
+                 ", --no-videos skips them")
+    else:
+        line += "; --no-videos skips them"
+    return est, line
 
 
 def refine_on_source(stream, frames, cfg, *, progress: bool):
@@ -56,15 +91,21 @@ def refine_on_source(stream, frames, cfg, *, progress: bool):
 
 def refine_result(folder: str | Path, *, seconds: float = 60.0, out: str | Path | None = None,
                   cameras: bool = False, max_frames: int | None = None,
-                  max_gaussians: int | None = None, overwrite: bool = False,
-                  progress: bool = True, log=print) -> dict:
+                  max_gaussians: int | None = None, working_size: int | None = None,
+                  videos: bool | None = None, video_size: int | None = None,
+                  overwrite: bool = False, progress: bool = True, log=print) -> dict:
     """Refine the result in ``folder`` for ``seconds`` and write it in place (``out`` None)
-    or into ``out`` (new or empty; a previous result with ``overwrite``).
+    or into ``out`` (new or empty; a previous result with ``overwrite``). Before it starts,
+    ``log`` says what the optimisation and the outputs after it will cost.
 
     Args:
         cameras: also correct each frame's camera and each person's translation.
         max_frames: refine on at most this many frames, evenly spaced (None: all).
         max_gaussians: the scene's cap (default: the result's own ``--max-scene-gaussians``).
+        working_size: the long side of the frames it works on (default: the result's
+            ``--refine-size``, 512; 0: the network image's size).
+        videos, video_size: write the videos again, at most this short side (default: as
+            the result was made); the refined result's summary records what was written.
 
     Returns:
         The new ``summary.json``.
@@ -93,8 +134,12 @@ def refine_result(folder: str | Path, *, seconds: float = 60.0, out: str | Path 
     if dst != src:
         check_writable(dst, overwrite=overwrite)
     settings = ReconstructConfig.from_dict(meta["settings"])
+    changes = {k: v for k, v in (("videos", videos), ("video_size", video_size))
+               if v is not None}
+    if changes:
+        settings = dataclasses.replace(settings, **changes)  # checks --video-size
     cfg = refine_config(settings, seconds, cameras=cameras, max_frames=max_frames,
-                        max_gaussians=max_gaussians)
+                        max_gaussians=max_gaussians, working_size=working_size)
     with output_lock(src, "gush3r refine"), output_lock(dst, "gush3r refine"):
         summary0 = own_summary(src, manifest) or {}
         return _refine(src, dst, settings, summary0, cfg, overwrite=overwrite,
@@ -139,13 +184,15 @@ def _refine(src: Path, dst: Path, settings, summary0: dict, cfg, *, overwrite: b
                 raise FileNotFoundError(f"{src}: its input {source} is gone and its images/ "
                                         "are incomplete: nothing to refine on")
             log(f"note: the input {source} is gone: refining on {src / 'images'} (JPEG)")
+        estimate, plan = outputs_plan(stream, frames, settings, cfg)
+        log(plan)
         report = refine_on_source(stream, frames, cfg, progress=progress)
         if report.stopped == "interrupted":
             log(f"interrupted after {report.steps} steps: writing the state so far")
         rec.save(dst, overwrite=overwrite)  # in place: its own folder, replaced whole
         timing = _timing(summary0)
         notes = list(summary0.get("notes") or rec.meta.get("notes") or [])
-        block = report.to_json(curve_rows=200)
+        block = report.to_json(curve_rows=200) | {"videos_estimate_s": estimate}
         result = write_outputs(stream, dst, frames, settings, notes, timing, complete=True,
                                t_start=t_start, error=None, log=None, progress=progress,
                                extra={"refine": block})

@@ -27,7 +27,8 @@ from gush3r.stream import Reconstruction
 
 __all__ = ["DEFAULT_VIDEO_SIZE", "MAX_VIDEO_SIZE", "MIN_VIDEO_SIZE", "check_video_size",
            "label_panels", "orbit_camera_at", "orbit_cameras", "render_frame", "scene_depth",
-           "source_camera", "video_size", "write_orbit_video", "write_render_input_video"]
+           "source_camera", "video_seconds", "video_size", "write_orbit_video",
+           "write_render_input_video"]
 
 #: the default ``--video-size``: 1080p (a 1920x1080 box for a landscape source)
 DEFAULT_VIDEO_SIZE = 1080
@@ -220,6 +221,33 @@ def _source_image(image, t: int, crop: dict, size: tuple[int, int]) -> Tensor:
     W, H = size
     out = resize_image(rgb.float().permute(2, 0, 1), int(W), int(H))
     return out.clamp_(0.0, 1.0).permute(1, 2, 0)
+
+
+def video_seconds(rec: Reconstruction, frames: int, orbit_frames: int,
+                  crop: dict | None = None, size: tuple[int, int] | None = None,
+                  clock: Callable[[], float] | None = None) -> float:
+    """What :func:`write_render_input_video` (``frames``) and :func:`write_orbit_video`
+    (``orbit_frames``) will cost, in seconds, predicted from renders of the middle frame at
+    their size (the network image's without ``crop``; ``size`` with it; the faster of two,
+    the first paying for warm-up): each video frame is one render of about that cost (the
+    source frame's decoding and the encoding come on top, a few per cent at 1080p). 0 for a
+    reconstruction without frames."""
+    import time
+
+    _check_video_args(crop, size, "video_seconds")
+    if len(rec) == 0 or frames + orbit_frames <= 0:
+        return 0.0
+    clock = clock or time.perf_counter
+    t = len(rec) // 2
+    cam = rec.camera(t)
+    if crop is not None:
+        cam = source_camera(cam, crop, size)
+    best = math.inf
+    for _ in range(2):
+        t0 = clock()
+        render_frame(rec, cam, t)
+        best = min(best, clock() - t0)
+    return best * (frames + orbit_frames)
 
 
 def write_render_input_video(rec: Reconstruction, inputs: Iterable, path: Path,

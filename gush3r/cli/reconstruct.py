@@ -77,6 +77,10 @@ def reconstruct(
     refine_cameras: Annotated[bool, typer.Option(
         help="the refinement also corrects each frame's camera and people's "
              "translations")] = False,
+    refine_size: Annotated[int, typer.Option(
+        min=0, metavar="PX", help="the refinement works on frames with this long side at "
+                                  "most (0: the network image's size); the videos keep "
+                                  "--video-size")] = 512,
     cameras: Annotated[CameraSource, typer.Option(help=CAMERAS_HELP)] = CameraSource.track,
     overwrite: Annotated[bool, typer.Option(
         help="replace the previous result in --out (only gush3r's files; it stays whole "
@@ -99,7 +103,8 @@ def reconstruct(
         orbit_frames=orbit_frames, precision=Precision(precision).value,
         video_size=video_size, drop_unconfirmed=drop_unconfirmed,
         max_scene_gaussians=max_scene_gaussians, refine=refine,
-        refine_cameras=refine_cameras, cameras=CameraSource(cameras).value)
+        refine_cameras=refine_cameras, refine_size=refine_size,
+        cameras=CameraSource(cameras).value)
     if resume:
         if overwrite:
             raise ValueError("give --resume (continue the run in --out) or --overwrite "

@@ -50,11 +50,12 @@ from typing import Protocol
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 
 from gush3r.body.skinning import closest_rotation, pose_gaussians
 from gush3r.camera import Camera, world_to_camera
-from gush3r.data.transforms import crop_intrinsics
+from gush3r.data.transforms import crop_intrinsics, resize_image
 from gush3r.gaussians import Gaussians
 from gush3r.image_metrics import dilate_mask, mask_box, ssim
 from gush3r.image_metrics import psnr as psnr_of
@@ -69,8 +70,8 @@ from gush3r.stream.reconstruction import (
 )
 
 __all__ = ["DiskFrames", "RefineConfig", "RefineFrames", "RefineReport", "RefinedState",
-           "TensorFrames", "photometric_loss", "refine", "refined_label", "run_refinement",
-           "scene_extent", "se3_exp"]
+           "TensorFrames", "next_step_fits", "photometric_loss", "refine", "refined_label",
+           "run_refinement", "scene_extent", "se3_exp"]
 
 
 @dataclass(frozen=True)
@@ -78,13 +79,19 @@ class RefineConfig:
     """Settings of :func:`refine`.
 
     Attributes:
-        seconds: the time budget (wall clock of the optimisation; the before/after probe
-            renders are outside it).
+        seconds: the time budget: the wall clock of the optimisation with its set-up (the
+            before/after probe renders are outside it). A step is started only when the
+            steps so far (the first: three probe renders) say it ends inside the budget.
         max_steps: stop after this many steps too (None: no limit).
         patience: stop when this many passes over the frames in a row did not lower the
             best pass's mean loss by 0.1 % (at least ``min_steps`` steps are run).
         min_steps: steps before the plateau rule may stop.
         frames: use at most this many frames, evenly spaced (None: all).
+        working_size: the long side (pixels) of the images the refinement renders and
+            compares: frames larger than that are shrunk (antialiased; their masks by area,
+            their cameras' intrinsics by the same factor) and the result is the same 3D
+            Gaussians, rendered at any size after. None: the frames' own size. A step costs
+            about the pixels it renders, so a 1080p frame refines 4-8x slower than at 512.
         cameras: also refine a per-frame SE(3) correction of the cameras and each
             person's translation (``--refine-cameras``).
         people: refine the people's canonical Gaussians.
@@ -125,6 +132,7 @@ class RefineConfig:
     patience: int = 20
     min_steps: int = 50
     frames: int | None = None
+    working_size: int | None = 512
     cameras: bool = False
     people: bool = True
     scene: bool = True
@@ -164,6 +172,9 @@ class RefineConfig:
             raise ValueError(f"refine: max_steps must be >= 1, got {self.max_steps}")
         if self.frames is not None and self.frames < 1:
             raise ValueError(f"refine: frames must be >= 1, got {self.frames}")
+        if self.working_size is not None and self.working_size < 16:
+            raise ValueError(f"refine: working_size must be >= 16 pixels (the long side), got "
+                             f"{self.working_size}")
         if self.max_gaussians < 1:
             raise ValueError(f"refine: max_gaussians must be >= 1, got {self.max_gaussians}")
         if not (self.scene or self.people or self.cameras):
@@ -264,14 +275,16 @@ class RefinedState:
 @dataclass
 class RefineReport:
     """What :func:`refine` did (``summary.json``'s ``refine`` block, the manifest's
-    ``refined``). ``psnr_before`` / ``psnr_after``: the mean PSNR (dB) of the full frame
-    (scene and people, one render) over the ``probe`` frames, before and after; ``curve``:
+    ``refined``). ``size``: the working size ``[W, H]`` it rendered at. ``psnr_before`` /
+    ``psnr_after``: the mean PSNR (dB) of the full frame (scene and people, one render, at
+    the working size) over the ``probe`` frames, before and after; ``curve``:
     ``[step, seconds, loss, psnr of that step's frame, scene Gaussians]`` rows."""
 
     steps: int = 0
     seconds: float = 0.0
     stopped: str = ""
     frames: int = 0
+    size: list[int] = field(default_factory=list)
     probe: list[int] = field(default_factory=list)
     psnr_before: float = math.nan
     psnr_after: float = math.nan
@@ -467,6 +480,10 @@ class _Refiner:
         self.used = used
         self.records = {t: rec.frame(t) for t in used}
         self._check_image(used[0], frames.image(used[0]))
+        c0 = self.records[used[0]].camera
+        long0 = max(c0.width, c0.height)
+        self.scale = 1.0 if cfg.working_size is None or long0 <= cfg.working_size else \
+            cfg.working_size / long0
         self.bg = torch.tensor(cfg.background, dtype=torch.float32)
         scene0 = rec.scene_gaussians().detach().to("cpu", torch.float32)
         self.sh_degree = rec.sh_degree
@@ -537,9 +554,23 @@ class _Refiner:
                              f"{c.height}x{c.width}x3")
         return im
 
+    def _working(self, c: Camera) -> Camera:
+        """A frame's camera (float32) at the working size."""
+        c = Camera(c.K.float(), c.c2w.float(), c.width, c.height)
+        return c if self.scale == 1.0 else c.scaled(self.scale)
+
     def camera(self, t: int) -> Camera:
-        c = self.records[t].camera
-        return Camera(c.K.float(), c.c2w.float(), c.width, c.height)
+        """Frame ``t``'s recorded camera at the working size."""
+        return self._working(self.records[t].camera)
+
+    def image(self, t: int) -> Tensor:
+        """Frame ``t``'s image ``(h, w, 3)`` at the working size (antialiased)."""
+        im = self._check_image(t, self.source.image(t))
+        if self.scale == 1.0:
+            return im
+        c = self.camera(t)
+        small = resize_image(im.permute(2, 0, 1), c.width, c.height)
+        return small.permute(1, 2, 0).clamp(0, 1).contiguous()
 
     def correction(self, t: int) -> Tensor | None:
         """``E_t`` (the camera moves to ``c2w E_t``), None for the anchor or without
@@ -591,10 +622,16 @@ class _Refiner:
         reconstruction's people before refinement) and its dilation, ``(H, W)`` bool each."""
         got = self._masks.get(t)
         r = self.records[t]
-        W, H = r.camera.width, r.camera.height
+        cam = self.camera(t)
+        W, H = cam.width, cam.height
         if got is None:
             m = r.mask()
-            m = torch.zeros(H, W, dtype=torch.bool) if m is None else m.clone()
+            if m is None:
+                m = torch.zeros(H, W, dtype=torch.bool)
+            elif tuple(m.shape) != (H, W):  # at the working size: a pixel half covered
+                m = F.interpolate(m.float()[None, None], size=(H, W), mode="area")[0, 0] >= 0.5
+            else:
+                m = m.clone()
             if r.humans:
                 with torch.no_grad():
                     people = Gaussians.cat([self.person(t, h, self._init_people[h.track_id])
@@ -621,7 +658,7 @@ class _Refiner:
         """One optimisation step on frame ``t``; returns its loss and PSNR."""
         cfg = self.cfg
         cam = self.camera(t)
-        target = self._check_image(t, self.source.image(t))
+        target = self.image(t)
         M, Md = self.masks(t)
         G = self.scene_gaussians(t)
         S = rasterize(G, cam, background=self.bg, mode="rgb", sh_degree=self.sh_degree,
@@ -777,11 +814,10 @@ class _Refiner:
                 canon, off = st.tracks.get(h.track_id, (self.rec.canonical(h.track_id), None))
                 people.append(pose_gaussians(self.rec.body_model, canon, h.body,
                                              r.camera.c2w, offsets=off).to("cpu", torch.float32))
-            cam = Camera(r.camera.K.float(), r.camera.c2w.float(), r.camera.width,
-                         r.camera.height)
+            cam = self._working(r.camera)
             out = rasterize(Gaussians.cat([st.scene, *people]), cam, background=self.bg,
                             mode="rgb", sh_degree=self.sh_degree, check_inputs=False)
-            vals.append(float(psnr_of(out.rgb.clamp(0, 1), self.source.image(t))))
+            vals.append(float(psnr_of(out.rgb.clamp(0, 1), self.image(t))))
         return sum(vals) / max(len(vals), 1)
 
 
@@ -821,23 +857,40 @@ def refine(rec: Reconstruction, frames: RefineFrames, cfg: RefineConfig | None =
     return report
 
 
+def next_step_fits(elapsed: float, budget: float, step_seconds: list[float],
+                   first_guess: float) -> bool:
+    """Whether a step started ``elapsed`` seconds into a ``budget`` ends inside it: its
+    length predicted as the median of the last 5 ``step_seconds`` (the steps so far), or
+    ``first_guess`` before the first."""
+    recent = sorted(step_seconds[-5:])
+    predicted = recent[len(recent) // 2] if recent else first_guess
+    return elapsed + predicted <= budget
+
+
 def run_refinement(rec: Reconstruction, frames: RefineFrames, cfg: RefineConfig | None = None,
                    *, progress: bool = True,
                    on_checkpoint: Callable[[float, RefinedState], None] | None = None,
-                   checkpoints: Iterable[float] = ()) -> tuple[RefineReport, RefinedState]:
+                   checkpoints: Iterable[float] = (),
+                   clock: Callable[[], float] = time.perf_counter
+                   ) -> tuple[RefineReport, RefinedState]:
     """:func:`refine` without installing: ``rec`` is left as it was; returns the report and
-    the state kept."""
+    the state kept. ``clock``: the seconds the budget is counted in (a test's own)."""
     cfg = cfg or RefineConfig()
-    t_wall = time.perf_counter()
+    t_wall = clock()
     r = _Refiner(rec, frames, cfg)
+    setup = clock() - t_wall
     probe = _probe_frames(r.used)
     report = RefineReport(frames=len(r.used), probe=probe, cameras=cfg.cameras,
                           settings=json.loads(json.dumps(asdict(cfg))),  # JSON's types
                           gaussians_before=r.scene.params["means"].shape[0])
+    tp = clock()
     report.psnr_before = r.probe_psnr(probe)
+    first_guess = 3 * (clock() - tp) / max(len(probe), 1)
     rng = random.Random(cfg.seed)
     marks = sorted(float(c) for c in checkpoints if 0 < float(c) <= cfg.seconds)
-    long_side = max(r.records[r.used[0]].camera.width, r.records[r.used[0]].camera.height)
+    work = r.camera(r.used[0])
+    report.size = [work.width, work.height]
+    long_side = max(work.width, work.height)
     bar = None
     if progress:
         from tqdm import tqdm
@@ -848,19 +901,20 @@ def run_refinement(rec: Reconstruction, frames: RefineFrames, cfg: RefineConfig 
     best_frames: dict[int, float] = {}  # the best pass's loss per frame
     pass_losses: dict[int, float] = {}
     order: list[int] = []
-    paused = 0.0
-    t0 = time.perf_counter()
+    paused = -setup  # the set-up counts against the budget
+    step_seconds: list[float] = []
+    t0 = clock()
     stopped = "time"
     try:
         while True:
-            elapsed = time.perf_counter() - t0 - paused
+            elapsed = clock() - t0 - paused
             while marks and elapsed >= marks[0]:
-                tc = time.perf_counter()
+                tc = clock()
                 if on_checkpoint is not None:
                     on_checkpoint(marks[0], r.state())
                 marks.pop(0)
-                paused += time.perf_counter() - tc
-            if elapsed >= cfg.seconds:
+                paused += clock() - tc
+            if not next_step_fits(elapsed, cfg.seconds, step_seconds, first_guess):
                 break
             if cfg.max_steps is not None and report.steps >= cfg.max_steps:
                 stopped = "steps"
@@ -884,14 +938,16 @@ def run_refinement(rec: Reconstruction, frames: RefineFrames, cfg: RefineConfig 
             if cfg.scene:
                 r.scene.lrs["means"] = _lr_means(cfg, step) * r.extent
             r.set_sh_rest(step >= cfg.sh_rest_from)
+            ts = clock()
             loss, p = r.step(t)
             pass_losses[t] = loss
             report.steps += 1
             if (cfg.scene and cfg.densify_every and report.steps >= cfg.densify_from
                     and report.steps % cfg.densify_every == 0):
                 r.densify(long_side)
+            step_seconds.append(clock() - ts)
             n = r.scene.params["means"].shape[0]
-            report.curve.append([report.steps, time.perf_counter() - t0 - paused, loss, p, n])
+            report.curve.append([report.steps, clock() - t0 - paused, loss, p, n])
             if bar is not None:
                 bar.update(1)
                 bar.set_postfix(loss=f"{loss:.4f}", psnr=f"{p:.2f}", gaussians=n,
@@ -901,7 +957,7 @@ def run_refinement(rec: Reconstruction, frames: RefineFrames, cfg: RefineConfig 
     finally:
         if bar is not None:
             bar.close()
-    report.seconds = time.perf_counter() - t0 - paused
+    report.seconds = clock() - t0 - paused
     report.stopped = stopped
     snap = None
     if best_snap is not None and pass_losses:
@@ -917,7 +973,7 @@ def run_refinement(rec: Reconstruction, frames: RefineFrames, cfg: RefineConfig 
         report.psnr_after = r.probe_psnr(probe, snap)
     except KeyboardInterrupt:  # the state is kept all the same; only its score is missing
         report.stopped = "interrupted"
-    report.wall_seconds = time.perf_counter() - t_wall
+    report.wall_seconds = clock() - t_wall
     return report, state
 
 
