@@ -129,6 +129,16 @@ def main() -> None:
                 continue
             frames = prior_outputs(prior, cf.prepared)
             rows = run_sources(frames, ref.c2w, np.flatnonzero(reg))
+            # an oracle: COLMAP's focal at the network's size (the tracker lifts the prior's
+            # depth through it, so the points move with it): is the focal what limits it?
+            (Hr, Wr) = cf.prepared[0].crop.resized_size
+            f_net = float(ref.K[0, 0]) * Wr / ref.width
+            oracle = [f | {"K": np.array([[f_net, 0, f["K"][0, 2]], [0, f_net, f["K"][1, 2]],
+                                          [0, 0, 1.0]])} for f in frames]
+            poses, ms, fb = track(oracle, CameraTrackerConfig())
+            idx = np.flatnonzero(reg)
+            rows["track, COLMAP's focal (oracle)"] = score(poses[idx], ref.c2w[idx]) | {
+                "ms": ms, "fallbacks": fb, "focal_ratio": float(frames[0]["K"][0, 0]) / f_net}
             result["real"][clip.name] = rows
             print(clip.name, {k: (round(v["rot_err"], 2), round(v["total_ratio"], 3),
                                   round(v["ate_fraction"], 3)) for k, v in rows.items()},

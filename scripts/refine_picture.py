@@ -14,6 +14,12 @@ input.
 
     python scripts/refine_picture.py --work /tmp/refine_pic --seconds 60 \\
         --png docs/images/refine_garden.png
+
+``--clip PATH`` takes a real video or frame folder for the first row instead (its first
+``--frames`` frames), e.g. a [real-eval] clip:
+
+    python scripts/refine_picture.py --work /tmp/refine_pic --seconds 60 \\
+        --clip ~/gush3r-clips/cut3r-hall/frames --png docs/images/refine_before_after.png
 """
 
 from __future__ import annotations
@@ -50,6 +56,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--frames", type=int, default=24)
     ap.add_argument("--frame", type=int, default=12)
     ap.add_argument("--png", default=str(ROOT / "docs" / "images" / "refine_garden.png"))
+    ap.add_argument("--clip", help="a real video or frame folder for the first row")
     a = ap.parse_args(argv)
 
     import torch
@@ -63,15 +70,21 @@ def main(argv: list[str] | None = None) -> int:
 
     work = Path(a.work)
     work.mkdir(parents=True, exist_ok=False)
-    clip = work / "garden"
-    clip.mkdir()
-    for t, im in enumerate(garden_clip(a.frames, 384, 288)):
-        save_image(clip / f"frame_{t:04d}.png", torch.from_numpy(im).float() / 255)
+    if a.clip:
+        clip = Path(a.clip).expanduser()
+    else:
+        clip = work / "garden"
+        clip.mkdir()
+        for t, im in enumerate(garden_clip(a.frames, 384, 288)):
+            save_image(clip / f"frame_{t:04d}.png", torch.from_numpy(im).float() / 255)
     ff = work / "feedforward"
-    reconstruct(clip, ff, ReconstructConfig(size=256, orbit_frames=24), progress=False)
+    reconstruct(str(clip), ff, ReconstructConfig(size=256, orbit_frames=24,
+                                                 max_frames=a.frames, video_size=540),
+                progress=False)
     run_demo(work / "demo", DemoConfig(frames=a.frames), progress=False, log=lambda _: None)
     rows, out = [], {}
-    for name, src in (("garden", ff), ("demo", work / "demo" / "reconstruction")):
+    first = clip.stem if a.clip else "garden"
+    for name, src in ((first, ff), ("demo", work / "demo" / "reconstruction")):
         refined = work / f"{name}_refined"
         summary = refine_result(src, seconds=a.seconds, out=refined, progress=False)
         net = load_image(src / "images" / f"frame_{a.frame:06d}.jpg")
