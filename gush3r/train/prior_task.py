@@ -11,12 +11,13 @@ visible person gets a body and the outputs line up with the targets; the score m
 trained by the focal loss, the sub-cell offset by L1.
 
 The loss is ``w_pointmap (self + world) + w_metric (self_metric + world_metric) + w_pose pose
-+ w_pair_rot pair_rot + w_pair_trans pair_trans + w_rgb rgb + w_edges edges + w_score score + w_offset offset + w_mask mask + sum_k w_body_k
-body_k`` with the
-terms of :mod:`~gush3r.train.prior_losses` (confidence-weighted pointmap regression normalised
-by the ground truth's scale and in metres, camera pose in the first camera's frame, colour
-MSE, every frame pair's relative motion (off unless weighted), CenterNet focal detection, mask BCE, and through :class:`~gush3r.body.AnnyBody` the body
-terms: geodesic rotations, phenotype, root and head translation, joints and vertices, 2D).
++ w_pair_rot pair_rot + w_pair_trans pair_trans + w_rgb rgb + w_edges edges + w_score score
++ w_offset offset + w_mask mask + sum_k w_body_k body_k`` with the terms of
+:mod:`~gush3r.train.prior_losses` (confidence-weighted pointmap regression normalised by the
+ground truth's scale and in metres, camera pose in the first camera's frame, every frame
+pair's relative motion (off unless weighted), colour MSE, CenterNet focal detection, mask BCE,
+and through :class:`~gush3r.body.AnnyBody` the body terms: geodesic rotations, phenotype, root
+and head translation, joints and vertices, 2D).
 """
 
 from __future__ import annotations
@@ -37,8 +38,8 @@ from gush3r.train.prior_losses import (
     depth_gradient_loss,
     focal_score_loss,
     mask_loss,
-    pointmap_losses,
     pair_pose_loss,
+    pointmap_losses,
     pose_loss,
     rgb_loss,
 )
