@@ -456,6 +456,55 @@ def test_gush3r_refine_at_a_working_size_without_videos(demo_dir, tmp_path, caps
         refine_result(src, seconds=1, working_size=8, progress=False)
 
 
+def test_refine_config_takes_the_working_size_from_the_run_or_the_caller():
+    from gush3r.app import ReconstructConfig
+    from gush3r.app.refine import refine_config
+
+    assert refine_config(ReconstructConfig(), 5, cameras=False).working_size == 512
+    assert refine_config(ReconstructConfig(refine_size=300), 5,
+                         cameras=False).working_size == 300
+    assert refine_config(ReconstructConfig(refine_size=0), 5, cameras=False).working_size \
+        is None
+    assert refine_config(ReconstructConfig(), 5, cameras=False,
+                         working_size=0).working_size is None
+    assert refine_config(ReconstructConfig(), 5, cameras=False,
+                         working_size=64).working_size == 64
+    for bad in (8, -1, True, 300.0):
+        with pytest.raises(ValueError, match="--refine-size"):
+            ReconstructConfig(refine_size=bad)
+
+
+def test_outputs_plan_names_the_working_size_the_videos_and_their_cost(monkeypatch):
+    from types import SimpleNamespace
+
+    import gush3r.app.reconstruct_outputs as outputs
+    import gush3r.app.videos as videos
+    from gush3r.app import ReconstructConfig
+    from gush3r.app.refine import outputs_plan
+
+    K = torch.tensor([[400.0, 0, 384], [0, 400.0, 200], [0, 0, 1]])
+    rec = _rec(_scene(50, seed=15), [Camera(K, torch.eye(4), 768, 400)] * 3)
+    stream = SimpleNamespace(reconstruction=rec, prior=None)
+    crop = {"source_size": [1920, 1080], "resized_size": [768, 432], "crop_box": [0, 16]}
+    asked = []
+    monkeypatch.setattr(outputs, "_network_crop", lambda s, f: crop)
+    monkeypatch.setattr(videos, "video_seconds",
+                        lambda r, n, m, c, size: asked.append((n, m, size)) or 100.0)
+    cfg = RefineConfig(seconds=30)
+    est, line = outputs_plan(stream, None, ReconstructConfig(), cfg)
+    assert est == 100.0 and asked == [(3, 24, (1920, 1080))]
+    assert line == ("refine: 30 s of optimisation on 3 frames at 512x267; then the videos: "
+                    "about 100 s (render_input.mp4 and orbit.mp4, 3 + 24 frames rendered at "
+                    "1920x1080); --video-size 540 makes them about 25 s, --no-videos skips "
+                    "them")
+    _, own = outputs_plan(stream, None, ReconstructConfig(orbit_frames=5),
+                          RefineConfig(seconds=30, working_size=None, frames=2))
+    assert own.startswith("refine: 30 s of optimisation on 2 frames at 768x400;")
+    assert asked[-1] == (3, 5, (1920, 1080))
+    est, off = outputs_plan(stream, None, ReconstructConfig(videos=False), cfg)
+    assert est == 0.0 and off.endswith("then the outputs (no videos: a few seconds)")
+
+
 def test_gush3r_refine_refuses_an_input_that_changed(demo_dir, tmp_path):
     import shutil
 

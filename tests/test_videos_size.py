@@ -12,6 +12,7 @@ from gush3r.app.exports import source_intrinsics
 from gush3r.app.videos import (
     check_video_size,
     source_camera,
+    video_seconds,
     video_size,
     write_orbit_video,
     write_render_input_video,
@@ -260,6 +261,31 @@ def test_videos_at_the_network_size_as_before(scene, tmp_path):
     assert _read_video(tmp_path / "ri.mp4")[0].shape == (cam.height, 2 * cam.width, 3)
     assert write_orbit_video(rec, tmp_path / "o.mp4", 10.0, 2) == 2
     assert _read_video(tmp_path / "o.mp4")[0].shape == (cam.height, 2 * cam.width, 3)
+
+
+def test_video_seconds_is_the_faster_of_two_renders_times_the_frames(scene, monkeypatch):
+    import gush3r.app.videos as videos
+
+    rec, _ = scene
+    seen, costs, now = [], iter([3.0, 0.5]), [0.0]
+
+    def render(r, cam, t):  # the first render pays a warm-up, the second does not
+        seen.append((cam.width, cam.height, t))
+        now[0] += next(costs)
+        return None
+
+    monkeypatch.setattr(videos, "render_frame", render)
+    assert video_seconds(rec, 2, 24, CROP, (160, 120), clock=lambda: now[0]) == \
+        pytest.approx(0.5 * 26)
+    # at the videos' size, the middle frame, twice
+    assert seen == [(160, 120, 1), (160, 120, 1)]
+    seen.clear()
+    costs, now[0] = iter([1.0, 2.0]), 0.0
+    assert video_seconds(rec, 2, 2, clock=lambda: now[0]) == pytest.approx(4.0)
+    assert seen[0][:2] == (rec.camera(1).width, rec.camera(1).height)  # the network's size
+    assert video_seconds(rec, 0, 0) == 0.0
+    with pytest.raises(ValueError, match="both crop and size"):
+        video_seconds(rec, 2, 2, crop=CROP)
 
 
 def test_bad_video_arguments(scene, tmp_path):
