@@ -26,6 +26,7 @@ from gush3r.stream.refine import (
     refined_label,
     run_refinement,
     se3_exp,
+    working_camera,
 )
 
 
@@ -199,6 +200,21 @@ def test_refinement_at_a_working_size_shrinks_frames_masks_and_cameras_alike():
                         RefineConfig(working_size=ws)).camera(0).width == 128
     with pytest.raises(ValueError, match="working_size"):
         RefineConfig(working_size=8)
+
+
+def test_working_camera_rounds_as_camera_scaled_does():
+    K = torch.tensor([[500.0, 0, 512], [0, 500.0, 2.5], [0, 0, 1]], dtype=torch.float64)
+    cam = Camera(K, torch.eye(4, dtype=torch.float64), 1024, 5)
+    w = working_camera(cam, 512)
+    # 2.5 rows round half up (Python's round would give 2), K by the exact ratios, float32
+    assert (w.width, w.height) == (512, 3) and w.K.dtype == torch.float32
+    torch.testing.assert_close(w.K, (K * torch.tensor([0.5, 0.6, 1.0], dtype=torch.float64)
+                                     [:, None]).float())
+    wide = Camera(K, torch.eye(4, dtype=torch.float64), 768, 400)
+    assert (working_camera(wide, 512).width, working_camera(wide, 512).height) == (512, 267)
+    for ws in (None, 1024, 4096):  # no larger than the frame: as it is, in float32
+        same = working_camera(cam, ws)
+        assert (same.width, same.height) == (1024, 5) and same.K.dtype == torch.float32
 
 
 def test_a_step_that_would_overrun_the_budget_is_not_started(monkeypatch):

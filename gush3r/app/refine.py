@@ -44,19 +44,18 @@ def refine_config(settings, seconds: float, *, cameras: bool, max_frames: int | 
 
 def outputs_plan(stream, frames, settings, cfg) -> tuple[float, str]:
     """What the refinement of ``stream.reconstruction`` and the outputs after it will cost:
-    the predicted seconds of the videos (:func:`~gush3r.app.videos.video_seconds`, one render
+    the predicted seconds of the videos (:func:`~gush3r.app.videos.video_seconds`, two renders
     timed now) and a line saying it, before anything starts, with the options that cut it."""
     from gush3r.app.reconstruct_outputs import _network_crop
     from gush3r.app.videos import video_seconds, video_size
+    from gush3r.stream.refine import working_camera
 
     rec = stream.reconstruction
     T = len(rec)
     cam = rec.camera(0)
-    long = max(cam.width, cam.height)
-    s = 1.0 if cfg.working_size is None or long <= cfg.working_size else cfg.working_size / long
-    work = f"{round(cam.width * s)}x{round(cam.height * s)}"
+    work = working_camera(cam, cfg.working_size)
     head = (f"refine: {cfg.seconds:g} s of optimisation on {cfg.frames or T} frames at "
-            f"{work}")
+            f"{work.width}x{work.height}")
     if not settings.videos:
         return 0.0, f"{head}; then the outputs (no videos: a few seconds)"
     crop = _network_crop(stream, frames)

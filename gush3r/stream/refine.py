@@ -71,7 +71,7 @@ from gush3r.stream.reconstruction import (
 
 __all__ = ["DiskFrames", "RefineConfig", "RefineFrames", "RefineReport", "RefinedState",
            "TensorFrames", "next_step_fits", "photometric_loss", "refine", "refined_label",
-           "run_refinement", "scene_extent", "se3_exp"]
+           "run_refinement", "scene_extent", "se3_exp", "working_camera"]
 
 
 @dataclass(frozen=True)
@@ -351,6 +351,18 @@ def _move(g: Gaussians, A: Tensor) -> Gaussians:
                      quats=normalize_quat(quat_multiply(rotmat_to_quat(R)[None], g.quats)))
 
 
+def working_camera(camera: Camera, working_size: int | None) -> Camera:
+    """``camera`` (float32) for its frame shrunk to a long side of ``working_size`` pixels
+    (:meth:`Camera.scaled`: sizes rounded half up, ``K`` by the exact ratios); as it is when
+    ``working_size`` is None or the frame is no larger. What the refinement renders through
+    (:attr:`RefineConfig.working_size`)."""
+    c = Camera(camera.K.float(), camera.c2w.float(), camera.width, camera.height)
+    long = max(c.width, c.height)
+    if working_size is None or long <= working_size:
+        return c
+    return c.scaled(working_size / long)
+
+
 def _crop_camera(cam: Camera, box: tuple[int, int, int, int]) -> Camera:
     x0, y0, x1, y1 = box
     return Camera(crop_intrinsics(cam.K, x0, y0), cam.c2w, x1 - x0, y1 - y0)
@@ -480,10 +492,6 @@ class _Refiner:
         self.used = used
         self.records = {t: rec.frame(t) for t in used}
         self._check_image(used[0], frames.image(used[0]))
-        c0 = self.records[used[0]].camera
-        long0 = max(c0.width, c0.height)
-        self.scale = 1.0 if cfg.working_size is None or long0 <= cfg.working_size else \
-            cfg.working_size / long0
         self.bg = torch.tensor(cfg.background, dtype=torch.float32)
         scene0 = rec.scene_gaussians().detach().to("cpu", torch.float32)
         self.sh_degree = rec.sh_degree
@@ -554,21 +562,16 @@ class _Refiner:
                              f"{c.height}x{c.width}x3")
         return im
 
-    def _working(self, c: Camera) -> Camera:
-        """A frame's camera (float32) at the working size."""
-        c = Camera(c.K.float(), c.c2w.float(), c.width, c.height)
-        return c if self.scale == 1.0 else c.scaled(self.scale)
-
     def camera(self, t: int) -> Camera:
         """Frame ``t``'s recorded camera at the working size."""
-        return self._working(self.records[t].camera)
+        return working_camera(self.records[t].camera, self.cfg.working_size)
 
     def image(self, t: int) -> Tensor:
         """Frame ``t``'s image ``(h, w, 3)`` at the working size (antialiased)."""
         im = self._check_image(t, self.source.image(t))
-        if self.scale == 1.0:
-            return im
         c = self.camera(t)
+        if tuple(im.shape[:2]) == (c.height, c.width):
+            return im
         small = resize_image(im.permute(2, 0, 1), c.width, c.height)
         return small.permute(1, 2, 0).clamp(0, 1).contiguous()
 
@@ -636,8 +639,8 @@ class _Refiner:
                 with torch.no_grad():
                     people = Gaussians.cat([self.person(t, h, self._init_people[h.track_id])
                                             for h in r.humans])
-                    a = rasterize(people, self.camera(t), mode="alpha",
-                                  sh_degree=0, check_inputs=False).alpha
+                    a = rasterize(people, cam, mode="alpha", sh_degree=0,
+                                  check_inputs=False).alpha
                 m |= a > 0.5
             md = dilate_mask(m, self.cfg.mask_dilate)
             got = (pack_mask(m), pack_mask(md))
@@ -814,7 +817,7 @@ class _Refiner:
                 canon, off = st.tracks.get(h.track_id, (self.rec.canonical(h.track_id), None))
                 people.append(pose_gaussians(self.rec.body_model, canon, h.body,
                                              r.camera.c2w, offsets=off).to("cpu", torch.float32))
-            cam = self._working(r.camera)
+            cam = working_camera(r.camera, self.cfg.working_size)
             out = rasterize(Gaussians.cat([st.scene, *people]), cam, background=self.bg,
                             mode="rgb", sh_degree=self.sh_degree, check_inputs=False)
             vals.append(float(psnr_of(out.rgb.clamp(0, 1), self.image(t))))
