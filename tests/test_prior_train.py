@@ -329,3 +329,26 @@ def test_task_refuses_a_smplx_head(body):
                           body=replace(Human3R.from_preset("tiny").cfg.body, model="smplx")))
     with pytest.raises(ValueError, match="Anny"):
         PriorTask(net, body, PriorTaskConfig())
+
+
+def test_augmented_clips_change_the_images_only(seq_dir, body):
+    from gush3r.data.augment import PhotoAugment
+
+    spec = replace(SPEC, augment=PhotoAugment(p=1.0))
+    plain = PriorClips(seq_dir, SPEC, body_model=body, seed=3)
+    aug = PriorClips(seq_dir, spec, body_model=body, seed=3)
+    assert plain.look_of(0) is None
+    look = aug.look_of(0)
+    assert look == aug.look_of(0) and look != aug.look_of(1)  # one look per clip, drawn anew
+    a, b = plain[0], aug[0]
+    assert a["source"] == b["source"]
+    assert not torch.equal(a["img"], b["img"]) and not torch.equal(a["img_mhmr"], b["img_mhmr"])
+    assert a["img"].shape == b["img"].shape and float(b["img"].abs().max()) <= 1.0
+    for k in ("pts_self", "pts_world", "valid", "c2w", "K", "mask"):
+        assert torch.equal(a[k], b[k]), k
+    for pa, pb in zip(a["people"], b["people"], strict=True):
+        for k in pa:
+            assert torch.equal(pa[k], pb[k]), k
+    assert PriorTaskConfig(augment=0.5).augment == 0.5
+    with pytest.raises(ValueError, match="augment"):
+        PriorTaskConfig(augment=2.0)

@@ -33,6 +33,7 @@ from torch import Tensor
 from torch.utils.data import Dataset
 
 from gush3r.camera import world_to_camera
+from gush3r.data.augment import Look, PhotoAugment, apply_look, draw_look
 from gush3r.data.open import open_dataset
 from gush3r.data.sequence import Sequence
 from gush3r.data.transforms import resize_nearest
@@ -57,6 +58,8 @@ class ClipSpec:
         dino_patch: the human branch's patch size (cells of the detection map).
         min_person_pixels: a person counts when at least this many of their pixels are in
             the network image.
+        augment: the photometric augmentation's ranges (:mod:`gush3r.data.augment`; one look
+            drawn per clip), None for the frames as rendered.
     """
 
     length: int = 8
@@ -66,6 +69,7 @@ class ClipSpec:
     mhmr_res: int = 224
     dino_patch: int = 14
     min_person_pixels: int = 40
+    augment: PhotoAugment | None = None
 
     def __post_init__(self) -> None:
         for name in ("length", "max_stride", "start_every", "image_size", "mhmr_res",
@@ -153,9 +157,11 @@ def _people(bodies, person_ids: list[int], body_model: BodyModel, K: Tensor, w2c
     }
 
 
-def clip_targets(seq: Sequence, frames: list[int], spec: ClipSpec, body_model: BodyModel
-                 ) -> dict:
-    """The network inputs and targets of ``frames`` of ``seq`` (see the module docstring).
+def clip_targets(seq: Sequence, frames: list[int], spec: ClipSpec, body_model: BodyModel,
+                 look: Look | None = None) -> dict:
+    """The network inputs and targets of ``frames`` of ``seq`` (see the module docstring);
+    ``look``: the clip's photometric look (:func:`~gush3r.data.augment.apply_look`, the
+    images only: every target stays the truth).
 
     Returns a dict: ``img (T, 3, H, W)`` and ``img_mhmr (T, 3, R, R)`` in [-1, 1];
     ``pts_self``, ``pts_world (T, H, W, 3)``; ``valid (T, H, W)`` bool; ``c2w (T, 4, 4)``;
@@ -167,9 +173,10 @@ def clip_targets(seq: Sequence, frames: list[int], spec: ClipSpec, body_model: B
     out: dict[str, list] = {k: [] for k in ("img", "img_mhmr", "pts_self", "pts_world",
                                             "valid", "c2w", "K", "mask", "people")}
     w_first = None
-    for i in frames:
+    for t, i in enumerate(frames):
         fr = seq.frame(i)
-        prep = prepare_frame(fr.rgb, spec.image_size, spec.mhmr_res)
+        rgb = fr.rgb if look is None else apply_look(fr.rgb.numpy(), look, t)
+        prep = prepare_frame(rgb, spec.image_size, spec.mhmr_res)
         H, W = prep.size
         crop = prep.crop
         K = crop.intrinsics(fr.K.double())
@@ -213,7 +220,7 @@ class PriorClips(Dataset):
         cache: where generated sequences go.
         frames, size, people: the generated sequences' length, ``(width, height)`` and
             people range.
-        seed: seeds each clip's stride draw.
+        seed: seeds each clip's stride draw and, with ``spec.augment``, its look.
         body_model: the sequences' body model (default: :class:`~gush3r.body.AnnyBody`,
             built in each process on first use).
     """
@@ -294,7 +301,15 @@ class PriorClips(Dataset):
             raise IndexError(f"clip {i} of {len(self.index)}")
         k, _ = self.index[i]
         seq = self._sequence(k)
-        return clip_targets(seq, self.frames_of(i, len(seq)), self.spec, self.body_model())
+        return clip_targets(seq, self.frames_of(i, len(seq)), self.spec, self.body_model(),
+                            self.look_of(i))
+
+    def look_of(self, i: int) -> Look | None:
+        """Clip ``i``'s photometric look (drawn from ``seed`` and ``i``; None without
+        ``spec.augment``)."""
+        if self.spec.augment is None:
+            return None
+        return draw_look(np.random.default_rng([self.seed, i, 0xA46]), self.spec.augment)
 
 
 def clip_length_at(step: int, lo: int, hi: int, ramp: int) -> int:

@@ -37,12 +37,14 @@ def default_config(steps: int = 1800) -> TrainConfig:
 
 
 def _spec(model, task: PriorTaskConfig) -> ClipSpec:
+    from gush3r.data.augment import PhotoAugment
     from gush3r.foundation.presets import PRESET_IMAGE_SIZE
 
     c = model.cfg
+    augment = PhotoAugment().scaled(task.augment) if task.augment > 0 else None
     return ClipSpec(length=task.clip_max, max_stride=task.max_stride,
                     image_size=PRESET_IMAGE_SIZE.get(task.preset, 512),
-                    mhmr_res=c.mhmr_img_res, dino_patch=c.dino_patch)
+                    mhmr_res=c.mhmr_img_res, dino_patch=c.dino_patch, augment=augment)
 
 
 #: scores a prior on sequences with the test protocol: ``(prior, body_model, sequences,
@@ -192,7 +194,7 @@ def train_prior(out: str | Path, data: str | Path | None, cfg: TrainConfig, *,
         vseqs = open_dataset(val, "synth")[:4]
         for s in vseqs:
             n = min(len(s), task_cfg.clip_max)
-            vclips.append(clip_targets(s, list(range(n)), spec, bm))
+            vclips.append(clip_targets(s, list(range(n)), spec, bm))  # never augmented
         val_fn = _val_fn(task, vclips, vseqs, task_cfg.val_frames, stream_scores)
     trainer = Trainer(task, PriorLoss(task), clips, cfg, out, device=device,
                       collate=collate_clips, val_fn=val_fn, resume=resume, progress=progress,

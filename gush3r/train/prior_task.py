@@ -61,6 +61,9 @@ class PriorTaskConfig:
         alpha: the confidence regulariser of the pointmap regression (CUT3R: 0.2).
         val_frames: validation streams this many frames of each validation sequence through
             the model as inference does (0: only the fixed clips' losses).
+        augment: strength of the photometric augmentation of the training clips, 0 (off) to
+            1 (:class:`~gush3r.data.augment.PhotoAugment`'s ranges); validation is never
+            augmented.
         w_*: loss weights (see the module docstring).
     """
 
@@ -72,6 +75,7 @@ class PriorTaskConfig:
     max_stride: int = 2
     alpha: float = 0.2
     val_frames: int = 16
+    augment: float = 0.0
     w_pointmap: float = 1.0
     w_metric: float = 0.5
     w_pose: float = 1.0
@@ -100,6 +104,8 @@ class PriorTaskConfig:
         if not 1 <= self.clip_min <= self.clip_max:
             raise ValueError(f"PriorTaskConfig: need 1 <= clip_min ({self.clip_min}) <= "
                              f"clip_max ({self.clip_max})")
+        if not 0.0 <= self.augment <= 1.0:
+            raise ValueError(f"PriorTaskConfig.augment = {self.augment}: a strength in [0, 1]")
         if self.max_stride < 1 or self.curriculum_steps < 0 or self.val_frames < 0:
             raise ValueError("PriorTaskConfig: max_stride must be >= 1, curriculum_steps and "
                              "val_frames >= 0")
