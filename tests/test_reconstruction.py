@@ -26,6 +26,7 @@ from gush3r.stream import (
     StreamingReconstructor,
 )
 from gush3r.stream.result_files import Y_DOWN
+from gush3r.stream.tracking import TrackerConfig
 
 
 @pytest.fixture(scope="module")
@@ -224,7 +225,9 @@ def test_a_killed_stream_leaves_a_loadable_result_that_resumes(tiny, synth, tmp_
 def test_unseen_tracks_are_retired_and_read_back(tiny, synth, tmp_path):
     seq, body = synth
     rec = _rec(tiny, synth, out=tmp_path / "ret", save_every=2,
-               config=ReconstructorConfig(retire_after=0))
+               config=ReconstructorConfig(retire_after=0,
+                                          tracker=TrackerConfig(confirm_hits=1,
+                                                                confirm_window=1)))
     _stream(rec, 2)
     r = rec.reconstruction
     canon = {t: r.canonical(t).means.clone() for t in r.tracks}

@@ -276,7 +276,8 @@ def _obs(x, yaw=0.0, prior_id=None):
 
 
 def test_tracker_reidentifies_a_person_who_was_hidden():
-    tr = Tracker(TrackerConfig(use_prior_ids=False, max_missing=10))
+    tr = Tracker(TrackerConfig(use_prior_ids=False, max_missing=10, confirm_hits=1,
+                                confirm_window=1))
     mem = lambda k: torch.arange(k * 4, dtype=torch.float32).reshape(k, 4) + 100  # noqa: E731
     assert tr.assign(0, [_obs(0.0), _obs(1.5)], mem) == [0, 1]
     tr.update_memory([0, 1], torch.tensor([[1.0] * 4, [2.0] * 4]))
@@ -293,7 +294,7 @@ def test_tracker_reidentifies_a_person_who_was_hidden():
 
 
 def test_tracker_follows_prior_ids():
-    tr = Tracker(TrackerConfig(use_prior_ids=True))
+    tr = Tracker(TrackerConfig(use_prior_ids=True, confirm_hits=1, confirm_window=1))
     mem = lambda k: torch.zeros(k, 2)  # noqa: E731
     assert tr.assign(0, [_obs(0.0, prior_id=7), _obs(1.0, prior_id=3)], mem) == [0, 1]
     # positions swapped beyond the gates, ids follow the prior
@@ -448,7 +449,7 @@ def test_reconstructor_with_an_smplx_body_head(tmp_path):
 
 
 def test_tracker_keeps_prior_identities_apart():
-    tr = Tracker(TrackerConfig(use_prior_ids=True))
+    tr = Tracker(TrackerConfig(use_prior_ids=True, confirm_hits=1, confirm_window=1))
     mem = lambda k: torch.zeros(k, 2)  # noqa: E731
     assert tr.assign(0, [_obs(0.0, prior_id=0), _obs(1.0, prior_id=1)], mem) == [0, 1]
     # person 1 absent; a new prior id close to where person 1 was must not take its track
@@ -520,3 +521,28 @@ def test_vertices_off_the_human_mask_are_not_remembered(tiny, synth_seq):
     assert float(d.appearance[..., 0].max()) > 0.5
     assert float(empty.appearance[..., 0].max()) == 0.0
     assert (d.appearance[..., 0] > 0).sum() <= d.visible.sum()
+
+
+def test_people_appear_once_confirmed_and_tentative_ones_stay_out_of_the_scene(tiny, synth_seq):
+    from dataclasses import replace
+
+    from gush3r.stream.tracking import TrackerConfig
+
+    seq, body = synth_seq
+    rec = _reconstructor(tiny, seq, body)
+    rec.config = replace(rec.config, tracker=TrackerConfig(confirm_hits=2, confirm_window=4))
+    rec.reset()
+    first = rec.step(0)
+    detected = len(first.prior.humans)
+    assert detected >= 1
+    # the first frame's people are tentative: no id, no Gaussians, nothing recorded
+    assert first.track_ids == [] and first.tentative == detected and first.humans == {}
+    assert rec.reconstruction.frame(0).humans == [] and not rec.reconstruction.tracks
+    # their pixels are kept out of the scene all the same
+    keep = rec.decoder.scene_keep(first.prior)
+    assert first.new_scene_gaussians == int(keep.sum())
+    assert not bool(keep[first.prior.human_mask[0] > 0.5].any())
+    second = rec.step(1)
+    assert len(second.track_ids) == len(second.prior.humans) and second.tentative == 0
+    assert set(second.humans) == set(second.track_ids)
+    assert all(rec.tracker.tracks[t].confirmed_at == 1 for t in second.track_ids)

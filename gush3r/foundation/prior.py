@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Any, Protocol, runtime_checkable
 
@@ -53,6 +54,20 @@ class HumanPriors:
 
     def __len__(self) -> int:
         return int(self.track_ids.numel())
+
+    def select(self, index: list[int] | Tensor) -> HumanPriors:
+        """The humans at ``index`` (detection positions, in that order)."""
+        idx = torch.as_tensor(index, dtype=torch.int64, device=self.track_ids.device)
+        fields = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        out = {}
+        for name, v in fields.items():
+            if v is None:
+                out[name] = None
+            elif name == "body":
+                out[name] = v.select(idx.to(v.shape.device))
+            else:
+                out[name] = v[idx.to(v.device)]
+        return HumanPriors(**out)
 
     @classmethod
     def empty(cls, *, token_dim: int, dino_dim: int, num_joints: int, num_shape: int,
@@ -126,6 +141,14 @@ class PriorFrame:
     def size(self) -> tuple[int, int]:
         """``(H, W)``."""
         return int(self.image.shape[-2]), int(self.image.shape[-1])
+
+    def with_people(self, index: list[int] | Tensor) -> PriorFrame:
+        """The frame with only the people at ``index`` (``humans`` and ``human_tokens``;
+        the mask, the score map and everything else unchanged)."""
+        idx = torch.as_tensor(index, dtype=torch.int64)
+        return dataclasses.replace(self, humans=self.humans.select(idx),
+                                   human_tokens=self.human_tokens[:, idx.to(
+                                       self.human_tokens.device)])
 
 
 @runtime_checkable

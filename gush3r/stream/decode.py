@@ -148,7 +148,8 @@ class FrameDecoder(nn.Module):
     def forward(self, prior_frame: PriorFrame, memory: Tensor | None = None, *,
                 scene: bool = True, humans: bool = True,
                 body: BodyParams | None = None,
-                appearance: Tensor | None = None) -> DecodedFrame:
+                appearance: Tensor | None = None,
+                people: list[int] | None = None) -> DecodedFrame:
         """Decode one prior frame (nothing is stored; the prior's tensors are inputs).
 
         Args:
@@ -161,12 +162,21 @@ class FrameDecoder(nn.Module):
                 (:meth:`body`'s; the stream computes them once for its tracker too).
             appearance: ``(K, V, A)`` their appearance memories so far (None: nothing seen
                 yet, new tracks); used by the Human Gaussian Decoder's pixel branch.
+            people: decode only the detections at these positions (the tracker's confirmed
+                people; K is then ``len(people)``, and ``memory``, ``body`` given for all
+                detections or for these, ``appearance`` for these); the scene filter still
+                sees every detection (a tentative person's pixels stay out of the scene).
+                None: every detection.
         """
         camera = prior_camera(prior_frame)
         region = autocast(self.config.precision, prior_frame.image.device)
         with region:
             pixels = self.scene_decoder(prior_frame) if scene else None
         keep = self.scene_keep(prior_frame, camera) if scene else None
+        if people is not None and humans:
+            if body is not None and len(body.shape) == len(prior_frame.humans) != len(people):
+                body = body.select(torch.as_tensor(people, dtype=torch.int64))
+            prior_frame = prior_frame.with_people(people)
         h = prior_frame.humans
         K = len(h) if humans else 0
         if memory is None:

@@ -48,14 +48,14 @@ from gush3r.stream.config import (
     reconstructor_config_from_dict,
     scene_map_config,
 )
-from gush3r.stream.decode import DecodedFrame, FrameDecoder
+from gush3r.stream.decode import DecodedFrame, FrameDecoder, prior_camera
 from gush3r.stream.model import DECODERS_SHIPPED, Gush3rModel, ModelSpec, load_model
 from gush3r.stream.reconstruction import (
     FrameHuman,
     Reconstruction,
     check_writable,
 )
-from gush3r.stream.tracking import Observation, Tracker
+from gush3r.stream.tracking import Tracker, frame_observations, mask_support
 
 __all__ = ["FrameResult", "StreamingReconstructor"]
 # DecodedFrame, ReconstructorConfig and reconstructor_config_from_dict moved to
@@ -73,7 +73,9 @@ class FrameResult:
         scene: the accumulated scene Gaussians after this frame (G^s_t); exported from the
             map on first access (a copy of the whole map: a stream that does not ask pays
             nothing), which must come before the next frame is merged.
-        track_ids: this frame's track ids in the prior's detection order.
+        track_ids: this frame's confirmed people's track ids, in the prior's detection
+            order (a detection that is not a confirmed person has none).
+        tentative: how many of the frame's detections were not confirmed people.
         new_scene_gaussians: how many per-pixel Gaussians were merged this frame.
         scene_gaussians: how many the map holds after this frame (no export).
         humans: posed human Gaussians at this frame, by track id (G^h_{t,k}); posed on first
@@ -87,6 +89,7 @@ class FrameResult:
     track_ids: list[int]
     new_scene_gaussians: int
     scene_gaussians: int = 0
+    tentative: int = 0
     _pose: Callable[[], dict[int, Gaussians]] = field(repr=False, default=dict)
     _scene: Callable[[], Gaussians] | None = field(repr=False, default=None)
 
@@ -277,24 +280,32 @@ class StreamingReconstructor:
         return self.decoder(prior, memory, scene=scene, humans=humans)
 
     # -- streaming ----------------------------------------------------------------------------
-    def track(self, prior: PriorFrame, t: int, body: BodyParams | None = None) -> list[int]:
-        """Track ids of the frame's people (detection order), creating tracks as needed
-        (``body``: their body parameters if already known, :meth:`FrameDecoder.body
-        <gush3r.stream.decode.FrameDecoder.body>`'s)."""
+    def track(self, prior: PriorFrame, t: int, body: BodyParams | None = None
+              ) -> list[int | None]:
+        """Track ids of the frame's people (detection order), creating and confirming tracks
+        as needed; None for a detection that is not (yet) a confirmed person
+        (:mod:`gush3r.stream.tracking`). ``body``: their body parameters if already known,
+        :meth:`FrameDecoder.body <gush3r.stream.decode.FrameDecoder.body>`'s."""
         h = prior.humans
         if len(h) == 0:
             self.tracker.assign(t, [], self.human_decoder.initial_memory)
             return []
         if body is None:
             body = self.decoder.body(prior)
-        c2w = prior.c2w[0]
-        R, tr = c2w[:3, :3], c2w[:3, 3]
-        obs = [Observation(position=R @ h.transl[k].to(R) + tr,
-                           rotation=R @ body.rotations[k, 0].to(R),
-                           shape=body.shape[k].float(),
-                           prior_id=int(h.track_ids[k]) if h.track_ids.numel() else None)
-               for k in range(len(h))]
+        obs = frame_observations(prior.c2w[0], h.transl, body.rotations, body.shape,
+                                 h.track_ids, self._support(prior, body), h.scores)
         return self.tracker.assign(t, obs, self.human_decoder.initial_memory)
+
+    def _support(self, prior: PriorFrame, body: BodyParams) -> Tensor:
+        """``(K,)`` the share of each detected body on the human mask (ones when the tracker
+        does not ask, or there is no mask or body model to check with)."""
+        K = len(prior.humans)
+        if self.tracker.config.min_support <= 0 or prior.human_mask is None or (
+                prior.humans.vertices is None and self.body_model is None):
+            return torch.ones(K, dtype=torch.float64)
+        camera = prior_camera(prior)
+        verts = self.decoder.world_vertices(prior, body, camera)
+        return mask_support(verts, camera.c2w, camera.K, prior.human_mask[0])
 
     @torch.no_grad()
     def accumulate(self, prior: PriorFrame, decoded: DecodedFrame, track_ids: list[int]
@@ -364,11 +375,15 @@ class StreamingReconstructor:
             t = len(self.reconstruction)
             # the people's body parameters, once: the tracker and the decoder both need them
             body = self.decoder.body(prior) if len(prior.humans) else None
-            ids = self.track(prior, t, body)
+            found = self.track(prior, t, body)
+            people = [k for k, i in enumerate(found) if i is not None]
+            ids = [int(found[k]) for k in people]
             memory = self.tracker.memory(ids) if ids else None
             appearance = self._appearance(ids)
-            result = self.accumulate(prior, self.decoder(prior, memory, body=body,
-                                                         appearance=appearance), ids)
+            decoded = self.decoder(prior, memory, body=body, appearance=appearance,
+                                   people=people if len(people) < len(found) else None)
+            result = self.accumulate(prior, decoded, ids)
+            result.tentative = len(found) - len(ids)
         except BaseException:
             self.reconstruction.restore(snapshot)
             self.tracker = tracker
