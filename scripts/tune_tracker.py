@@ -27,7 +27,13 @@ import torch
 
 from gush3r.eval.people import head_radius, match_people
 from gush3r.stream.model import ModelSpec, load_model
-from gush3r.stream.tracking import Tracker, TrackerConfig, frame_observations, mask_support
+from gush3r.stream.tracking import (
+    Tracker,
+    TrackerConfig,
+    body_boxes,
+    frame_observations,
+    mask_support,
+)
 
 
 def record(model, prior, frames, gt_of=None) -> list[dict]:
@@ -41,9 +47,11 @@ def record(model, prior, frames, gt_of=None) -> list[dict]:
         row = {"obs": [], "uv": h.head_uv.double().cpu() if len(h) else torch.zeros(0, 2)}
         if len(h) and h.body is not None:
             sup = mask_support(h.vertices, pf.c2w[0], pf.K[0], pf.human_mask[0])
+            boxes = body_boxes(h.vertices, pf.c2w[0], pf.K[0], pf.size)
             row["obs"] = frame_observations(pf.c2w[0].double(), h.transl.double(),
                                             h.body.rotations.double(), h.body.shape,
-                                            h.track_ids, sup, h.scores)
+                                            h.track_ids, sup, h.scores, h.head_uv, pf.size,
+                                            boxes)
             row["support"] = [float(x) for x in sup]
         if gt_of is not None:
             row["gt_uv"], row["gt_ids"], row["radius"] = gt_of(i, pf)
@@ -195,6 +203,8 @@ def main() -> None:
     ap.add_argument("--shape", default="1.0", help="shape gates")
     ap.add_argument("--open", default="0", help="scores a detection needs to open a track")
     ap.add_argument("--prior-ids", default="1", help="use the prior's track ids (1) or not (0)")
+    ap.add_argument("--dedup", default="1", help="duplicate suppression overlaps (1: none)")
+    ap.add_argument("--outside", default="1", help="drop heads outside the image (1) or not")
     ap.add_argument("--cache", default=None, help="recorded detections: read if there, "
                     "else written (a replay without streaming again)")
     ap.add_argument("--out", default=None)
@@ -209,25 +219,29 @@ def main() -> None:
         if args.cache:
             torch.save(recorded, args.cache)
     grid = []
-    for hm, sup, gate, rot, shp, op, pid in itertools.product(
+    for hm, sup, gate, rot, shp, op, pid, dd, outside in itertools.product(
             args.hits.split(","), args.support.split(","), args.gate.split(","),
             args.rotation.split(","), args.shape.split(","), args.open.split(","),
-            args.prior_ids.split(",")):
+            args.prior_ids.split(","), args.dedup.split(","), args.outside.split(",")):
         n, m = (int(x) for x in hm.split("/"))
         g = float(gate)
         cfg = TrackerConfig(confirm_hits=n, confirm_window=m, min_support=float(sup),
                             gate_position=g, gate_position_max=max(g, 1.5),
                             gate_rotation_deg=float(rot), gate_shape=float(shp),
-                            open_score=float(op), use_prior_ids=pid == "1")
+                            open_score=float(op), use_prior_ids=pid == "1",
+                            duplicate_overlap=float(dd), drop_outside=outside == "1")
         per = {name: replay(frames, cfg) for name, frames in recorded.items()}
         row = {"confirm": hm, "min_support": float(sup), "gate": g, "rotation": float(rot),
                "shape": float(shp), "open_score": float(op), "prior_ids": pid == "1",
+               "dedup": float(dd), "drop_outside": outside == "1",
                **total(list(per.values())), "per": per}
         grid.append(row)
         keys = [k for k in ("precision", "recall", "f1", "tracks", "phantom", "people",
                             "tracks_per_person", "latency_mean") if k in row]
         print(f"{hm:>4} support {float(sup):.2f} gate {g:.2f} rot {float(rot):.0f} shape "
-              f"{float(shp):.1f} open {float(op):.2f} ids {pid}: " + ", ".join(
+              f"{float(shp):.1f} open {float(op):.2f} ids {pid} dedup {float(dd):.2f} "
+              f"outside {outside}: "
+              + ", ".join(
             f"{k} {row[k]:.3f}" if isinstance(row[k], float) else f"{k} {row[k]}"
             for k in keys) + ("" if args.data else "  " + " ".join(
                 f"{c}:{r['tracks']}" for c, r in per.items())))

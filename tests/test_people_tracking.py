@@ -190,3 +190,65 @@ def test_a_weak_detection_feeds_a_track_but_does_not_open_one():
     assert tr.assign(2, [weak], _mem) == [0]  # the weak one confirms the open track
     with pytest.raises(ValueError, match="open_score"):
         TrackerConfig(open_score=2.0)
+
+
+def test_body_boxes_against_projection():
+    from gush3r.stream.tracking import body_boxes
+
+    g = torch.Generator().manual_seed(5)
+    K = torch.tensor([[100.0, 0, 64], [0, 100.0, 48], [0, 0, 1]], dtype=torch.float64)
+    c2w = torch.eye(4, dtype=torch.float64)
+    c2w[:3, 3] = torch.tensor([0.1, -0.2, 0.3], dtype=torch.float64)
+    v = torch.tensor([0.0, 0.0, 4.0], dtype=torch.float64) + 0.3 * torch.randn(
+        2, 50, 3, generator=g, dtype=torch.float64)
+    v[1] += torch.tensor([0.0, 0.0, -20.0], dtype=torch.float64)  # wholly behind the camera
+    b = body_boxes(v, c2w, K, (96, 128))
+    cam = v[0] - c2w[:3, 3]
+    uv = cam[:, :2] / cam[:, 2:] * 100 + torch.tensor([64.0, 48.0], dtype=torch.float64)
+    want = torch.cat([uv.min(0).values, uv.max(0).values]).clamp(min=0)
+    want[[0, 2]] = want[[0, 2]].clamp(max=128)
+    want[[1, 3]] = want[[1, 3]].clamp(max=96)
+    torch.testing.assert_close(b[0], want)
+    assert float((b[1, 2:] - b[1, :2]).prod()) == 0.0
+
+
+def test_duplicate_detections_of_one_person_are_suppressed():
+    from gush3r.stream.tracking import box_overlap, suppress_duplicates
+
+    boxes = torch.tensor([[10.0, 10, 50, 110], [15, 20, 45, 90], [70, 10, 110, 110],
+                          [0, 0, 0, 0]])
+    ov = box_overlap(boxes)
+    assert float(ov[0, 1]) == pytest.approx(1.0)  # the second box lies inside the first
+    assert float(ov[0, 2]) == 0.0 and float(ov[3, 0]) == 0.0
+    assert torch.allclose(ov, ov.T)
+    scores = torch.tensor([0.4, 0.9, 0.5, 0.3])
+    assert suppress_duplicates(boxes, scores, 0.6) == [False, True, True, True]
+    assert suppress_duplicates(boxes, scores, 1.0) == [True] * 4
+    half = torch.tensor([[0.0, 0, 10, 10], [5, 0, 15, 10]])
+    assert float(box_overlap(half)[0, 1]) == pytest.approx(0.5)
+    assert suppress_duplicates(half, torch.tensor([0.5, 0.6]), 0.5) == [True, True]
+    assert suppress_duplicates(half, torch.tensor([0.5, 0.6]), 0.4) == [False, True]
+
+
+def test_heads_outside_the_image_and_duplicates_are_left_out():
+    from gush3r.stream.tracking import frame_observations
+
+    c2w = torch.eye(4, dtype=torch.float64)
+    transl = torch.tensor([[0.0, 0.0, 3.0], [1.0, 0.0, 3.0], [1.05, 0.1, 3.0]],
+                          dtype=torch.float64)
+    rot = torch.eye(3, dtype=torch.float64).expand(3, 2, 3, 3)
+    shape = torch.full((3, 6), 0.5)
+    uv = torch.tensor([[40.0, 0.0], [90.0, 50.0], [92.0, 60.0]])  # the first one clamped
+    boxes = torch.tensor([[30.0, 0, 50, 80], [80, 40, 100, 120], [82, 45, 99, 118]])
+    obs = frame_observations(c2w, transl, rot, shape, scores=torch.tensor([0.9, 0.5, 0.6]),
+                             head_uv=uv, size=(120, 160), boxes=boxes)
+    assert [o.inside for o in obs] == [False, True, True]
+    assert [o.score for o in obs] == pytest.approx([0.9, 0.5, 0.6])
+    tr = Tracker(TrackerConfig(use_prior_ids=False, confirm_hits=1, confirm_window=1,
+                               duplicate_overlap=0.7))
+    assert tr.assign(0, obs, _mem) == [None, None, 0]  # outside; a duplicate; the best one
+    keep_all = Tracker(TrackerConfig(use_prior_ids=False, confirm_hits=1, confirm_window=1,
+                                     drop_outside=False, duplicate_overlap=1.0))
+    assert keep_all.assign(0, obs, _mem) == [0, 1, 2]
+    with pytest.raises(ValueError, match="duplicate_overlap"):
+        TrackerConfig(duplicate_overlap=0.0)

@@ -530,7 +530,9 @@ def test_people_appear_once_confirmed_and_tentative_ones_stay_out_of_the_scene(t
 
     seq, body = synth_seq
     rec = _reconstructor(tiny, seq, body)
-    rec.config = replace(rec.config, tracker=TrackerConfig(confirm_hits=2, confirm_window=4))
+    # (the two people stand close: their body boxes overlap, so no duplicate suppression)
+    rec.config = replace(rec.config, tracker=TrackerConfig(confirm_hits=2, confirm_window=4,
+                                                           duplicate_overlap=1.0))
     rec.reset()
     first = rec.step(0)
     detected = len(first.prior.humans)

@@ -128,7 +128,7 @@ class OraclePrior:
         pts_self = torch.stack(((u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z), -1)
         pts_world = pts_self @ c2w[:3, :3].T + c2w[:3, 3]
         conf = torch.where(valid, self.valid_conf, 1.0).float()
-        humans = self._humans(fr, mask, fprior.image_tokens, c2w, (H, W), p)
+        humans = self._humans(fr, mask, fprior.image_tokens, c2w, (H, W), p, K)
         prior = PriorFrame(
             index=i, image=rgb.permute(2, 0, 1)[None], image_tokens=fprior.image_tokens,
             grid=fprior.grid, hook_layers=fprior.hook_layers, pose_token=fprior.pose_token,
@@ -139,8 +139,8 @@ class OraclePrior:
             crop=crop)
         return prior, OracleState(fstate, i + 1, world_from_seq)
 
-    def _humans(self, fr, mask: Tensor, tokens: Tensor, c2w: Tensor, size, p: int
-                ) -> HumanPriors:
+    def _humans(self, fr, mask: Tensor, tokens: Tensor, c2w: Tensor, size, p: int,
+                K: Tensor) -> HumanPriors:
         H, W = size
         ids = list(self.sequence.meta.person_ids)
         bodies = [b for b in fr.bodies if b.visible]
@@ -178,9 +178,16 @@ class OraclePrior:
         k = len(params)
         tok = torch.stack(rows["tok"])
         rot = body.rotations.float()
+        # the heads' pixels, clamped to the image as the prior's are (a head outside the
+        # image lands on its border)
+        head = torch.stack(rows["transl"]).double()
+        Kd = K.double().to(head.device)
+        uv = head[:, :2] / head[:, 2:].clamp(min=1e-6) * Kd.diagonal()[:2] + Kd[:2, 2]
+        uv = torch.stack((uv[:, 0].clamp(0, W - 1), uv[:, 1].clamp(0, H - 1)), -1).float()
+        patch = torch.div(uv, p, rounding_mode="floor").long()
         return HumanPriors(
             track_ids=torch.tensor(rows["ids"], dtype=torch.int64), scores=torch.ones(k),
-            head_uv=torch.zeros(k, 2), head_patch=torch.zeros(k, 2, dtype=torch.int64),
+            head_uv=uv, head_patch=patch[:, [1, 0]],
             tokens=tok, fused_tokens=tok, dino_tokens=tok.new_zeros(k, 0), rotations=rot,
             pose6d=rot[..., :2].reshape(k, -1), shape=body.shape.float(),
             expression=body.expression.float(), transl=torch.stack(rows["transl"]).float(),

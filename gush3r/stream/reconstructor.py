@@ -55,7 +55,7 @@ from gush3r.stream.reconstruction import (
     Reconstruction,
     check_writable,
 )
-from gush3r.stream.tracking import Tracker, frame_observations, mask_support
+from gush3r.stream.tracking import Tracker, body_boxes, frame_observations, mask_support
 
 __all__ = ["FrameResult", "StreamingReconstructor"]
 # DecodedFrame, ReconstructorConfig and reconstructor_config_from_dict moved to
@@ -292,20 +292,28 @@ class StreamingReconstructor:
             return []
         if body is None:
             body = self.decoder.body(prior)
+        support, boxes = self._support(prior, body)
         obs = frame_observations(prior.c2w[0], h.transl, body.rotations, body.shape,
-                                 h.track_ids, self._support(prior, body), h.scores)
+                                 h.track_ids, support, h.scores, h.head_uv, prior.size, boxes)
         return self.tracker.assign(t, obs, self.human_decoder.initial_memory)
 
-    def _support(self, prior: PriorFrame, body: BodyParams) -> Tensor:
-        """``(K,)`` the share of each detected body on the human mask (ones when the tracker
-        does not ask, or there is no mask or body model to check with)."""
-        K = len(prior.humans)
-        if self.tracker.config.min_support <= 0 or prior.human_mask is None or (
-                prior.humans.vertices is None and self.body_model is None):
-            return torch.ones(K, dtype=torch.float64)
+    def _support(self, prior: PriorFrame, body: BodyParams
+                 ) -> tuple[Tensor | None, Tensor | None]:
+        """``(K,)`` the share of each detected body on the human mask and ``(K, 4)`` their
+        image boxes, each only when the tracker's settings ask for it (None otherwise, or
+        without a mask or body model to measure them with)."""
+        c = self.tracker.config
+        want_support = c.min_support > 0 and prior.human_mask is not None
+        want_boxes = c.duplicate_overlap < 1.0
+        if not (want_support or want_boxes) or (prior.humans.vertices is None
+                                                and self.body_model is None):
+            return None, None
         camera = prior_camera(prior)
         verts = self.decoder.world_vertices(prior, body, camera)
-        return mask_support(verts, camera.c2w, camera.K, prior.human_mask[0])
+        support = mask_support(verts, camera.c2w, camera.K, prior.human_mask[0]) \
+            if want_support else None
+        boxes = body_boxes(verts, camera.c2w, camera.K, prior.size) if want_boxes else None
+        return support, boxes
 
     @torch.no_grad()
     def accumulate(self, prior: PriorFrame, decoded: DecodedFrame, track_ids: list[int]

@@ -94,6 +94,12 @@ class TrackerConfig:
             human mask for it to open or feed a tentative track (0: no check).
         open_score: the detection score a detection needs to open a tentative track (the
             prior's own threshold lets weaker ones feed tracks already open; 0: any).
+        drop_outside: ignore detections whose head lies outside the image: Human3R's
+            detector scores the padded square it sees, and a cell in the padding gives a
+            head the prior clamps onto the image border (:class:`Observation`'s ``inside``).
+        duplicate_overlap: of detections whose body boxes overlap by more than this
+            (intersection over the smaller box), only the highest-scored is kept
+            (:func:`suppress_duplicates`; 1: all kept).
     """
 
     use_prior_ids: bool = True
@@ -110,6 +116,8 @@ class TrackerConfig:
     confirm_window: int = 4
     min_support: float = 0.0
     open_score: float = 0.0
+    drop_outside: bool = True
+    duplicate_overlap: float = 0.5
 
     def __post_init__(self) -> None:
         if self.max_missing < 0:
@@ -117,6 +125,9 @@ class TrackerConfig:
         if not 1 <= self.confirm_hits <= self.confirm_window:
             raise ValueError(f"TrackerConfig: need 1 <= confirm_hits ({self.confirm_hits}) <= "
                              f"confirm_window ({self.confirm_window})")
+        if not 0.0 < self.duplicate_overlap <= 1.0:
+            raise ValueError(f"TrackerConfig.duplicate_overlap = {self.duplicate_overlap}: an "
+                             "overlap in (0, 1]")
         if not 0.0 <= self.open_score <= 1.0:
             raise ValueError(f"TrackerConfig.open_score = {self.open_score}: a score in [0, 1]")
         if not 0.0 <= self.min_support <= 1.0:
@@ -169,7 +180,9 @@ class Observation:
     Attributes: position ``(3,)`` root/head position, rotation ``(3, 3)`` root orientation,
     shape ``(S,)``, prior_id: the prior's track id or None, support: the share of its body on
     the human mask (:func:`mask_support`; 1 when not known), score: its detection score (1
-    when not known).
+    when not known), inside: its head lies inside the image (False: the prior clamped it onto
+    the border, see :attr:`TrackerConfig.drop_outside`), box: ``(4,)`` its body's image box
+    (:func:`body_boxes`; None: not known, never suppressed as a duplicate).
     """
 
     position: Tensor
@@ -178,12 +191,15 @@ class Observation:
     prior_id: int | None = None
     support: float = 1.0
     score: float = 1.0
+    inside: bool = True
+    box: Tensor | None = None
 
 
 def frame_observations(c2w: Tensor, transl: Tensor, body_rotations: Tensor,
                        body_shape: Tensor, prior_ids: Tensor | None = None,
-                       support: Tensor | None = None, scores: Tensor | None = None
-                       ) -> list[Observation]:
+                       support: Tensor | None = None, scores: Tensor | None = None,
+                       head_uv: Tensor | None = None, size: tuple[int, int] | None = None,
+                       boxes: Tensor | None = None) -> list[Observation]:
     """The tracker's view of one frame's K detections.
 
     Args:
@@ -193,7 +209,16 @@ def frame_observations(c2w: Tensor, transl: Tensor, body_rotations: Tensor,
         prior_ids: ``(K,)`` the prior's track ids (None or empty: none).
         support: ``(K,)`` :func:`mask_support` (None: 1, not known).
         scores: ``(K,)`` detection scores (None: 1, not known).
+        head_uv: ``(K, 2)`` the heads' pixels as the prior gives them, clamped to the image
+            of ``size = (H, W)``: a head on the clamp's border lies outside (None: inside).
+        boxes: ``(K, 4)`` the bodies' image boxes (:func:`body_boxes`; None: not known).
     """
+    inside = [True] * len(transl)
+    if head_uv is not None and size is not None and len(head_uv):
+        H, W = size
+        u, v = head_uv[:, 0].double(), head_uv[:, 1].double()
+        out = (u <= 0) | (u >= W - 1) | (v <= 0) | (v >= H - 1)
+        inside = [not bool(x) for x in out]
     R, t = c2w[:3, :3], c2w[:3, 3]
     ids = prior_ids if prior_ids is not None and prior_ids.numel() else None
     return [Observation(position=R @ transl[k].to(R) + t,
@@ -202,7 +227,8 @@ def frame_observations(c2w: Tensor, transl: Tensor, body_rotations: Tensor,
                         prior_id=int(ids[k]) if ids is not None else None,
                         support=float(support[k]) if support is not None else 1.0,
                         score=float(scores[k]) if scores is not None and scores.numel()
-                        else 1.0)
+                        else 1.0, inside=inside[k],
+                        box=boxes[k] if boxes is not None else None)
             for k in range(len(transl))]
 
 
@@ -245,6 +271,58 @@ def mask_support(vertices: Tensor, c2w: Tensor, K: Tensor, mask: Tensor,
     count = inside.sum(-1)
     return torch.where(count > 0, on.sum(-1).double() / count.clamp(min=1).double(),
                        torch.zeros_like(count, dtype=torch.float64))
+
+
+def body_boxes(vertices: Tensor, c2w: Tensor, K: Tensor, size: tuple[int, int]) -> Tensor:
+    """``(K, 4)`` float64 image boxes ``(x0, y0, x1, y1)`` of the bodies' projected vertices
+    (``vertices (K, V, 3)`` world frame, the vertices in front of the camera), clipped to the
+    image ``size = (H, W)``; an empty box (zero area) for a body wholly outside."""
+    v = vertices.detach().double()
+    w2c = torch.linalg.inv(c2w.detach().double())
+    cam = v @ w2c[:3, :3].T + w2c[:3, 3]
+    z = cam[..., 2]
+    front = z > 1e-6
+    Kd = K.detach().double()
+    zs = z.clamp(min=1e-6)
+    u = Kd[0, 0] * cam[..., 0] / zs + Kd[0, 2]
+    r = Kd[1, 1] * cam[..., 1] / zs + Kd[1, 2]
+    H, W = size
+    inf = torch.tensor(float("inf"), dtype=torch.float64)
+    x0 = torch.where(front, u, inf).amin(-1).clamp(0, W)
+    y0 = torch.where(front, r, inf).amin(-1).clamp(0, H)
+    x1 = torch.where(front, u, -inf).amax(-1).clamp(0, W)
+    y1 = torch.where(front, r, -inf).amax(-1).clamp(0, H)
+    return torch.stack([x0, y0, torch.maximum(x1, x0), torch.maximum(y1, y0)], -1)
+
+
+def box_overlap(boxes: Tensor) -> Tensor:
+    """``(K, K)`` intersection over the smaller box's area of ``(K, 4)`` boxes (1: one box
+    inside the other; 0 for an empty box)."""
+    b = boxes.double()
+    lo = torch.maximum(b[:, None, :2], b[None, :, :2])
+    hi = torch.minimum(b[:, None, 2:], b[None, :, 2:])
+    inter = (hi - lo).clamp(min=0).prod(-1)
+    area = (b[:, 2:] - b[:, :2]).clamp(min=0).prod(-1)
+    small = torch.minimum(area[:, None], area[None, :])
+    return torch.where(small > 0, inter / small.clamp(min=1e-12), torch.zeros_like(inter))
+
+
+def suppress_duplicates(boxes: Tensor, scores: Tensor, threshold: float) -> list[bool]:
+    """Which detections to keep when several are one person: greedily by score, a detection
+    whose body box overlaps a kept one's by more than ``threshold`` (:func:`box_overlap`) is
+    dropped. ``threshold >= 1`` keeps everyone."""
+    n = int(boxes.shape[0])
+    if threshold >= 1.0 or n < 2:
+        return [True] * n
+    ov = box_overlap(boxes)
+    order = torch.argsort(scores.double(), descending=True, stable=True).tolist()
+    keep = [False] * n
+    kept: list[int] = []
+    for i in order:
+        if all(float(ov[i, j]) <= threshold for j in kept):
+            keep[i] = True
+            kept.append(i)
+    return keep
 
 
 @dataclass
@@ -301,12 +379,23 @@ class Tracker:
         c = self.config
         self._expire(frame)
         ids: list[int | None] = [None] * len(observations)
-        taken: set[int] = set()  # observations matched to a confirmed track
+        # observations matched to a confirmed track, or left out (a head outside the image)
+        taken: set[int] = {i for i, o in enumerate(observations)
+                           if c.drop_outside and not o.inside}
+        if c.duplicate_overlap < 1.0:
+            rest = [i for i, o in enumerate(observations) if i not in taken and o.box is not None]
+            if len(rest) > 1:
+                keep = suppress_duplicates(torch.stack([observations[i].box for i in rest]),
+                                           torch.tensor([observations[i].score for i in rest]),
+                                           c.duplicate_overlap)
+                taken |= {i for i, k in zip(rest, keep, strict=True) if not k}
+        ignored = set(taken)
         free = set(self.tracks)
         if c.use_prior_ids:
             by_prior = {t.prior_id: t.id for t in self.tracks.values() if t.prior_id is not None}
             for i, o in enumerate(observations):
-                if o.prior_id is not None and by_prior.get(o.prior_id) in free:
+                if i not in ignored and o.prior_id is not None and \
+                        by_prior.get(o.prior_id) in free:
                     ids[i] = by_prior[o.prior_id]
                     free.discard(ids[i])
                     taken.add(i)
