@@ -252,3 +252,13 @@ def test_heads_outside_the_image_and_duplicates_are_left_out():
     assert keep_all.assign(0, obs, _mem) == [0, 1, 2]
     with pytest.raises(ValueError, match="duplicate_overlap"):
         TrackerConfig(duplicate_overlap=0.0)
+
+
+def test_trusted_observations_are_people_at_once():
+    tr = Tracker(TrackerConfig(use_prior_ids=False, confirm_hits=3, confirm_window=5,
+                               duplicate_overlap=0.5))
+    a, b = _obs(0.0), _obs(0.3)
+    a.inside = False
+    a.box = b.box = torch.tensor([0.0, 0, 10, 10])
+    assert tr.assign(0, [a, b], _mem, trusted=True) == [0, 1]
+    assert tr.assign(1, [a, b], _mem) == [None, 1]  # untrusted: the outside head is ignored

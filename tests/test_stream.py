@@ -528,8 +528,17 @@ def test_people_appear_once_confirmed_and_tentative_ones_stay_out_of_the_scene(t
 
     from gush3r.stream.tracking import TrackerConfig
 
+    class Detector:  # the oracle's frames as a detector would give them: not trusted
+        def __init__(self, oracle):
+            self.oracle = oracle
+
+        def __getattr__(self, name):
+            return getattr(self.oracle, name)
+
     seq, body = synth_seq
     rec = _reconstructor(tiny, seq, body)
+    assert rec.step(0).track_ids  # the oracle's people are the truth: people at once
+    rec.prior = Detector(rec.prior)
     # (the two people stand close: their body boxes overlap, so no duplicate suppression)
     rec.config = replace(rec.config, tracker=TrackerConfig(confirm_hits=2, confirm_window=4,
                                                            duplicate_overlap=1.0))

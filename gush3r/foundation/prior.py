@@ -55,7 +55,7 @@ class HumanPriors:
     def __len__(self) -> int:
         return int(self.track_ids.numel())
 
-    def select(self, index: list[int] | Tensor) -> HumanPriors:
+    def select(self, index: list[int] | Int[Tensor, " k"]) -> HumanPriors:
         """The humans at ``index`` (detection positions, in that order)."""
         idx = torch.as_tensor(index, dtype=torch.int64, device=self.track_ids.device)
         fields = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
@@ -142,7 +142,7 @@ class PriorFrame:
         """``(H, W)``."""
         return int(self.image.shape[-2]), int(self.image.shape[-1])
 
-    def with_people(self, index: list[int] | Tensor) -> PriorFrame:
+    def with_people(self, index: list[int] | Int[Tensor, " k"]) -> PriorFrame:
         """The frame with only the people at ``index`` (``humans`` and ``human_tokens``;
         the mask, the score map and everything else unchanged)."""
         idx = torch.as_tensor(index, dtype=torch.int64)

@@ -50,6 +50,7 @@ from gush3r.stream.config import (
 )
 from gush3r.stream.decode import DecodedFrame, FrameDecoder, prior_camera
 from gush3r.stream.model import DECODERS_SHIPPED, Gush3rModel, ModelSpec, load_model
+from gush3r.stream.oracle import OraclePrior
 from gush3r.stream.reconstruction import (
     FrameHuman,
     Reconstruction,
@@ -292,10 +293,12 @@ class StreamingReconstructor:
             return []
         if body is None:
             body = self.decoder.body(prior)
-        support, boxes = self._support(prior, body)
+        # the oracle's people are the truth: no check against a detector's mistakes
+        trusted = isinstance(self.prior, OraclePrior)
+        support, boxes = (None, None) if trusted else self._support(prior, body)
         obs = frame_observations(prior.c2w[0], h.transl, body.rotations, body.shape,
                                  h.track_ids, support, h.scores, h.head_uv, prior.size, boxes)
-        return self.tracker.assign(t, obs, self.human_decoder.initial_memory)
+        return self.tracker.assign(t, obs, self.human_decoder.initial_memory, trusted=trusted)
 
     def _support(self, prior: PriorFrame, body: BodyParams
                  ) -> tuple[Tensor | None, Tensor | None]:

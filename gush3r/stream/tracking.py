@@ -26,7 +26,7 @@ moved while hidden, or whose position drifted with the camera, be found again).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
@@ -367,7 +367,7 @@ class Tracker:
         return {rows[r]: c for r, c in hungarian(finite) if np.isfinite(cost[r, c])}
 
     def assign(self, frame: int, observations: list[Observation],
-               new_memory) -> list[int | None]:
+               new_memory, *, trusted: bool = False) -> list[int | None]:
         """Track ids of this frame's observations: a confirmed track's id, or None for a
         detection that is (or opened, or fed) a tentative track or was left out.
 
@@ -375,8 +375,14 @@ class Tracker:
             frame: frame index (increasing).
             observations: the detected people.
             new_memory: ``f(k) -> (k, D)`` memory tokens for k newly confirmed tracks.
+            trusted: the observations are the truth (the oracle prior's people): each is a
+                person at once, and none is dropped as a detector's mistake (no confirmation,
+                no head or duplicate or support check); matching and gates as always.
         """
         c = self.config
+        if trusted:
+            c = replace(c, confirm_hits=1, confirm_window=1, min_support=0.0, open_score=0.0,
+                        drop_outside=False, duplicate_overlap=1.0)
         self._expire(frame)
         ids: list[int | None] = [None] * len(observations)
         # observations matched to a confirmed track, or left out (a head outside the image)
