@@ -238,6 +238,19 @@ def rotation_angle(a: Tensor, b: Tensor) -> Tensor:
     return torch.arccos(c.clamp(-1.0, 1.0))
 
 
+def _project(vertices: Tensor, c2w: Tensor, K: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """World-frame ``vertices (K, V, 3)`` through camera ``c2w (4, 4)`` and ``K (3, 3)``:
+    float64 pixel columns ``u`` and rows ``r`` ``(K, V)`` and which lie in front of it."""
+    v = vertices.detach().double()
+    w2c = torch.linalg.inv(c2w.detach().double())
+    cam = v @ w2c[:3, :3].T + w2c[:3, 3]
+    z = cam[..., 2]
+    Kd = K.detach().double()
+    zs = z.clamp(min=1e-6)
+    return (Kd[0, 0] * cam[..., 0] / zs + Kd[0, 2], Kd[1, 1] * cam[..., 1] / zs + Kd[1, 2],
+            z > 1e-6)
+
+
 def mask_support(vertices: Tensor, c2w: Tensor, K: Tensor, mask: Tensor,
                  threshold: float = 0.5) -> Tensor:
     """The share of each body's vertices that project onto the human mask.
@@ -253,15 +266,7 @@ def mask_support(vertices: Tensor, c2w: Tensor, K: Tensor, mask: Tensor,
         of the camera), the share that land on a mask pixel (0 for a body wholly outside
         the image): a person at the border is judged by the part the camera sees.
     """
-    v = vertices.detach().double()
-    w2c = torch.linalg.inv(c2w.detach().double())
-    cam = v @ w2c[:3, :3].T + w2c[:3, 3]
-    z = cam[..., 2]
-    front = z > 1e-6
-    Kd = K.detach().double()
-    zs = z.clamp(min=1e-6)
-    u = Kd[0, 0] * cam[..., 0] / zs + Kd[0, 2]
-    r = Kd[1, 1] * cam[..., 1] / zs + Kd[1, 2]
+    u, r, front = _project(vertices, c2w, K)
     H, W = mask.shape[-2:]
     col, row = u.floor().long(), r.floor().long()
     inside = front & (col >= 0) & (col < W) & (row >= 0) & (row < H)
@@ -277,15 +282,7 @@ def body_boxes(vertices: Tensor, c2w: Tensor, K: Tensor, size: tuple[int, int]) 
     """``(K, 4)`` float64 image boxes ``(x0, y0, x1, y1)`` of the bodies' projected vertices
     (``vertices (K, V, 3)`` world frame, the vertices in front of the camera), clipped to the
     image ``size = (H, W)``; an empty box (zero area) for a body wholly outside."""
-    v = vertices.detach().double()
-    w2c = torch.linalg.inv(c2w.detach().double())
-    cam = v @ w2c[:3, :3].T + w2c[:3, 3]
-    z = cam[..., 2]
-    front = z > 1e-6
-    Kd = K.detach().double()
-    zs = z.clamp(min=1e-6)
-    u = Kd[0, 0] * cam[..., 0] / zs + Kd[0, 2]
-    r = Kd[1, 1] * cam[..., 1] / zs + Kd[1, 2]
+    u, r, front = _project(vertices, c2w, K)
     H, W = size
     inf = torch.tensor(float("inf"), dtype=torch.float64)
     x0 = torch.where(front, u, inf).amin(-1).clamp(0, W)
