@@ -268,6 +268,18 @@ def test_hungarian_is_optimal():
         assert math.isclose(got, best, rel_tol=1e-12)
 
 
+def _every_detection():
+    from gush3r.stream import ReconstructorConfig
+
+    # random weights detect different spots in every frame: here each is a person at once
+    return ReconstructorConfig(tracker=TrackerConfig(confirm_hits=1, confirm_window=1,
+                                                     drop_outside=False,
+                                                     duplicate_overlap=1.0))
+
+
+EVERY_DETECTION = _every_detection()
+
+
 def _obs(x, yaw=0.0, prior_id=None):
     c, s = math.cos(yaw), math.sin(yaw)
     R = torch.tensor([[c, 0, s], [0, 1.0, 0], [-s, 0, c]])
@@ -435,7 +447,7 @@ def test_reconstructor_with_an_smplx_body_head(tmp_path):
     model = Human3R(cfg, StreamConfig(image_size=128), body_model=body).eval()
     rec = StreamingReconstructor(
         model, SceneGaussianDecoder(SceneDecoderConfig.for_foundation(cfg)),
-        HumanGaussianDecoder(HumanDecoderConfig.for_foundation(cfg)))
+        HumanGaussianDecoder(HumanDecoderConfig.for_foundation(cfg)), EVERY_DETECTION)
     for seed in range(3):
         r = rec.step(_frame(seed))
         if r.humans:
@@ -480,7 +492,8 @@ def test_body_model_given_only_to_the_reconstructor(tiny, synth_seq):
     torch.manual_seed(0)
     rec = StreamingReconstructor(
         model, SceneGaussianDecoder(SceneDecoderConfig.for_foundation(tiny.cfg)),
-        HumanGaussianDecoder(HumanDecoderConfig.for_foundation(tiny.cfg)), body_model=body)
+        HumanGaussianDecoder(HumanDecoderConfig.for_foundation(tiny.cfg)), EVERY_DETECTION,
+        body_model=body)
     assert model.body_model is None
     for i in range(3):
         r = rec.step(seq.read_rgb(i))
