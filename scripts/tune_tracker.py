@@ -138,7 +138,7 @@ def _record_sequence(model, seq, frames: int) -> list[dict]:
         fr, crop = seq.frame(i), crops[i]
         g = _gt_people_in_camera(fr, bm, crop)
         H, W = crop.size
-        return g["uv"].double(), _kept_ids(fr, crop), head_radius(W, H)
+        return g["uv"].double(), _kept_ids(fr, crop, bm), head_radius(W, H)
 
     return record(model, prior, inputs(), gt_of)
 
@@ -151,11 +151,8 @@ def synthetic(model, root: str, limit: int, frames: int) -> dict[str, list[dict]
             for seq in open_dataset(root, "synth")[:limit]}
 
 
-def _kept_ids(fr, crop):
+def _kept_ids(fr, crop, bm):
     """The person ids of the heads _gt_people_in_camera keeps (same rule, same order)."""
-    from gush3r.body import AnnyBody
-
-    bm = AnnyBody()
     head = bm.joint_names.index("head")
     bodies = [b for b in fr.bodies if b.visible]
     heads = []

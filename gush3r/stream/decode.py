@@ -163,10 +163,10 @@ class FrameDecoder(nn.Module):
             appearance: ``(K, V, A)`` their appearance memories so far (None: nothing seen
                 yet, new tracks); used by the Human Gaussian Decoder's pixel branch.
             people: decode only the detections at these positions (the tracker's confirmed
-                people; K is then ``len(people)``, and ``memory``, ``body`` given for all
-                detections or for these, ``appearance`` for these); the scene filter still
-                sees every detection (a tentative person's pixels stay out of the scene).
-                None: every detection.
+                people; K is then ``len(people)``: ``memory`` and ``appearance`` are these
+                people's, ``body`` every detection's); the scene filter still sees every
+                detection (a tentative person's pixels stay out of the scene). None: every
+                detection.
         """
         camera = prior_camera(prior_frame)
         region = autocast(self.config.precision, prior_frame.image.device)
@@ -174,7 +174,7 @@ class FrameDecoder(nn.Module):
             pixels = self.scene_decoder(prior_frame) if scene else None
         keep = self.scene_keep(prior_frame, camera) if scene else None
         if people is not None and humans:
-            if body is not None and len(body.shape) == len(prior_frame.humans) != len(people):
+            if body is not None:
                 body = body.select(torch.as_tensor(people, dtype=torch.int64))
             prior_frame = prior_frame.with_people(people)
         h = prior_frame.humans

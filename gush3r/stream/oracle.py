@@ -180,7 +180,8 @@ class OraclePrior:
         rot = body.rotations.float()
         # the heads' pixels, clamped to the image as the prior's are (a head outside the
         # image lands on its border)
-        head = torch.stack(rows["transl"]).double()
+        transl = torch.stack(rows["transl"])
+        head = transl.double()
         Kd = K.double().to(head.device)
         uv = head[:, :2] / head[:, 2:].clamp(min=1e-6) * Kd.diagonal()[:2] + Kd[:2, 2]
         uv = torch.stack((uv[:, 0].clamp(0, W - 1), uv[:, 1].clamp(0, H - 1)), -1).float()
@@ -190,5 +191,5 @@ class OraclePrior:
             head_uv=uv, head_patch=patch[:, [1, 0]],
             tokens=tok, fused_tokens=tok, dino_tokens=tok.new_zeros(k, 0), rotations=rot,
             pose6d=rot[..., :2].reshape(k, -1), shape=body.shape.float(),
-            expression=body.expression.float(), transl=torch.stack(rows["transl"]).float(),
+            expression=body.expression.float(), transl=transl.float(),
             body=body, vertices=torch.stack(rows["verts"]).float())

@@ -295,12 +295,12 @@ class StreamingReconstructor:
             body = self.decoder.body(prior)
         # the oracle's people are the truth: no check against a detector's mistakes
         trusted = isinstance(self.prior, OraclePrior)
-        support, boxes = (None, None) if trusted else self._support(prior, body)
+        support, boxes = (None, None) if trusted else self._detection_checks(prior, body)
         obs = frame_observations(prior.c2w[0], h.transl, body.rotations, body.shape,
                                  h.track_ids, support, h.scores, h.head_uv, prior.size, boxes)
         return self.tracker.assign(t, obs, self.human_decoder.initial_memory, trusted=trusted)
 
-    def _support(self, prior: PriorFrame, body: BodyParams
+    def _detection_checks(self, prior: PriorFrame, body: BodyParams
                  ) -> tuple[Tensor | None, Tensor | None]:
         """``(K,)`` the share of each detected body on the human mask and ``(K, 4)`` their
         image boxes, each only when the tracker's settings ask for it (None otherwise, or

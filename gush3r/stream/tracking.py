@@ -322,6 +322,16 @@ def suppress_duplicates(boxes: Tensor, scores: Tensor, threshold: float) -> list
     return keep
 
 
+def _observe(track: Track | Tentative, frame: int, obs: Observation) -> None:
+    """A track (confirmed or tentative) matched to ``obs`` in ``frame``: one more hit, and
+    what matching compares taken from the observation."""
+    track.last_seen, track.position, track.rotation = frame, obs.position, obs.rotation
+    track.shape = obs.shape
+    track.hits += 1
+    if obs.prior_id is not None:
+        track.prior_id = obs.prior_id
+
+
 @dataclass
 class Tracker:
     """Assigns track ids and holds the memory tokens (see the module docstring)."""
@@ -392,12 +402,11 @@ class Tracker:
                                            torch.tensor([observations[i].score for i in rest]),
                                            c.duplicate_overlap)
                 taken |= {i for i, k in zip(rest, keep, strict=True) if not k}
-        ignored = set(taken)
         free = set(self.tracks)
         if c.use_prior_ids:
             by_prior = {t.prior_id: t.id for t in self.tracks.values() if t.prior_id is not None}
             for i, o in enumerate(observations):
-                if i not in ignored and o.prior_id is not None and \
+                if i not in taken and o.prior_id is not None and \
                         by_prior.get(o.prior_id) in free:
                     ids[i] = by_prior[o.prior_id]
                     free.discard(ids[i])
@@ -410,12 +419,7 @@ class Tracker:
             taken.add(i)
         for i, tid in enumerate(ids):
             if tid is not None:
-                t, o = self.tracks[tid], observations[i]
-                t.last_seen, t.position, t.rotation = frame, o.position, o.rotation
-                t.shape = o.shape
-                t.hits += 1
-                if o.prior_id is not None:
-                    t.prior_id = o.prior_id
+                _observe(self.tracks[tid], frame, observations[i])
         # what is left feeds or opens tentative tracks, when the mask supports it
         supported = [i for i, o in enumerate(observations)
                      if i not in taken and o.support >= c.min_support]
@@ -425,11 +429,7 @@ class Tracker:
             o = observations[i]
             if i in matched:
                 tent = self.tentative[matched[i]]
-                tent.hits += 1
-                tent.last_seen, tent.position, tent.rotation, tent.shape = (
-                    frame, o.position, o.rotation, o.shape)
-                if o.prior_id is not None:
-                    tent.prior_id = o.prior_id
+                _observe(tent, frame, o)
             elif o.score >= c.open_score:
                 tent = Tentative(frame, frame, o.position, o.rotation, o.shape, o.prior_id)
                 self.tentative.append(tent)
