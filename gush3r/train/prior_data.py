@@ -34,6 +34,16 @@ from torch.utils.data import Dataset
 
 from gush3r.camera import world_to_camera
 from gush3r.data.augment import Look, PhotoAugment, apply_look, draw_look
+from gush3r.data.lens import (
+    Lens,
+    LensAugment,
+    corner_radius,
+    distort,
+    draw_lens,
+    fit_lens,
+    lens_warp,
+    pixel_rays,
+)
 from gush3r.data.open import open_dataset
 from gush3r.data.sequence import Sequence
 from gush3r.data.transforms import resize_nearest
@@ -60,6 +70,8 @@ class ClipSpec:
             the network image.
         augment: the photometric augmentation's ranges (:mod:`gush3r.data.augment`; one look
             drawn per clip), None for the frames as rendered.
+        lens: the lens distortion's ranges (:mod:`gush3r.data.lens`; one lens drawn per
+            clip, the targets moved with the pixels), None for pinhole frames.
     """
 
     length: int = 8
@@ -70,6 +82,7 @@ class ClipSpec:
     dino_patch: int = 14
     min_person_pixels: int = 40
     augment: PhotoAugment | None = None
+    lens: LensAugment | None = None
 
     def __post_init__(self) -> None:
         for name in ("length", "max_stride", "start_every", "image_size", "mhmr_res",
@@ -101,9 +114,11 @@ def _mask_to_square(mask: Tensor, box: tuple[int, int, int, int], res: int) -> T
 
 
 def _people(bodies, person_ids: list[int], body_model: BodyModel, K: Tensor, w2c: Tensor,
-            instance: Tensor, size, spec: ClipSpec) -> dict[str, Tensor]:
+            instance: Tensor, size, spec: ClipSpec, lens: Lens | None = None
+            ) -> dict[str, Tensor]:
     """One frame's visible people (see the module docstring): ``bodies`` its
-    :class:`~gush3r.data.sequence.FrameBody` list, ``person_ids`` the sequence's."""
+    :class:`~gush3r.data.sequence.FrameBody` list, ``person_ids`` the sequence's; ``lens``
+    moves their heads' pixels as it moved the image's."""
     from gush3r.stream.oracle import rigid_body_params
 
     H, W = size
@@ -125,7 +140,10 @@ def _people(bodies, person_ids: list[int], body_model: BodyModel, K: Tensor, w2c
             head = body_model.posed_joints(cam)[0, head_j].double()
         if head[2] < 0.1:
             continue
-        uv = (head[:2] / head[2]) * torch.stack([K[0, 0], K[1, 1]]) + K[:2, 2]
+        xy = head[:2] / head[2]
+        if lens is not None:
+            xy = torch.from_numpy(distort(xy.numpy(), lens))
+        uv = xy * torch.stack([K[0, 0], K[1, 1]]) + K[:2, 2]
         if not (0 <= uv[0] < W and 0 <= uv[1] < H):
             continue
         uv_m = (uv + pad) * (R / m)
@@ -158,10 +176,12 @@ def _people(bodies, person_ids: list[int], body_model: BodyModel, K: Tensor, w2c
 
 
 def clip_targets(seq: Sequence, frames: list[int], spec: ClipSpec, body_model: BodyModel,
-                 look: Look | None = None) -> dict:
+                 look: Look | None = None, lens: Lens | None = None) -> dict:
     """The network inputs and targets of ``frames`` of ``seq`` (see the module docstring);
     ``look``: the clip's photometric look (:func:`~gush3r.data.augment.apply_look`, the
-    images only: every target stays the truth).
+    images only: every target stays the truth); ``lens``: the clip's lens distortion
+    (:func:`~gush3r.data.lens.lens_warp`: the image, depth and masks resampled, the points
+    on the undistorted rays, the heads distorted; ``K`` is the pinhole part).
 
     Returns a dict: ``img (T, 3, H, W)`` and ``img_mhmr (T, 3, R, R)`` in [-1, 1];
     ``pts_self``, ``pts_world (T, H, W, 3)``; ``valid (T, H, W)`` bool; ``c2w (T, 4, 4)``;
@@ -173,20 +193,38 @@ def clip_targets(seq: Sequence, frames: list[int], spec: ClipSpec, body_model: B
     out: dict[str, list] = {k: [] for k in ("img", "img_mhmr", "pts_self", "pts_world",
                                             "valid", "c2w", "K", "mask", "people")}
     w_first = None
+    if lens is not None and lens.identity:
+        lens = None
     for t, i in enumerate(frames):
         fr = seq.frame(i)
-        rgb = fr.rgb if look is None else apply_look(fr.rgb.numpy(), look, t)
+        rgb, K0 = fr.rgb, fr.K.double()
+        depth0 = torch.where(fr.depth_valid, fr.depth, torch.zeros_like(fr.depth))
+        instance0 = fr.instance_mask
+        if lens is not None:  # the optics come before the sensor's look
+            H0, W0 = depth0.shape
+            lens = fit_lens(lens, corner_radius(K0.numpy(), W0, H0))
+            warp = lens_warp(K0.numpy(), W0, H0, lens)
+            rgb = torch.from_numpy(warp.image(rgb.numpy()))
+            depth0 = torch.from_numpy(warp.nearest(depth0.numpy()))
+            instance0 = torch.from_numpy(warp.nearest(instance0.numpy()))
+            K0 = torch.from_numpy(warp.K_out)
+        if look is not None:
+            rgb = apply_look(rgb.numpy(), look, t)
         prep = prepare_frame(rgb, spec.image_size, spec.mhmr_res)
         H, W = prep.size
         crop = prep.crop
-        K = crop.intrinsics(fr.K.double())
-        depth = crop.apply(torch.where(fr.depth_valid, fr.depth, torch.zeros_like(fr.depth)))
-        instance = crop.apply(fr.instance_mask)
+        K = crop.intrinsics(K0)
+        depth = crop.apply(depth0)
+        instance = crop.apply(instance0)
         c2w = fr.c2w.double()
         if w_first is None:
             w_first = world_to_camera(c2w)
         rel = w_first @ c2w
-        pts = _backproject(depth, K)
+        if lens is None:
+            pts = _backproject(depth, K)
+        else:
+            rays = torch.from_numpy(pixel_rays(K.numpy(), W, H, lens))
+            pts = torch.cat((rays, torch.ones_like(rays[..., :1])), -1) * depth[..., None].double()
         out["img"].append(prep.img[0])
         out["img_mhmr"].append(prep.img_mhmr[0])
         out["pts_self"].append(pts.float())
@@ -196,7 +234,7 @@ def clip_targets(seq: Sequence, frames: list[int], spec: ClipSpec, body_model: B
         out["K"].append(K.float())
         out["mask"].append(_mask_to_square(instance > 0, prep.mhmr_box, spec.mhmr_res))
         out["people"].append(_people(fr.bodies, seq.meta.person_ids, body_model, K,
-                                     world_to_camera(c2w), instance, (H, W), spec))
+                                     world_to_camera(c2w), instance, (H, W), spec, lens))
     clip = {k: (torch.stack(v) if k != "people" else v) for k, v in out.items()}
     clip["source"] = (str(seq.path), list(frames))
     return clip
@@ -302,7 +340,7 @@ class PriorClips(Dataset):
         k, _ = self.index[i]
         seq = self._sequence(k)
         return clip_targets(seq, self.frames_of(i, len(seq)), self.spec, self.body_model(),
-                            self.look_of(i))
+                            self.look_of(i), self.lens_of(i))
 
     def look_of(self, i: int) -> Look | None:
         """Clip ``i``'s photometric look (drawn from ``seed`` and ``i``; None without
@@ -310,6 +348,12 @@ class PriorClips(Dataset):
         if self.spec.augment is None:
             return None
         return draw_look(np.random.default_rng([self.seed, i, 0xA46]), self.spec.augment)
+
+    def lens_of(self, i: int) -> Lens | None:
+        """Clip ``i``'s lens (drawn from ``seed`` and ``i``; None without ``spec.lens``)."""
+        if self.spec.lens is None:
+            return None
+        return draw_lens(np.random.default_rng([self.seed, i, 0x1E5]), self.spec.lens)
 
 
 def clip_length_at(step: int, lo: int, hi: int, ramp: int) -> int:

@@ -38,13 +38,16 @@ def default_config(steps: int = 1800) -> TrainConfig:
 
 def _spec(model, task: PriorTaskConfig) -> ClipSpec:
     from gush3r.data.augment import PhotoAugment
+    from gush3r.data.lens import LensAugment
     from gush3r.foundation.presets import PRESET_IMAGE_SIZE
 
     c = model.cfg
     augment = PhotoAugment().scaled(task.augment) if task.augment > 0 else None
+    lens = LensAugment().scaled(task.lens) if task.lens > 0 else None
     return ClipSpec(length=task.clip_max, max_stride=task.max_stride,
                     image_size=PRESET_IMAGE_SIZE.get(task.preset, 512),
-                    mhmr_res=c.mhmr_img_res, dino_patch=c.dino_patch, augment=augment)
+                    mhmr_res=c.mhmr_img_res, dino_patch=c.dino_patch, augment=augment,
+                    lens=lens)
 
 
 #: scores a prior on sequences with the test protocol: ``(prior, body_model, sequences,

@@ -64,6 +64,8 @@ class PriorTaskConfig:
         augment: strength of the photometric augmentation of the training clips, 0 (off) to
             1 (:class:`~gush3r.data.augment.PhotoAugment`'s ranges); validation is never
             augmented.
+        lens: strength of the lens distortion of the training clips, 0 (pinhole) to 1
+            (:class:`~gush3r.data.lens.LensAugment`'s ranges); validation is never distorted.
         w_*: loss weights (see the module docstring).
     """
 
@@ -76,6 +78,7 @@ class PriorTaskConfig:
     alpha: float = 0.2
     val_frames: int = 16
     augment: float = 0.0
+    lens: float = 0.0
     w_pointmap: float = 1.0
     w_metric: float = 0.5
     w_pose: float = 1.0
@@ -104,8 +107,10 @@ class PriorTaskConfig:
         if not 1 <= self.clip_min <= self.clip_max:
             raise ValueError(f"PriorTaskConfig: need 1 <= clip_min ({self.clip_min}) <= "
                              f"clip_max ({self.clip_max})")
-        if not 0.0 <= self.augment <= 1.0:
-            raise ValueError(f"PriorTaskConfig.augment = {self.augment}: a strength in [0, 1]")
+        for name in ("augment", "lens"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"PriorTaskConfig.{name} = {getattr(self, name)}: a strength "
+                                 "in [0, 1]")
         if self.max_stride < 1 or self.curriculum_steps < 0 or self.val_frames < 0:
             raise ValueError("PriorTaskConfig: max_stride must be >= 1, curriculum_steps and "
                              "val_frames >= 0")
