@@ -96,10 +96,12 @@ def test_synth_calls_the_generator(tmp_path, monkeypatch, capsys):
     calls = []
 
     def generate_sequences(out_dir, num_sequences, num_frames, width, height, seed, people,
-                           split, progress=True, workers=1, overwrite=False):
+                           split, progress=True, workers=1, overwrite=False,
+                           textures="procedural"):
         calls.append(dict(out_dir=out_dir, num_sequences=num_sequences, num_frames=num_frames,
                           width=width, height=height, seed=seed, people=people, split=split,
-                          progress=progress, workers=workers, overwrite=overwrite))
+                          progress=progress, workers=workers, overwrite=overwrite,
+                          textures=textures))
         return [out_dir / f"seq_{i:04d}" for i in range(num_sequences)]
 
     fake = types.ModuleType("gush3r.data.synth")
@@ -110,10 +112,12 @@ def test_synth_calls_the_generator(tmp_path, monkeypatch, capsys):
                  "--no-progress", "--workers", "3"]) == 0
     assert calls[-1] == dict(out_dir=tmp_path, num_sequences=2, num_frames=5, width=40,
                              height=30, seed=7, people=(1, 3), split="val", progress=False,
-                             workers=3, overwrite=False)
+                             workers=3, overwrite=False, textures="procedural")
     assert "seq_0001" in capsys.readouterr().out
     assert main(["synth", "--out", str(tmp_path), "--people", "2"]) == 0
     assert calls[-1]["people"] == (2, 2) and calls[-1]["split"] is None
+    assert main(["synth", "--out", str(tmp_path), "--textures", "natural"]) == 0
+    assert calls[-1]["textures"] == "natural"
     with pytest.raises(SystemExit):
         main(["synth", "--people", "4-1"])
     with pytest.raises(SystemExit):

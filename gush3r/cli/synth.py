@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from enum import Enum
 from pathlib import Path
 from typing import Annotated
 
@@ -15,6 +16,11 @@ from gush3r.cli._base import (
     parse_people,
     parse_size,
 )
+
+
+class Textures(str, Enum):
+    procedural = "procedural"
+    natural = "natural"
 
 
 @cli_command("synth", help="generate synthetic sequences (people in a scene) for training")
@@ -38,6 +44,9 @@ def synth(
     overwrite: Annotated[bool, typer.Option(
         help="replace finished sequences made with other settings (default: refuse; the "
              "same settings resume, skipping finished ones)")] = False,
+    textures: Annotated[Textures, typer.Option(
+        help="procedural, or natural: about half the materials and clothes become dead "
+             "leaves (natural images' edges and spectrum)")] = Textures.procedural,
 ) -> int:
     try:
         from gush3r.data.synth import generate_sequences
@@ -52,6 +61,7 @@ def synth(
         out_dir=Path(out), num_sequences=sequences, num_frames=frames, width=w, height=h,
         seed=seed, people=(lo, hi), split=None if split is None else Split(split).value,
         progress=progress, workers=workers, overwrite=overwrite,
+        textures=Textures(textures).value,
     )
     dt = time.perf_counter() - t0
     print(f"gush3r synth: {len(paths)} sequences of {frames} frames ({w}x{h}) in {dt:.1f} s "

@@ -31,6 +31,7 @@ from gush3r.data.synth.rig import BodyRig
 from gush3r.data.synth.scene import StaticScene, TriMesh, random_scene
 from gush3r.data.synth.shading import Lighting
 from gush3r.data.synth.splits import SPLIT_SEEDS, split_of_seed, split_seed
+from gush3r.data.synth.textures import naturalised
 
 __all__ = ["FPS", "GENERATOR_VERSION", "PersonPlan", "SequencePlan", "default_body",
            "generate_sequence", "generate_sequences", "plan_sequence", "posed_people",
@@ -38,6 +39,8 @@ __all__ = ["FPS", "GENERATOR_VERSION", "PersonPlan", "SequencePlan", "default_bo
 
 GENERATOR = "gush3r.data.synth"
 GENERATOR_VERSION = 1
+#: the texture sets: the procedural kinds, or with natural images' statistics mixed in
+TEXTURES = ("procedural", "natural")
 FPS = 30.0
 MAX_PEOPLE = 8
 _FORWARD_CHUNK = 8  # frames per batched body forward
@@ -124,9 +127,17 @@ def _check_people(people: tuple[int, int]) -> tuple[int, int]:
 def plan_sequence(seed: int, num_frames: int, width: int, height: int,
                   people: tuple[int, int] = (1, 2), *, body: AnnyBody | None = None,
                   fps: float = FPS, scene_kind: str | None = None,
-                  camera_kind: str | None = None) -> SequencePlan:
+                  camera_kind: str | None = None, textures: str = "procedural"
+                  ) -> SequencePlan:
     """Draws a sequence from ``seed``: a scene (``scene_kind`` ``"room"``/``"open"`` or
-    random), a camera path (``camera_kind`` or random), ``people[0]..people[1]`` people."""
+    random), a camera path (``camera_kind`` or random), ``people[0]..people[1]`` people.
+
+    ``textures="natural"`` then turns about half the scene's materials and of the clothes
+    into dead leaves of their own colours (:func:`~.textures.naturalised`: natural images'
+    edges and spectrum), drawn from a stream of their own, so everything else is the
+    procedural plan's."""
+    if textures not in TEXTURES:
+        raise ValueError(f"textures must be one of {TEXTURES}, got {textures!r}")
     if num_frames < 1:
         raise ValueError(f"num_frames must be >= 1, got {num_frames}")
     lo, hi = _check_people(people)
@@ -153,6 +164,12 @@ def plan_sequence(seed: int, num_frames: int, width: int, height: int,
                                enter=enter, cross=cross)
         plans.append(PersonPlan(k, look, motion, motion.rotations.astype(np.float32),
                                 motion.translation.astype(np.float32), shape32))
+    if textures == "natural":
+        trng = np.random.default_rng([int(seed), 0x7E47])
+        scene.materials[:] = [naturalised(trng, m) for m in scene.materials]
+        for person in plans:  # the clothes (top and bottom), not the skin, hair or shoes
+            mats = person.appearance.materials
+            mats[2:4] = [naturalised(trng, m, 0.4) for m in mats[2:4]]
     R0 = w0[:3, :3]
     lighting = Lighting(light_dir=R0 @ scene.light_dir, up=R0 @ np.array([0.0, 1.0, 0.0]),
                         ambient=scene.ambient, diffuse=scene.diffuse, sky=scene.sky)
@@ -192,11 +209,16 @@ def posed_people(plan: SequencePlan, frames, body: AnnyBody | None = None
 
 
 def _settings(people: tuple[int, int], supersample: int, fps: float, scene_kind: str | None,
-              camera_kind: str | None, cull_back_faces: bool) -> dict:
-    """Everything besides seed, frame count and size that changes a sequence's files."""
-    return {"generator_version": GENERATOR_VERSION, "people": [int(people[0]), int(people[1])],
-            "supersample": int(supersample), "fps": float(fps), "scene_kind": scene_kind,
-            "camera_kind": camera_kind, "cull_back_faces": bool(cull_back_faces)}
+              camera_kind: str | None, cull_back_faces: bool,
+              textures: str = "procedural") -> dict:
+    """Everything besides seed, frame count and size that changes a sequence's files
+    (``textures`` only when not the default, so earlier sequences still resume)."""
+    out = {"generator_version": GENERATOR_VERSION, "people": [int(people[0]), int(people[1])],
+           "supersample": int(supersample), "fps": float(fps), "scene_kind": scene_kind,
+           "camera_kind": camera_kind, "cull_back_faces": bool(cull_back_faces)}
+    if textures != "procedural":
+        out["textures"] = textures
+    return out
 
 
 def _is_complete(path: Path, num_frames: int, width: int, height: int, seed: int,
@@ -221,7 +243,9 @@ def _is_complete(path: Path, num_frames: int, width: int, height: int, seed: int
             if have[k] != wanted[k]]
     if have["settings"] != wanted["settings"]:
         old, new = have["settings"] or {}, wanted["settings"]
-        diff += [f"{k} {old.get(k)} (asked {new[k]})" for k in new if old.get(k) != new[k]]
+        keys = [*new, *(k for k in old if k not in new)]
+        diff += [f"{k} {old.get(k)} (asked {new.get(k)})" for k in keys
+                 if old.get(k) != new.get(k)]
     if not meta.source.startswith(GENERATOR):
         diff = [f"it comes from {meta.source or 'elsewhere'}, not the generator"]
     raise FileExistsError(f"{path} holds a finished sequence made with other settings: "
@@ -234,8 +258,8 @@ def generate_sequence(path: str | Path, num_frames: int, width: int, height: int
                       progress: bool = False, *, supersample: int = 1, fps: float = FPS,
                       overwrite: bool = False, body: AnnyBody | None = None,
                       scene_kind: str | None = None, camera_kind: str | None = None,
-                      cull_back_faces: bool = True, timing: dict[str, float] | None = None
-                      ) -> Path:
+                      cull_back_faces: bool = True, timing: dict[str, float] | None = None,
+                      textures: str = "procedural") -> Path:
     """Generates one sequence of seed ``seed`` into the folder ``path``.
 
     A finished sequence already at ``path`` with the same seed, frame count, size and settings
@@ -245,11 +269,13 @@ def generate_sequence(path: str | Path, num_frames: int, width: int, height: int
     per pixel side. ``scene_kind`` / ``camera_kind`` fix the scene (``"room"``, ``"open"``)
     and camera path (:data:`~.cameras.CAMERA_KINDS`) instead of drawing them.
     ``cull_back_faces=False`` ray casts people's back faces too (same images, slower; for
-    benchmarks). ``timing``, when given, receives the seconds spent per stage (``plan``,
+    benchmarks). ``textures``: ``"procedural"`` or ``"natural"`` (:func:`plan_sequence`).
+    ``timing``, when given, receives the seconds spent per stage (``plan``,
     ``body``, ``raycast``, ``shading``, ``writing``). Returns ``path``.
     """
     path = Path(path)
-    settings = _settings(people, supersample, fps, scene_kind, camera_kind, cull_back_faces)
+    settings = _settings(people, supersample, fps, scene_kind, camera_kind, cull_back_faces,
+                         textures)
     if not overwrite and _is_complete(path, num_frames, width, height, seed, settings):
         return path
     body = body if body is not None else default_body()
@@ -258,7 +284,7 @@ def generate_sequence(path: str | Path, num_frames: int, width: int, height: int
         clock.setdefault(key, 0.0)
     t0 = time.perf_counter()
     plan = plan_sequence(seed, num_frames, width, height, people, body=body, fps=fps,
-                         scene_kind=scene_kind, camera_kind=camera_kind)
+                         scene_kind=scene_kind, camera_kind=camera_kind, textures=textures)
     renderer = FrameRenderer(plan.static, plan.scene.materials, plan.K, width, height,
                              plan.lighting, supersample, cull_back_faces=cull_back_faces)
     clock["plan"] += time.perf_counter() - t0
@@ -372,7 +398,8 @@ def generate_sequences(out_dir: str | Path, num_sequences: int, num_frames: int,
         bar = tqdm(total=num_sequences, desc="synth", unit="seq")
     settings = _settings(people, kwargs.get("supersample", 1), kwargs.get("fps", FPS),
                          kwargs.get("scene_kind"), kwargs.get("camera_kind"),
-                         kwargs.get("cull_back_faces", True))
+                         kwargs.get("cull_back_faces", True),
+                         kwargs.get("textures", "procedural"))
     todo = [(p, s) for s, p in zip(seeds, paths, strict=True)
             if kwargs.get("overwrite") or not _is_complete(p, num_frames, width, height, s,
                                                            settings)]

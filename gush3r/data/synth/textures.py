@@ -11,7 +11,12 @@ to linear RGB albedo ``(N, 3)`` in ``[0, 1]``. Kinds:
   at feature size ``scale``, mixing two colours;
 - ``wood``: rings around ``axis`` through ``origin`` with ring spacing ``scale``, perturbed
   by value noise;
-- ``gradient``: linear blend along ``axis`` over ``[offset, offset + scale]``.
+- ``gradient``: linear blend along ``axis`` over ``[offset, offset + scale]``;
+- ``leaves``: a solid "dead leaves" texture, the classic model of natural images' statistics
+  (sharp occlusion edges, a power spectrum near ``1/f^2``, scale invariance): balls of
+  random radius at ``octaves`` scales from ``scale`` down by halves, finer ones lying on the
+  coarser, each ball a random mix of the two colours and a brightness of its own
+  (:func:`dead_leaves`).
 
 Every texture also multiplies a little fine noise (``grain``, per 2.5 cm cell) into its
 colour. All sampling
@@ -20,13 +25,17 @@ is drawn from a caller-provided ``numpy.random.Generator`` (:func:`random_textur
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
-__all__ = ["KINDS", "Texture", "random_texture", "value_noise"]
+__all__ = ["KINDS", "PROCEDURAL_KINDS", "Texture", "dead_leaves", "naturalised",
+           "random_texture", "value_noise"]
 
-KINDS = ("solid", "checker", "stripes", "noise", "wood", "gradient")
+KINDS = ("solid", "checker", "stripes", "noise", "wood", "gradient", "leaves")
+#: the kinds :func:`random_texture` draws from by default (leaves come in by
+#: :func:`naturalised`, so the procedural sequences' draws stay as they were)
+PROCEDURAL_KINDS = KINDS[:6]
 
 
 def _hash3(ix: np.ndarray, iy: np.ndarray, iz: np.ndarray, salt: int) -> np.ndarray:
@@ -70,6 +79,48 @@ def value_noise(p: np.ndarray, salt: int, octaves: int = 1) -> np.ndarray:
             amp *= 0.5
             freq *= 2.0
     return total / np.float32(norm)
+
+
+def dead_leaves(p: np.ndarray, salt: int, levels: int = 3, cover: float = 0.45
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """The dead-leaves model at points ``p (N, 3)`` (coarsest cell side 1): at each of
+    ``levels`` scales (cells halving), a cell holds a ball with probability ``cover``
+    (centre uniform in the cell, radius 0.25-0.5 of its side); a point takes the finest
+    ball over it, else the value of its cell of a Voronoi mosaic of side 1. Returns
+    ``(N,)`` mix weights and ``(N,)`` brightness factors, both per ball (or mosaic cell),
+    in ``[0, 1]``."""
+    p = np.asarray(p, np.float32)
+    with np.errstate(over="ignore"):
+        # the ground: cells of the nearest of the 8 closest random sites (a Voronoi mosaic)
+        base = np.floor(p - 0.5).astype(np.int64)
+        near = np.full(p.shape[0], np.inf, np.float32)
+        w, b = np.zeros(p.shape[0], np.float32), np.zeros(p.shape[0], np.float32)
+        for d in np.ndindex(2, 2, 2):
+            j = base + np.array(d)
+            site = j + np.stack([_hash3(j[:, 0], j[:, 1], j[:, 2], salt + t)
+                                 for t in range(3)], -1)
+            dist = np.linalg.norm(p - site, axis=1)
+            closer = dist < near
+            near = np.where(closer, dist, near)
+            w = np.where(closer, _hash3(j[:, 0], j[:, 1], j[:, 2], salt + 11), w)
+            b = np.where(closer, _hash3(j[:, 0], j[:, 1], j[:, 2], salt + 12), b)
+        for k in range(levels):
+            q = p * np.float32(2.0 ** k)
+            s = salt + 7919 * (k + 1)
+            base = np.floor(q - 0.5).astype(np.int64)  # a ball that reaches q has its
+            best = np.full(p.shape[0], -1.0, np.float32)  # centre in one of these 8 cells
+            wk, bk = np.zeros_like(w), np.zeros_like(b)
+            for d in np.ndindex(2, 2, 2):
+                j = base + np.array(d)
+                h = [_hash3(j[:, 0], j[:, 1], j[:, 2], s + t) for t in range(7)]
+                centre = j + np.stack(h[:3], -1)
+                hit = ((np.linalg.norm(q - centre, axis=1) < 0.25 + 0.25 * h[3])
+                       & (h[4] < cover) & (h[5] > best))
+                best = np.where(hit, h[5], best)
+                wk, bk = np.where(hit, h[6], wk), np.where(hit, h[0], bk)
+            on = best >= 0
+            w, b = np.where(on, wk, w), np.where(on, bk, b)
+    return w, b
 
 
 @dataclass(frozen=True)
@@ -119,9 +170,13 @@ class Texture:
             t = r / s + 0.8 * turb
             w = 0.5 + 0.5 * np.sin(np.float32(2 * np.pi) * t)
             w = w**3
+        elif self.kind == "leaves":
+            w, bright = dead_leaves(p / s, self.salt, self.octaves)
         else:  # gradient
             w = np.clip(((p @ axis) - np.float32(self.offset)) / s, 0.0, 1.0)
         rgb = a + w[:, None] * (b - a)
+        if self.kind == "leaves":  # each leaf its own brightness, 0.55-1.45 of the mix
+            rgb = rgb * (0.55 + 0.9 * bright[:, None])
         if self.grain > 0:  # fine grain: one hash per 2.5 cm cell
             cell = np.floor(p * np.float32(40.0)).astype(np.int64)
             g = _hash3(cell[:, 0], cell[:, 1], cell[:, 2], self.salt + 7)
@@ -143,7 +198,7 @@ def _near(rng: np.random.Generator, c: tuple, spread: float) -> tuple:
     return tuple(float(np.clip(x + rng.uniform(-spread, spread), 0.02, 0.98)) for x in c)
 
 
-def random_texture(rng: np.random.Generator, *, kinds: tuple[str, ...] = KINDS,
+def random_texture(rng: np.random.Generator, *, kinds: tuple[str, ...] = PROCEDURAL_KINDS,
                    size: float = 1.0, colour: tuple | None = None,
                    contrast: float = 0.35) -> Texture:
     """A random texture of one of ``kinds`` with features about ``size`` metres."""
@@ -162,3 +217,13 @@ def random_texture(rng: np.random.Generator, *, kinds: tuple[str, ...] = KINDS,
                    duty=float(rng.uniform(0.2, 0.6)), octaves=int(rng.integers(1, 4)),
                    offset=float(rng.uniform(-1.0, 1.0)), grain=float(rng.uniform(0.0, 0.12)),
                    salt=salt)
+
+
+def naturalised(rng: np.random.Generator, texture: Texture, p: float = 0.5) -> Texture:
+    """``texture`` turned, with probability ``p``, into dead leaves of its own colours at
+    its own scale (a second colour drawn if it had one colour), else itself."""
+    if rng.uniform() >= p:
+        return texture
+    b = texture.color_b if texture.kind != "solid" else _near(rng, texture.color_a, 0.4)
+    return replace(texture, kind="leaves", color_b=b, octaves=int(rng.integers(2, 4)),
+                   salt=int(rng.integers(0, 2**31 - 1)))
