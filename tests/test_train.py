@@ -98,9 +98,14 @@ def test_resume_continues_bit_for_bit(tmp_path):
 
 def test_resume_refuses_other_settings_and_epochs_roll_over(tmp_path):
     _trainer(tmp_path, 3).fit()
-    with pytest.raises(ValueError, match="other settings .*lr"):
+    with pytest.raises(ValueError, match=r"other settings \(lr \S+ \(asked 0\.01\)\)"):
         Trainer(toy_model(), toy_loss, ToyData(), apply_overrides(toy_config(4, 6), ["lr=1e-2"]),
                 tmp_path, resume=True, progress=False)
+    from gush3r.train.trainer import _differences
+
+    # a nested setting is named by its own differing fields
+    assert _differences({"lr": 1, "task": {"a": 1, "b": 2}}, {"lr": 2, "task": {"a": 1, "b": 3}},
+                        ["lr", "task"]) == ["lr 1 (asked 2)", "task.b 2 (asked 3)"]
     t = _trainer(tmp_path / "long", 20, batch=8)  # 8 batches of 8 per epoch
     t.fit()
     assert (t.epoch, t.batch) == (2, 4)

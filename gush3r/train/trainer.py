@@ -218,6 +218,20 @@ class _Log:
             self.tb.close()
 
 
+def _differences(saved: dict, now: dict, keys: list[str]) -> list[str]:
+    """``"name saved (asked now)"`` for each differing setting, a nested one (``task``) by
+    its own differing fields (``task.curriculum_steps 300 (asked 450)``)."""
+    out = []
+    for k in keys:
+        a, b = saved.get(k), now.get(k)
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += [f"{k}.{f} {a.get(f)} (asked {b.get(f)})" for f in sorted(set(a) | set(b))
+                    if a.get(f) != b.get(f)]
+        else:
+            out.append(f"{k} {a} (asked {b})")
+    return out
+
+
 class Trainer:
     """Train ``model`` on ``dataset`` with ``loss_fn`` (see the module docstring).
 
@@ -322,8 +336,10 @@ class Trainer:
                       if k not in ("steps", "log_every", "val_every", "checkpoint_every")
                       and saved.get(k) != now.get(k))
         if diff:
-            raise ValueError(f"{path}: the run was made with other settings ({', '.join(diff)}"
-                             f"); only steps and the logging intervals may change on resume")
+            raise ValueError(f"{path}: the run was made with other settings "
+                             f"({'; '.join(_differences(saved, now, diff))}); only steps and "
+                             "the logging intervals may change on resume (give the run's "
+                             "settings again)")
         self.model.load_state_dict(s["model"])
         self.optimizer.load_state_dict(s["optimizer"])
         self.scheduler.load_state_dict(s["scheduler"])
