@@ -263,6 +263,16 @@ def test_train_prior_command_resumes_and_exports(tmp_path, seq_dir):
     rows = [json.loads(x) for x in (run / "log.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rows if r["split"] == "train"] == [1, 2, 3]
     assert all(r["clip_length"] == 2 for r in rows)
+    # a resume takes the run's own settings: no --set again, and --steps extends it (the
+    # defaults derived from --steps, the curriculum's length, stay the run's)
+    assert main(["train", "prior", "--out", str(run), "--data", str(seq_dir), "--resume",
+                 "--steps", "4", "--no-progress"]) == 0
+    rows = [json.loads(x) for x in (run / "log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows if r["split"] == "train"] == [1, 2, 3, 4]
+    assert json.loads((run / "config.json").read_text())["task"]["clip_max"] == 2
+    # a setting that differs is still refused, named with both values
+    assert main(["train", "prior", "--out", str(run), "--data", str(seq_dir), "--resume",
+                 "--steps", "5", "--set", "lr=0.5", "--no-progress"]) == 2
     dst = tmp_path / "prior.safetensors"
     assert main(["train", "export", str(run), str(dst)]) == 0
     model = Human3R.from_official(dst)

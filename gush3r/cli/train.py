@@ -30,11 +30,33 @@ def _report_run(name: str, trainer, out: str, t0: float) -> None:
             print("  (stopped early: add --resume to continue)")
 
 
+def _run_settings(out: str, resume: bool, task_type: type, steps: int | None):
+    """On ``--resume`` of a run that has its ``OUT/config.json``: the run's own settings
+    (``steps`` replacing its step count when given), so a resume needs no ``--set`` again
+    and a default derived from ``--steps`` (the curriculum's length) stays the run's.
+    Otherwise None (a new run starts from the defaults)."""
+    from dataclasses import replace
+
+    from gush3r.train.config import train_config_from_dict
+
+    path = Path(out) / "config.json"
+    if not (resume and path.is_file() and (Path(out) / "checkpoint.pt").is_file()):
+        return None
+    try:
+        cfg = train_config_from_dict(json.loads(path.read_text()), task_type)
+    except (ValueError, json.JSONDecodeError) as exc:
+        raise ValueError(f"{path}: cannot read the run's settings to resume it ({exc})"
+                         ) from None
+    return cfg if steps is None else replace(cfg, steps=steps)
+
+
 #: options every `gush3r train` command takes
 _TrainVal = Annotated[str | None, typer.Option(help="a folder of validation sequences")]
 _TrainGenerate = Annotated[int, typer.Option(
     min=1, help="without --data: sequences to generate on the fly")]
-_TrainResume = Annotated[bool, typer.Option(help="continue OUT/checkpoint.pt")]
+_TrainResume = Annotated[bool, typer.Option(
+    help="continue OUT/checkpoint.pt with the run's own settings (OUT/config.json; --steps "
+         "may extend it, a --set that differs is refused)")]
 _TrainOverwrite = Annotated[bool, typer.Option(
     help="start anew in an OUT that holds a run (its checkpoint, config, log and images are "
          "removed; OUT/synth is kept)")]
@@ -52,8 +74,11 @@ def train_prior_cmd(
     data: Annotated[str | None, typer.Option(
         help="a folder of `gush3r synth` sequences (default: generate them on the fly into "
              "OUT/synth)")] = None,
-    preset: Annotated[str, typer.Option(help="the layout to train")] = "tiny",
-    steps: Annotated[int, typer.Option(min=1, help="optimiser steps in all")] = 1800,
+    preset: Annotated[str | None, typer.Option(
+        help="the layout to train (default: tiny, or the run's own on --resume)")] = None,
+    steps: Annotated[int | None, typer.Option(
+        min=1, help="optimiser steps in all (default: 1800 for a new run, the run's own on "
+                    "--resume)")] = None,
     val: _TrainVal = None,
     generate: _TrainGenerate = 64,
     resume: _TrainResume = False,
@@ -74,9 +99,14 @@ def train_prior_cmd(
     from gush3r.eval.video_depth import prior_stream_scores
     from gush3r.train.config import apply_overrides
     from gush3r.train.prior_run import default_config, train_prior
+    from gush3r.train.prior_task import PriorTaskConfig
 
-    cfg = default_config(steps)
-    cfg = replace(cfg, task=replace(cfg.task, preset=preset))
+    cfg = _run_settings(out, resume, PriorTaskConfig, steps)
+    if cfg is None:
+        cfg = default_config(1800 if steps is None else steps)
+        cfg = replace(cfg, task=replace(cfg.task, preset=preset or "tiny"))
+    elif preset is not None:
+        cfg = replace(cfg, task=replace(cfg.task, preset=preset))
     cfg = apply_overrides(cfg, list(set_ or []))
     t0 = time.perf_counter()
     trainer = train_prior(out, data, cfg, val=val, generate=generate, resume=resume,
@@ -88,7 +118,8 @@ def train_prior_cmd(
     return 0
 
 
-def _train_decoder_cmd(decoder: str, out: str, data: str | None, prior: str, steps: int,
+def _train_decoder_cmd(decoder: str, out: str, data: str | None, prior: str | None,
+                       steps: int | None,
                        val: str | None, generate: int, resume: bool, hours: float | None,
                        stop_at: int | None, set_: list[str] | None, device: str,
                        progress: bool, init: str | None, overwrite: bool = False) -> int:
@@ -96,8 +127,13 @@ def _train_decoder_cmd(decoder: str, out: str, data: str | None, prior: str, ste
 
     from gush3r.train.config import apply_overrides
     from gush3r.train.decoder_run import default_config, train_decoder
+    from gush3r.train.decoder_task import DecoderTaskConfig
 
-    cfg = default_config(decoder, steps, prior)
+    cfg = _run_settings(out, resume, DecoderTaskConfig, steps)
+    if cfg is None:
+        cfg = default_config(decoder, 2000 if steps is None else steps, prior or "tiny")
+    elif prior is not None:
+        cfg = replace(cfg, task=replace(cfg.task, prior=prior))
     cfg = apply_overrides(cfg, list(set_ or []))
     if cfg.task.decoder != decoder:
         cfg = replace(cfg, task=replace(cfg.task, decoder=decoder))
@@ -116,10 +152,13 @@ def _decoder_command(decoder: str, what: str):
         data: Annotated[str | None, typer.Option(
             help="a folder of `gush3r synth` sequences (default: generate them on the fly "
                  "into OUT/synth)")] = None,
-        prior: Annotated[str, typer.Option(
+        prior: Annotated[str | None, typer.Option(
             help="the frozen prior: tiny (the shipped model), oracle (ground truth, tiny's "
-                 "tokens) or a Human3R checkpoint file")] = "tiny",
-        steps: Annotated[int, typer.Option(min=1, help="optimiser steps in all")] = 2000,
+                 "tokens) or a Human3R checkpoint file (default: tiny, or the run's own on "
+                 "--resume)")] = None,
+        steps: Annotated[int | None, typer.Option(
+            min=1, help="optimiser steps in all (default: 2000 for a new run, the run's own "
+                        "on --resume)")] = None,
         val: _TrainVal = None,
         generate: _TrainGenerate = 64,
         resume: _TrainResume = False,
