@@ -219,6 +219,11 @@ def test_no_people_and_ten_people(tmp_path, capsys):
     assert len(sorted((tmp_path / "ten" / "humans").glob("track_*.ply"))) == len(bodies)
     seen = sum(len(np.load(b)["frame"]) for b in bodies)
     assert seen == round(s["people"]["mean_per_frame"] * 3)
+    # --confirm 1/1: every detection a person at once, so at least as many people-frames
+    code, out = _reconstruct(capsys, crowd, "--out", tmp_path / "ten-all", "--confirm", "1/1")
+    assert code == 0
+    every = json.loads((tmp_path / "ten-all" / "summary.json").read_text())["people"]
+    assert every["mean_per_frame"] > s["people"]["mean_per_frame"]
 
 
 # -- outputs ----------------------------------------------------------------------------------
@@ -248,6 +253,9 @@ def test_bad_settings_name_the_option(tmp_path, capsys):
     assert e.value.code == 2
     code, err = _reconstruct(capsys, "--out", tmp_path / "o")
     assert code == 2 and "INPUT" in err
+    for bad in ("3/2", "0/4", "2"):
+        code, err = _reconstruct(capsys, frames, "--out", tmp_path / "o", "--confirm", bad)
+        assert code == 2 and "--confirm must be N/M" in err, bad
 
 
 # -- synth ------------------------------------------------------------------------------------

@@ -22,6 +22,19 @@ __all__ = ["RESUME_OVERRIDES", "ReconstructConfig", "ReconstructSettings", "abso
            "estimate_bytes", "input_notes", "input_paths", "open_source"]
 
 
+def parse_confirm(text: str) -> tuple[int, int]:
+    """``"2/4"`` -> ``(2, 4)``: matched in N of the first M frames (``1 <= N <= M``)."""
+    parts = str(text).replace(" ", "").split("/")
+    try:
+        n, m = (int(parts[0]), int(parts[1])) if len(parts) == 2 else (0, 0)
+    except ValueError:
+        n = m = 0
+    if not 1 <= n <= m:
+        raise ValueError(f"--confirm must be N/M with 1 <= N <= M (a person is a track once "
+                         f"seen in N of their first M frames; 1/1: at once), got {text!r}")
+    return n, m
+
+
 @dataclass
 class ReconstructConfig:
     """How :func:`reconstruct` runs.
@@ -64,6 +77,10 @@ class ReconstructConfig:
             the prior's depth, :mod:`gush3r.stream.camera_tracker`) or ``"prior"`` (the
             prior's pose head); the default is the one that measures better
             (docs/results-real.md).
+        confirm: ``"N/M"``: a detected person becomes a track (drawn, saved, counted) once
+            matched in N of their first M frames (:class:`~gush3r.stream.tracking.
+            TrackerConfig`'s ``confirm_hits`` / ``confirm_window``; ``"1/1"``: every
+            detection at once). None: the tracker's default (chosen on validation).
     """
 
     model: str = "tiny"
@@ -87,8 +104,11 @@ class ReconstructConfig:
     refine_cameras: bool = False
     refine_size: int = 512
     cameras: str = "track"
+    confirm: str | None = None
 
     def __post_init__(self) -> None:
+        if self.confirm is not None:
+            parse_confirm(self.confirm)
         for name in ("every", "save_every"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
@@ -214,7 +234,9 @@ def _load_model(settings: ReconstructConfig) -> Gush3rModel:
                                 precision=settings.precision,
                                 scene_unconfirmed_after=settings.drop_unconfirmed,
                                 scene_max_gaussians=settings.max_scene_gaussians,
-                                cameras=settings.cameras))
+                                cameras=settings.cameras,
+                                confirm=None if settings.confirm is None
+                                else parse_confirm(settings.confirm)))
 
 
 def _gaussian_bytes(sh_degree: int) -> int:

@@ -82,6 +82,9 @@ def reconstruct(
                                   "most (0: the network image's size); the videos keep "
                                   "--video-size")] = 512,
     cameras: Annotated[CameraSource, typer.Option(help=CAMERAS_HELP)] = CameraSource.track,
+    confirm: Annotated[str | None, typer.Option(
+        metavar="N/M", help="a detected person becomes a track once seen in N of their first "
+                            "M frames (1/1: at once; default 2/4, chosen on validation)")] = None,
     overwrite: Annotated[bool, typer.Option(
         help="replace the previous result in --out (only gush3r's files; it stays whole "
              "until the first save)")] = False,
@@ -104,7 +107,7 @@ def reconstruct(
         video_size=video_size, drop_unconfirmed=drop_unconfirmed,
         max_scene_gaussians=max_scene_gaussians, refine=refine,
         refine_cameras=refine_cameras, refine_size=refine_size,
-        cameras=CameraSource(cameras).value)
+        cameras=CameraSource(cameras).value, confirm=confirm)
     if resume:
         if overwrite:
             raise ValueError("give --resume (continue the run in --out) or --overwrite "

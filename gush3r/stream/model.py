@@ -88,6 +88,9 @@ class ModelSpec:
             default: it measures better on the synthetic test split and on real clips,
             docs/results-real.md) or ``"prior"`` (the pose head's). The oracle's cameras are
             the ground truth whatever this says.
+        confirm: ``(hits, window)``: the tracker confirms a person matched in ``hits`` of
+            their first ``window`` frames (:class:`~gush3r.stream.tracking.TrackerConfig`),
+            overriding the decoders file's (None: the file's, or the default).
     """
 
     prior: str = "tiny"
@@ -107,9 +110,13 @@ class ModelSpec:
     scene_unconfirmed_after: int | None = None
     scene_max_gaussians: int | None = None
     cameras: str = DEFAULT_CAMERAS
+    confirm: tuple[int, int] | None = None
 
     def __post_init__(self) -> None:
         check_precision(self.precision)
+        if self.confirm is not None and not 1 <= self.confirm[0] <= self.confirm[1]:
+            raise ValueError(f"confirm must be (hits, window) with 1 <= hits <= window, got "
+                             f"{self.confirm!r}")
         if self.cameras not in CAMERA_SOURCES:
             raise ValueError(f"cameras must be one of {list(CAMERA_SOURCES)}, got "
                              f"{self.cameras!r}")
@@ -308,6 +315,9 @@ def load_model(spec: ModelSpec | None = None, *, body_model: BodyModel | None = 
     for name in ("scene_unconfirmed_after", "scene_max_gaussians"):
         if getattr(spec, name) is not None:
             config = replace(config, **{name: getattr(spec, name)})
+    if spec.confirm is not None:
+        config = replace(config, tracker=replace(config.tracker, confirm_hits=spec.confirm[0],
+                                                 confirm_window=spec.confirm[1]))
     if spec.precision != "fp32":
         label += f", {spec.precision}"
     name = f"gush3r {label}" + (" + GT prior" if spec.oracle else "")
