@@ -11,6 +11,12 @@ prior's mask, or the true one (:func:`~gush3r.eval.placement.silhouette_depth_sc
 oracle moved to the true depth under the true bodies' pixels (what a perfect pointmap would
 give the first correction).
 
+Rows marked "in the scene's scale" divide the predicted bodies by the frame's scene scale
+(the median of the prior's depth over the truth's off the people, the video-depth protocol's
+alignment) before comparing. A reconstruction is scored after its cameras are aligned by a
+similarity (the NVS protocol), so what puts a person in the right place in a novel view is a
+body consistent with its own scene, not a metric one: these rows measure that.
+
     python scripts/body_placement.py --data data/test --limit 20 --frames 16 --out placement.json
 """
 
@@ -50,9 +56,9 @@ def main() -> None:
 
     model = load_model(ModelSpec(prior=args.prior, decoders=None))
     bm = model.body_model
-    rows: dict[str, dict[str, list[torch.Tensor]]] = {"prior": {}, "pointmap": {},
-                                                      "silhouette": {}, "silhouette, true mask": {},
-                                                      "oracle depth": {}}
+    names = ("prior", "pointmap", "silhouette", "silhouette, true mask", "oracle depth")
+    rows: dict[str, dict[str, list[torch.Tensor]]] = {
+        **{n: {} for n in names}, **{f"{n}, in the scene's scale": {} for n in names[:3]}}
     scales: list[float] = []
     for seq in open_dataset(args.data, "synth")[: args.limit]:
         prior = model.prior_for(seq)
@@ -90,10 +96,17 @@ def main() -> None:
             gt_pts[..., 2] = depth.double()
             s_or, _ = pointmap_depth_scale(out.vertices.double(), gt_pts, true_mask, pf.K[0],
                                            max_change=0.9)
-            for name, joints in (("prior", pj), ("pointmap", _moved(pj, s_pm[ip])),
-                                 ("silhouette", _moved(pj, s_si[ip])),
-                                 ("silhouette, true mask", _moved(pj, s_st[ip])),
-                                 ("oracle depth", _moved(pj, s_or[ip]))):
+            # the frame's scene scale: the prior's depth over the truth's, off the people
+            zp = pf.pts_self[0][..., 2].double()
+            off = (depth > 0) & (zp > 0) & (true_mask < 0.5)
+            r = float((zp[off] / depth.double()[off]).median()) if int(off.sum()) > 100 else 1.0
+            moved = {"prior": pj, "pointmap": _moved(pj, s_pm[ip]),
+                     "silhouette": _moved(pj, s_si[ip]),
+                     "silhouette, true mask": _moved(pj, s_st[ip]),
+                     "oracle depth": _moved(pj, s_or[ip])}
+            for name in names[:3]:
+                moved[f"{name}, in the scene's scale"] = moved[name] / r
+            for name, joints in moved.items():
                 for k, v in placement_errors(joints, gj, K).items():
                     rows[name].setdefault(k, []).append(v)
             scales.extend(float(x) for x in s_pm[ip])
