@@ -207,8 +207,15 @@ def test_missing_keys_take_their_defaults_and_missing_required_ones_are_named():
     assert config_from_dict(ReconstructorConfig, {}) == ReconstructorConfig()
     assert config_from_dict(ReconstructorConfig, {"tracker": {"max_missing": 5}}) == (
         ReconstructorConfig(tracker=TrackerConfig(max_missing=5)))
-    with pytest.raises(ValueError, match=r"h\.json: missing HumanDecoderConfig fields: "
-                                         r"\['human_dim'\]"):
+    @dataclasses.dataclass(frozen=True)
+    class Needs:
+        width: int
+        depth: int = 2
+
+    with pytest.raises(ValueError, match=r"h\.json: missing Needs fields: \['width'\]"):
+        config_from_dict(Needs, {"depth": 8}, where="h.json")
+    # a token decoder's settings without one of its widths: the class names it
+    with pytest.raises(ValueError, match="needs token_dim and human_dim"):
         config_from_dict(HumanDecoderConfig, {"token_dim": 8}, where="h.json")
     with pytest.raises(ValueError, match="needs a JSON object"):
         config_from_dict(TrackerConfig, [1, 2])

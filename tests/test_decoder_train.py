@@ -19,7 +19,12 @@ from gush3r.decoders import (
     SceneDecoderConfig,
     SceneGaussianDecoder,
 )
-from gush3r.decoders.weights import load_decoders, save_decoders, shipped_decoders_path
+from gush3r.decoders.weights import (
+    decoder_needs,
+    load_decoders,
+    save_decoders,
+    shipped_decoders_path,
+)
 from gush3r.foundation import Human3R, StreamConfig
 from gush3r.stream import ReconstructorConfig
 from gush3r.stream.model import Gush3rModel
@@ -339,7 +344,11 @@ def test_decoders_file_round_trip(tmp_path):
     for a, b in ((sd, sd2), (hd, hd2)):
         for (k, v), (k2, v2) in zip(a.state_dict().items(), b.state_dict().items(), strict=True):
             assert k == k2 and torch.equal(v, v2)
-    assert meta == {"reconstructor": {"conf_threshold": 1.0}, "info": {"steps": 3}}
+    assert meta == {"reconstructor": {"conf_threshold": 1.0}, "info": {"steps": 3},
+                    "needs": decoder_needs(sd.cfg, hd.cfg)}
+    assert meta["needs"]["variant"] == "tokens"
+    assert meta["needs"]["tokens"] == {"hook_layers": [32, 48, 48, 48], "patch_size": 16,
+                                       "image_tokens": 48, "human_tokens": 48}
     half = save_decoders(sd, hd, tmp_path / "h.safetensors")
     sd3, _, _ = load_decoders(half)
     w, w3 = sd.head[0].weight, sd3.head[0].weight

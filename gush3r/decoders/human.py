@@ -22,6 +22,13 @@ Departures (see docs/architecture.md):
   its query, and predicts its colour as a residual on the remembered colour (as the Scene
   Gaussian Decoder does per pixel). Through 16-pixel tokens alone the colours stay near a
   mean (person PSNR 15.3 dB, below a flat colour's 17.6).
+
+The prior-agnostic variant (``tokens=False``, issue [any-prior]) reads no token of the prior:
+no image tokens (no cross-attention to them) and, for the human token, a learned person
+token plus the mean over the person's seen vertices of what the pixel branch remembers of
+them. What a vertex gets of its own is then its Fourier-encoded canonical position (a code
+learned over the body's surface, for what was never seen) and its remembered colour and
+features, so it decodes any prior's people and any body model's vertices.
 """
 
 from __future__ import annotations
@@ -52,7 +59,7 @@ def fourier_encode(x: Float[Tensor, "*B 3"], bands: int) -> Float[Tensor, "*B _F
 @dataclass(frozen=True)
 class HumanDecoderConfig:
     """Attributes:
-        token_dim: width of F'_t; human_dim: width of H'_t.
+        token_dim: width of F'_t; human_dim: width of H'_t (both None without ``tokens``).
         dim, depth, heads: the HGT.
         fourier_bands: of the vertex positional encoding.
         mlp_hidden: width of F_H.
@@ -78,10 +85,12 @@ class HumanDecoderConfig:
             min(w, 1)`` (``w`` the vertex's appearance weight; a full sighting is 1): 0
             leaves it free everywhere; 1 keeps a seen vertex's colour what the camera saw
             and lets the decoder colour only the vertices not seen.
+        tokens: read the prior's tokens (False: the prior-agnostic variant, see the module
+            docstring; it needs the pixel branch and no cross-attention).
     """
 
-    token_dim: int
-    human_dim: int
+    token_dim: int | None = None
+    human_dim: int | None = None
     dim: int = 64
     depth: int = 2
     heads: int = 4
@@ -100,6 +109,16 @@ class HumanDecoderConfig:
     visibility_window: int = 3
     visibility_mask: bool = True
     residual_damping: float = 1.0
+    tokens: bool = True
+
+    def __post_init__(self) -> None:
+        if self.tokens and (self.token_dim is None or self.human_dim is None):
+            raise ValueError("HumanDecoderConfig: the tokens variant needs token_dim and "
+                             "human_dim (the prior's token widths)")
+        if not self.tokens and (self.cross_attention or not self.pixels):
+            raise ValueError("HumanDecoderConfig: without tokens there is nothing to "
+                             "cross-attend to (cross_attention=False) and the pixel branch "
+                             "is what the decoder sees (pixels=True)")
 
     @property
     def appearance_channels(self) -> int:
@@ -109,6 +128,12 @@ class HumanDecoderConfig:
     @classmethod
     def for_foundation(cls, fcfg, **kw) -> "HumanDecoderConfig":
         return cls(token_dim=fcfg.dec_dim, human_dim=fcfg.dec_dim, **kw)
+
+    @classmethod
+    def agnostic(cls, **kw) -> "HumanDecoderConfig":
+        """The prior-agnostic variant (``tokens=False``), for any prior."""
+        return cls(token_dim=None, human_dim=None, tokens=False, cross_attention=False,
+                   pixels=True, **kw)
 
 
 #: queries an HGT layer processes at once (per person)
@@ -165,8 +190,11 @@ class HumanGaussianDecoder(nn.Module):
             raise ValueError(f"HGT width {cfg.dim} is not divisible by {cfg.heads} heads")
         self.cfg = cfg
         d = cfg.dim
-        self.image_proj = nn.Linear(cfg.token_dim, d)
-        self.human_proj = nn.Linear(cfg.human_dim, d)
+        if cfg.tokens:
+            self.image_proj = nn.Linear(cfg.token_dim, d)
+            self.human_proj = nn.Linear(cfg.human_dim, d)
+        else:
+            self.person_token = nn.Parameter(torch.randn(d) * 0.02)
         self.vertex_embed = nn.Linear(3 + 6 * cfg.fourier_bands, d)
         self.memory_init = nn.Parameter(torch.randn(d) * 0.02)
         self.layers = nn.ModuleList(_HGTLayer(d, cfg.heads) for _ in range(cfg.depth))
@@ -220,14 +248,17 @@ class HumanGaussianDecoder(nn.Module):
         """Decode K people of one frame.
 
         Args:
-            image_tokens: ``(1, P, token_dim)`` F'_t.
-            human_tokens: ``(K, human_dim)`` H'_t of each person.
+            image_tokens: ``(1, P, token_dim)`` F'_t (ignored without ``tokens``: any width,
+                or None).
+            human_tokens: ``(K, human_dim)`` H'_t of each person (without ``tokens``: only
+                its length counts, any width; None takes K from the vertices).
             canonical_vertices: ``(K, V, 3)`` A-pose vertices of each person's shape (metres).
             memory: ``(K, dim)`` each person's memory token.
             appearance: ``(K, V, A)`` their appearance memories with this frame folded in
                 (:meth:`observe`); needed with the pixel branch, ignored without it.
         """
-        K = human_tokens.shape[0]
+        c = self.cfg
+        K = canonical_vertices.shape[0] if human_tokens is None else human_tokens.shape[0]
         if canonical_vertices.ndim != 3 or canonical_vertices.shape[0] != K:
             raise ValueError(f"canonical_vertices must be ({K}, V, 3), got "
                              f"{tuple(canonical_vertices.shape)}")
@@ -236,10 +267,8 @@ class HumanGaussianDecoder(nn.Module):
         if K == 0:
             return HumanDecoderOutput([], memory)
         V = canonical_vertices.shape[1]
-        img = self.image_proj(image_tokens).expand(K, -1, -1)
-        h = self.human_proj(human_tokens)[:, None]
+        img = self.image_proj(image_tokens).expand(K, -1, -1) if c.tokens else None
         verts = self.vertex_embed(fourier_encode(canonical_vertices, self.cfg.fourier_bands))
-        c = self.cfg
         base = None
         if c.pixels:
             A = c.appearance_channels
@@ -248,7 +277,14 @@ class HumanGaussianDecoder(nn.Module):
                 raise ValueError(f"the pixel branch needs appearance ({K}, {V}, {A}) "
                                  f"(HumanGaussianDecoder.observe), got {got}")
             base, known = appearance_base(appearance.to(verts))
-            verts = verts + self.pixel_embed(torch.cat((base, known[..., None]), dim=-1))
+            seen_embed = self.pixel_embed(torch.cat((base, known[..., None]), dim=-1))
+            verts = verts + seen_embed
+        if c.tokens:
+            h = self.human_proj(human_tokens)[:, None]
+        else:  # the person as the pixel branch saw them: the mean over seen vertices
+            w = appearance[..., 0].clamp(0, 1).to(verts)[..., None]
+            seen = (w * seen_embed).sum(1) / w.sum(1).clamp(min=1e-6)
+            h = (self.person_token + seen)[:, None]
         parts = [h, verts] + ([memory[:, None]] if c.memory else [])
         x = torch.cat(parts, dim=1)
         for layer in self.layers:

@@ -282,7 +282,7 @@ def load_model(spec: ModelSpec | None = None, *, body_model: BodyModel | None = 
             precision or body model name.
         FileNotFoundError: a checkpoint or decoders file that does not exist.
     """
-    from gush3r.decoders.weights import load_decoders
+    from gush3r.decoders.weights import check_fits_prior, load_decoders
 
     spec = replace(spec or ModelSpec(), **fields)
     if spec.precision == "bf16":
@@ -299,6 +299,7 @@ def load_model(spec: ModelSpec | None = None, *, body_model: BodyModel | None = 
     config = ReconstructorConfig()
     if path is not None:
         sd, hd, meta = load_decoders(path, spec.device)
+        check_fits_prior(sd.cfg, hd.cfg, prior.cfg, str(path), f"prior {spec.prior}")
         config = reconstructor_config_from_dict(meta["reconstructor"])
         label += f", decoders {path.stem}"
     else:
