@@ -413,6 +413,27 @@ def test_train_scene_and_human_then_export(tmp_path, seq_dir):
                  str(tmp_path / "x.safetensors")]) == 2  # two scene runs: refused
 
 
+def test_train_and_export_the_prior_agnostic_variant(tmp_path, seq_dir):
+    from gush3r.cli import main
+
+    common = ["--data", str(seq_dir), "--steps", "1", "--no-progress", "--prior", "oracle",
+              "--set", "task.max_gap=2", "--set", "task.variant=geometry"]
+    assert main(["train", "scene", "--out", str(tmp_path / "s"), *common,
+                 "--set", "batch_size=1"]) == 0
+    assert main(["train", "human", "--out", str(tmp_path / "h"), *common]) == 0
+    out = tmp_path / "any.safetensors"
+    assert main(["train", "export", str(tmp_path / "s"), str(tmp_path / "h"), str(out)]) == 0
+    sd, hd, meta = load_decoders(out)
+    assert meta["needs"]["variant"] == "geometry" and meta["needs"]["tokens"] is None
+    assert not sd.cfg.needs_tokens and not hd.cfg.tokens and not hd.cfg.cross_attention
+    # one geometry run with the shipped tiny human decoder beside it: a mixed file
+    mixed = tmp_path / "mixed.safetensors"
+    assert main(["train", "export", str(tmp_path / "s"), str(mixed)]) == 0
+    assert load_decoders(mixed)[2]["needs"]["variant"] == "mixed"
+    with pytest.raises(ValueError, match="variant must be one of"):
+        DecoderTaskConfig(variant="pixels")
+
+
 def test_train_human_under_torchrun_two_processes(tmp_path, seq_dir):
     """Two gloo processes, one clip each, the frozen scene decoder and the prior outside DDP:
     the run completes and both processes' values are averaged into one log row a step."""

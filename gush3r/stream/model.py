@@ -51,6 +51,10 @@ BODY_MODEL_NAMES = ("anny", "smplx")
 DEFAULT_CAMERAS = "track"
 
 
+#: the decoders' variants: the paper's (reading the prior's tokens) or prior-agnostic
+DECODER_VARIANTS = ("tokens", "geometry")
+
+
 @dataclass(frozen=True)
 class ModelSpec:
     """What :func:`load_model` builds.
@@ -88,6 +92,10 @@ class ModelSpec:
             default: it measures better on the synthetic test split and on real clips,
             docs/results-real.md) or ``"prior"`` (the pose head's). The oracle's cameras are
             the ground truth whatever this says.
+        variant: fresh decoders' variant: ``"tokens"`` (the paper's, reading the prior's
+            tokens) or ``"geometry"`` (prior-agnostic: :meth:`~gush3r.decoders.
+            SceneDecoderConfig.agnostic`, :meth:`~gush3r.decoders.HumanDecoderConfig.agnostic`);
+            a decoders file says its own.
         confirm: ``(hits, window)``: the tracker confirms a person matched in ``hits`` of
             their first ``window`` frames (:class:`~gush3r.stream.tracking.TrackerConfig`),
             overriding the decoders file's (None: the file's, or the default).
@@ -111,9 +119,13 @@ class ModelSpec:
     scene_max_gaussians: int | None = None
     cameras: str = DEFAULT_CAMERAS
     confirm: tuple[int, int] | None = None
+    variant: str = "tokens"
 
     def __post_init__(self) -> None:
         check_precision(self.precision)
+        if self.variant not in DECODER_VARIANTS:
+            raise ValueError(f"variant must be one of {list(DECODER_VARIANTS)}, got "
+                             f"{self.variant!r}")
         if self.confirm is not None and not 1 <= self.confirm[0] <= self.confirm[1]:
             raise ValueError(f"confirm must be (hits, window) with 1 <= hits <= window, got "
                              f"{self.confirm!r}")
@@ -304,10 +316,14 @@ def load_model(spec: ModelSpec | None = None, *, body_model: BodyModel | None = 
         label += f", decoders {path.stem}"
     else:
         torch.manual_seed(spec.seed)
-        sd = SceneGaussianDecoder(SceneDecoderConfig.for_foundation(prior.cfg))
-        hd = HumanGaussianDecoder(HumanDecoderConfig.for_foundation(
-            prior.cfg, memory=spec.memory, cross_attention=spec.cross_attention,
-            pixels=spec.pixels))
+        if spec.variant == "geometry":
+            sd = SceneGaussianDecoder(SceneDecoderConfig.agnostic())
+            hd = HumanGaussianDecoder(HumanDecoderConfig.agnostic(memory=spec.memory))
+        else:
+            sd = SceneGaussianDecoder(SceneDecoderConfig.for_foundation(prior.cfg))
+            hd = HumanGaussianDecoder(HumanDecoderConfig.for_foundation(
+                prior.cfg, memory=spec.memory, cross_attention=spec.cross_attention,
+                pixels=spec.pixels))
         sd, hd = sd.to(spec.device).eval(), hd.to(spec.device).eval()
         label += ", random decoders"
     config = replace(config, precision=spec.precision)

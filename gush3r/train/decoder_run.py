@@ -138,12 +138,22 @@ def _run_decoders(path: Path) -> tuple[str, dict, dict]:
     return task["decoder"], task, state["model"]
 
 
+def _fresh(task: dict):
+    """A run's model with fresh decoders of the layout its prior and settings give."""
+    return task_model(DecoderTaskConfig(**{k: v for k, v in task.items() if k != "__class__"}))
+
+
 def export_decoders(runs: list[str | Path], dst: str | Path, *, half: bool = True,
                     base: str | Path | None = None) -> Path:
     """Write the decoders trained by ``runs`` (a scene run, a human run, or both) to ``dst``;
     a decoder no run trained comes from ``base`` (a decoders file; default the shipped
     ``tiny`` file). Each run's task settings (prior, losses) go into the file's ``info``."""
-    from gush3r.decoders import HumanGaussianDecoder
+    from gush3r.decoders import (
+        HumanDecoderConfig,
+        HumanGaussianDecoder,
+        SceneDecoderConfig,
+        SceneGaussianDecoder,
+    )
     from gush3r.decoders.weights import load_decoders, save_decoders, shipped_decoders_path
 
     trained: dict[str, tuple[dict, dict]] = {}
@@ -166,14 +176,24 @@ def export_decoders(runs: list[str | Path], dst: str | Path, *, half: bool = Tru
     # the base's record of the decoder taken from it (and nothing else of its info)
     info = {k: v for k, v in meta.get("info", {}).items() if k in ("scene", "human")}
     for which, (task, sd) in trained.items():
-        mod = scene if which == "scene" else human
         own = {k.split(".", 1)[1]: v for k, v in sd.items()
                if k.startswith("scene_decoder." if which == "scene" else "human_decoder.")}
-        if which == "human":
-            hc = replace(human.cfg, memory=bool(task.get("memory", True)),
-                         cross_attention=bool(task.get("cross_attention", True)),
-                         # a run of earlier versions trained no pixel branch
-                         pixels=bool(task.get("pixels", False)))
+        geometry = task.get("variant", "tokens") == "geometry"
+        if which == "scene":
+            if geometry:
+                scene = SceneGaussianDecoder(SceneDecoderConfig.agnostic())
+            elif not scene.cfg.needs_tokens:  # a prior-agnostic base: the run's own layout
+                scene = _fresh(task).scene_decoder
+            mod = scene
+        else:
+            flags = {"memory": bool(task.get("memory", True))}
+            if geometry:
+                hc = HumanDecoderConfig.agnostic(**flags)
+            else:
+                hc = human.cfg if human.cfg.tokens else _fresh(task).human_decoder.cfg
+                hc = replace(hc, **flags, cross_attention=bool(task.get("cross_attention", True)),
+                             # a run of earlier versions trained no pixel branch
+                             pixels=bool(task.get("pixels", False)))
             human = mod = HumanGaussianDecoder(hc)
         mod.load_state_dict(own)
         info[which] = {k: v for k, v in task.items() if k != "__class__"}

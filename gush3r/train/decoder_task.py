@@ -48,7 +48,7 @@ from gush3r.foundation.prior import PriorFrame
 from gush3r.gaussians import Gaussians
 from gush3r.render import rasterize
 from gush3r.stream.decode import prior_camera
-from gush3r.stream.model import DECODERS_FRESH, Gush3rModel, ModelSpec, load_model
+from gush3r.stream.model import DECODER_VARIANTS, DECODERS_FRESH, Gush3rModel, ModelSpec, load_model
 from gush3r.stream.scene_map import SceneMap, SceneMapConfig
 from gush3r.train.config import check_loss_weights
 from gush3r.train.decoder_losses import (
@@ -93,6 +93,9 @@ class DecoderTaskConfig:
         merge: the scene loss renders the input frames' Gaussians merged in the voxel map
             (eq. 5, the reconstructor's voxel size; gradients flow through the averages), as
             the stream and the evaluation hold them (False: concatenated, earlier versions).
+        variant: fresh decoders' variant, ``"tokens"`` (the paper's) or ``"geometry"`` (the
+            prior-agnostic ones, :meth:`~gush3r.decoders.SceneDecoderConfig.agnostic`; the
+            human decoder then has no cross-attention, whatever ``cross_attention`` says).
     """
 
     decoder: str = "scene"
@@ -119,12 +122,16 @@ class DecoderTaskConfig:
     conf_threshold: float = 1.0
     lpips_net: str = "alex"
     merge: bool = True
+    variant: str = "tokens"
 
     def __post_init__(self) -> None:
         if self.decoder not in ("scene", "human"):
             raise ValueError(f"DecoderTaskConfig.decoder must be 'scene' or 'human', got "
                              f"{self.decoder!r}")
         check_loss_weights(self)
+        if self.variant not in DECODER_VARIANTS:
+            raise ValueError(f"DecoderTaskConfig.variant must be one of {DECODER_VARIANTS}, "
+                             f"got {self.variant!r}")
         if not (self.tau >= 1 and self.human_tau >= 1):
             raise ValueError("DecoderTaskConfig: tau and human_tau are scale ratios, >= 1")
 
@@ -439,7 +446,7 @@ def task_model(cfg: DecoderTaskConfig, body_model: BodyModel | None = None, devi
     spec = replace(prior_spec(cfg.prior), decoders=DECODERS_FRESH if init is None else init,
                    device=str(device), seed=seed, memory=cfg.memory,
                    cross_attention=cfg.cross_attention, pixels=cfg.pixels,
-                   conf_threshold=cfg.conf_threshold)
+                   conf_threshold=cfg.conf_threshold, variant=cfg.variant)
     model = load_model(spec, body_model=body_model)
     model.name = f"gush3r {cfg.prior}"
     return model
