@@ -135,9 +135,17 @@ def project(points: np.ndarray, K: np.ndarray, lens: Lens) -> np.ndarray:
     """``(N, 3)`` camera-frame points -> ``(N, 2)`` pixels of the distorted image with
     pinhole part ``K (3, 3)`` (pixel centres at +0.5, as :func:`pixel_rays`)."""
     p = np.asarray(points, np.float64)
-    xy = distort(p[:, :2] / p[:, 2:3], lens)
-    K = np.asarray(K, np.float64)
-    return np.stack((K[0, 0] * xy[:, 0] + K[0, 2], K[1, 1] * xy[:, 1] + K[1, 2]), -1)
+    return _pixels(distort(p[:, :2] / p[:, 2:3], lens), np.asarray(K, np.float64))
+
+
+def _normalised(uv: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Pixels ``uv (..., 2)`` -> normalised coordinates under the pinhole ``K``."""
+    return np.stack(((uv[..., 0] - K[0, 2]) / K[0, 0], (uv[..., 1] - K[1, 2]) / K[1, 1]), -1)
+
+
+def _pixels(xy: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Normalised coordinates ``xy (..., 2)`` -> pixels under the pinhole ``K``."""
+    return np.stack((K[0, 0] * xy[..., 0] + K[0, 2], K[1, 1] * xy[..., 1] + K[1, 2]), -1)
 
 
 def pixel_rays(K: np.ndarray, width: int, height: int, lens: Lens) -> np.ndarray:
@@ -145,8 +153,7 @@ def pixel_rays(K: np.ndarray, width: int, height: int, lens: Lens) -> np.ndarray
     image with pinhole part ``K``: a pixel's 3D point is ``depth * (x, y, 1)``."""
     K = np.asarray(K, np.float64)
     v, u = np.meshgrid(np.arange(height) + 0.5, np.arange(width) + 0.5, indexing="ij")
-    xy = np.stack(((u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1]), -1)
-    return undistort(xy, lens)
+    return undistort(_normalised(np.stack((u, v), -1), K), lens)
 
 
 @dataclass(frozen=True)
@@ -185,10 +192,7 @@ class LensWarp:
 def _source_pixels(K: np.ndarray, K_out: np.ndarray, uv: np.ndarray, lens: Lens) -> np.ndarray:
     """Distorted pixels ``uv (..., 2)`` (centres at +0.5) -> the source pinhole pixels they
     see (same convention)."""
-    xy_d = np.stack(((uv[..., 0] - K_out[0, 2]) / K_out[0, 0],
-                     (uv[..., 1] - K_out[1, 2]) / K_out[1, 1]), -1)
-    xy = undistort(xy_d, lens)
-    return np.stack((K[0, 0] * xy[..., 0] + K[0, 2], K[1, 1] * xy[..., 1] + K[1, 2]), -1)
+    return _pixels(undistort(_normalised(uv, K_out), lens), K)
 
 
 def lens_warp(K: np.ndarray, width: int, height: int, lens: Lens) -> LensWarp:
@@ -197,15 +201,14 @@ def lens_warp(K: np.ndarray, width: int, height: int, lens: Lens) -> LensWarp:
     pixel centre samples inside the source's outermost pixel centres (the pinhole: ``K``
     and the identity maps)."""
     K = np.asarray(K, np.float64)
-    if not lens.identity:
-        r_max = corner_radius(K, width, height)
-        if not lens.monotonic_to(r_max):
-            raise ValueError(f"lens {lens}: not monotonic across the frame (normalised radius "
-                             f"{r_max:.2f}); weaken it with fit_lens")
     if lens.identity:
         v, u = np.meshgrid(np.arange(height, dtype=np.float32),
                            np.arange(width, dtype=np.float32), indexing="ij")
         return LensWarp(lens, K.copy(), u, v)
+    r_max = corner_radius(K, width, height)
+    if not lens.monotonic_to(r_max):
+        raise ValueError(f"lens {lens}: not monotonic across the frame (normalised radius "
+                         f"{r_max:.2f}); weaken it with fit_lens")
     t = np.linspace(0.0, 1.0, 65)
     xs, ys = 0.5 + t * (width - 1), 0.5 + t * (height - 1)  # the border's pixel centres
     border = np.concatenate([np.stack((xs, np.full_like(t, 0.5)), -1),
@@ -232,7 +235,6 @@ def lens_warp(K: np.ndarray, width: int, height: int, lens: Lens) -> LensWarp:
         mid = 0.5 * (lo + hi)
         lo, hi = (lo, mid) if fits(mid) else (mid, hi)
     K_out = K_at(hi)
-    v, u = np.meshgrid(np.arange(height) + 0.5, np.arange(width) + 0.5, indexing="ij")
-    src = _source_pixels(K, K_out, np.stack((u, v), -1), lens)
+    src = _pixels(pixel_rays(K_out, width, height, lens), K)
     return LensWarp(lens, K_out, (src[..., 0] - 0.5).astype(np.float32),
                     (src[..., 1] - 0.5).astype(np.float32))

@@ -37,6 +37,7 @@ from gush3r.data.augment import Look, PhotoAugment, apply_look, draw_look
 from gush3r.data.lens import (
     Lens,
     LensAugment,
+    LensWarp,
     corner_radius,
     distort,
     draw_lens,
@@ -195,6 +196,9 @@ def clip_targets(seq: Sequence, frames: list[int], spec: ClipSpec, body_model: B
     w_first = None
     if lens is not None and lens.identity:
         lens = None
+    # a clip's frames share their camera: the warp and the rays are made once per intrinsics
+    warps: dict[tuple, LensWarp] = {}
+    rays_of: dict[tuple, Tensor] = {}
     for t, i in enumerate(frames):
         fr = seq.frame(i)
         rgb, K0 = fr.rgb, fr.K.double()
@@ -202,8 +206,11 @@ def clip_targets(seq: Sequence, frames: list[int], spec: ClipSpec, body_model: B
         instance0 = fr.instance_mask
         if lens is not None:  # the optics come before the sensor's look
             H0, W0 = depth0.shape
-            lens = fit_lens(lens, corner_radius(K0.numpy(), W0, H0))
-            warp = lens_warp(K0.numpy(), W0, H0, lens)
+            key = (tuple(K0.flatten().tolist()), H0, W0)
+            if key not in warps:
+                fitted = fit_lens(lens, corner_radius(K0.numpy(), W0, H0))
+                warps[key] = lens_warp(K0.numpy(), W0, H0, fitted)
+            warp = warps[key]
             rgb = torch.from_numpy(warp.image(rgb.numpy()))
             depth0 = torch.from_numpy(warp.nearest(depth0.numpy()))
             instance0 = torch.from_numpy(warp.nearest(instance0.numpy()))
@@ -223,8 +230,11 @@ def clip_targets(seq: Sequence, frames: list[int], spec: ClipSpec, body_model: B
         if lens is None:
             pts = _backproject(depth, K)
         else:
-            rays = torch.from_numpy(pixel_rays(K.numpy(), W, H, lens))
-            pts = torch.cat((rays, torch.ones_like(rays[..., :1])), -1) * depth[..., None].double()
+            key = (tuple(K.flatten().tolist()), H, W)
+            if key not in rays_of:
+                xy = torch.from_numpy(pixel_rays(K.numpy(), W, H, warp.lens))
+                rays_of[key] = torch.cat((xy, torch.ones_like(xy[..., :1])), -1)
+            pts = rays_of[key] * depth[..., None].double()
         out["img"].append(prep.img[0])
         out["img_mhmr"].append(prep.img_mhmr[0])
         out["pts_self"].append(pts.float())
@@ -234,7 +244,8 @@ def clip_targets(seq: Sequence, frames: list[int], spec: ClipSpec, body_model: B
         out["K"].append(K.float())
         out["mask"].append(_mask_to_square(instance > 0, prep.mhmr_box, spec.mhmr_res))
         out["people"].append(_people(fr.bodies, seq.meta.person_ids, body_model, K,
-                                     world_to_camera(c2w), instance, (H, W), spec, lens))
+                                     world_to_camera(c2w), instance, (H, W), spec,
+                                     None if lens is None else warp.lens))
     clip = {k: (torch.stack(v) if k != "people" else v) for k, v in out.items()}
     clip["source"] = (str(seq.path), list(frames))
     return clip
