@@ -32,8 +32,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from gush3r.data.external import axis_angle_to_rotmat
 from gush3r.foundation.prior import PriorFrame
-from gush3r.rotation import quat_to_rotmat
 from gush3r.typing import Float
 
 __all__ = ["PriorErrors", "gaussian_blur_valid", "simulate_errors", "smooth_field"]
@@ -122,15 +122,15 @@ def gaussian_blur_valid(x: Float[Tensor, "H W"], valid: Tensor, sigma: float
     return torch.where(valid & (den > 1e-6), num / den.clamp(min=1e-12), x)
 
 
-def _rotation(sigma_deg: float, generator: torch.Generator) -> Tensor:
-    """A rotation whose rotation vector is ``N(0, sigma)`` per axis (degrees), ``(3, 3)``
-    float64."""
-    w = torch.randn(3, generator=generator, dtype=torch.float64) * math.radians(sigma_deg)
-    a = w.norm()
-    if float(a) == 0.0:
-        return torch.eye(3, dtype=torch.float64)
-    q = torch.cat((torch.cos(a / 2)[None], torch.sin(a / 2) * w / a))
-    return quat_to_rotmat(q)
+def _blobs(region: Tensor, share: float, generator: torch.Generator, *, top: bool = False
+           ) -> Tensor:
+    """``(H, W)`` bool: the ``share`` of ``region``'s pixels where a smooth random field is
+    lowest (``top``: highest), blobs rather than scattered pixels."""
+    H, W = region.shape
+    f = smooth_field(H, W, 8, generator)
+    if top:
+        return region & (f > torch.quantile(f[region], 1 - share))
+    return region & (f < torch.quantile(f[region], share))
 
 
 def simulate_errors(frame: PriorFrame, errors: PriorErrors, generator: torch.Generator
@@ -154,7 +154,9 @@ def simulate_errors(frame: PriorFrame, errors: PriorErrors, generator: torch.Gen
     if errors.camera_rotation > 0 or errors.camera_translation > 0:
         med = float(z[valid].median()) if bool(valid.any()) else 1.0
         E = torch.eye(4, dtype=torch.float64)
-        E[:3, :3] = _rotation(errors.camera_rotation, generator)
+        w = torch.randn(3, generator=generator, dtype=torch.float64)
+        E[:3, :3] = torch.from_numpy(axis_angle_to_rotmat(
+            (w * math.radians(errors.camera_rotation)).numpy()))
         E[:3, 3] = (torch.randn(3, generator=generator, dtype=torch.float64)
                     * errors.camera_translation * med)
         c2w = c2w @ E
@@ -166,13 +168,10 @@ def simulate_errors(frame: PriorFrame, errors: PriorErrors, generator: torch.Gen
     mask = frame.human_mask[0].double()
     person = mask > 0.5
     if errors.mask_miss > 0 and bool(person.any()):
-        f = smooth_field(H, W, 8, generator)
-        cut = torch.quantile(f[person], errors.mask_miss)
-        mask = torch.where(person & (f < cut), torch.zeros_like(mask), mask)
+        mask = torch.where(_blobs(person, errors.mask_miss, generator), 0.0, mask)
     if errors.mask_phantom > 0 and bool((~person).any()):
-        f = smooth_field(H, W, 8, generator)
-        cut = torch.quantile(f[~person], 1 - errors.mask_phantom)
-        mask = torch.where(~person & (f > cut), torch.ones_like(mask), mask)
+        mask = torch.where(_blobs(~person, errors.mask_phantom, generator, top=True), 1.0,
+                           mask)
     dt = frame.pts_self.dtype
     keep_world = torch.where(valid[..., None], Xw, frame.pts_world[0].double())
     return dataclasses.replace(
