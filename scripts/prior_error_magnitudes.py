@@ -32,18 +32,18 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from gush3r.camera import world_to_camera
 from gush3r.data.open import open_dataset
-from gush3r.decoders.geometry import CHANNELS, geometry_features
+from gush3r.decoders.geometry import depth_edges
 from gush3r.sim3 import umeyama_sim3
 from gush3r.stream.model import ModelSpec, load_model
 from gush3r.train.prior_errors import PriorErrors, gaussian_blur_valid
 
 
 def _grad95(logz: torch.Tensor, valid: torch.Tensor) -> float:
-    g = geometry_features(torch.stack((torch.zeros_like(logz), torch.zeros_like(logz),
-                                       logz.exp()), -1), torch.ones_like(logz),
-                          torch.zeros_like(logz))[CHANNELS.index("edge")]
-    v = g[valid]
+    """The 95th percentile of the depth-edge channel over the valid pixels (the gradient
+    taken everywhere, as over a dense map)."""
+    v = depth_edges(logz, torch.ones_like(valid))[valid]
     return float(torch.quantile(v, 0.95)) if v.numel() else float("nan")
 
 
@@ -117,9 +117,9 @@ def main() -> None:
             A[:, :3, :3] = R @ P[:, :3, :3]
             A[:, :3, 3] = (s * (R @ P[:, :3, 3].T)).T + t
             for k in range(1, len(A)):
-                rel_p = torch.linalg.inv(A[k - 1]) @ A[k]
-                rel_o = torch.linalg.inv(O[k - 1]) @ O[k]
-                d = torch.linalg.inv(rel_o) @ rel_p
+                rel_p = world_to_camera(A[k - 1]) @ A[k]
+                rel_o = world_to_camera(O[k - 1]) @ O[k]
+                d = world_to_camera(rel_o) @ rel_p
                 ang = math.acos(max(-1.0, min(1.0, (float(d[:3, :3].trace()) - 1) / 2)))
                 rots.append(math.degrees(ang))
                 trans.append(float(d[:3, 3].norm()) / depth_med[k])

@@ -26,7 +26,7 @@ from torch import Tensor
 
 from gush3r.typing import Float
 
-__all__ = ["CHANNELS", "geometry_features"]
+__all__ = ["CHANNELS", "depth_edges", "geometry_features"]
 
 #: the channels of :func:`geometry_features`, in order
 CHANNELS = ("log_depth", "normal_x", "normal_y", "normal_z", "edge", "log_conf", "mask",
@@ -47,6 +47,16 @@ def _diff(x: Tensor, ok: Tensor, dim: int) -> tuple[Tensor, Tensor]:
     shape[dim] = n
     d = d / steps.view(shape)
     return d, ok.index_select(dim, hi) & ok.index_select(dim, lo)
+
+
+def depth_edges(log_depth: Float[Tensor, "H W"], valid: Tensor, clip: float = 1.0
+                ) -> Float[Tensor, "H W"]:
+    """The ``edge`` channel: ``|grad log z|`` by central differences, clipped to
+    ``[0, clip]``, 0 where the pixel or a neighbour it uses has no depth."""
+    gu, oku = _diff(log_depth, valid, 1)
+    gv, okv = _diff(log_depth, valid, 0)
+    edge = torch.where(valid & oku & okv, (gu ** 2 + gv ** 2).sqrt(), torch.zeros_like(gu))
+    return edge.clamp(max=clip)
 
 
 def geometry_features(pts_self: Float[Tensor, "H W 3"], conf: Float[Tensor, "H W"],
@@ -86,10 +96,7 @@ def geometry_features(pts_self: Float[Tensor, "H W 3"], conf: Float[Tensor, "H W
                     torch.zeros_like(n))
     facing = (n * Xs).sum(-1, keepdim=True)
     n = torch.where(facing > 0, -n, n)  # toward the camera (at the origin)
-    gu, _ = _diff(log_depth, valid, 1)
-    gv, _ = _diff(log_depth, valid, 0)
-    edge = torch.where(valid & oku & okv, (gu ** 2 + gv ** 2).sqrt(), torch.zeros_like(gu))
-    edge = edge.clamp(max=edge_clip)
+    edge = depth_edges(log_depth, valid, edge_clip)
     lc = conf.to(X.dtype).clamp(min=1.0).log()
     lc = lc - (lc[valid].median() if bool(valid.any()) else 0.0)
     lc = torch.where(valid, lc, torch.zeros_like(lc))
