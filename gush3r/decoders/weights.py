@@ -97,8 +97,9 @@ def save_decoders(scene: SceneGaussianDecoder, human: HumanGaussianDecoder,
 def load_decoders(path: str | os.PathLike, device: str | torch.device = "cpu"
                   ) -> tuple[SceneGaussianDecoder, HumanGaussianDecoder, dict]:
     """Both decoders of a file written by :func:`save_decoders` (float32, eval mode), and
-    its metadata ``{"reconstructor": dict, "info": dict, "needs": dict}`` (``needs`` from
-    the settings for files written before it was recorded); errors name the file."""
+    its metadata ``{"reconstructor": dict, "info": dict, "needs": dict}`` (``needs``
+    derived from the decoders' settings, :func:`decoder_needs`, so files written before it
+    was recorded have it too); errors name the file."""
     p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(f"{p}: no such decoder weights file")

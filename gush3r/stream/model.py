@@ -31,6 +31,7 @@ from gush3r.decoders import (
     SceneDecoderConfig,
     SceneGaussianDecoder,
 )
+from gush3r.decoders.scene import SCENE_INPUTS
 from gush3r.foundation.preprocess import NetworkCrop
 from gush3r.foundation.prior import Prior
 from gush3r.precision import SlowPrecisionWarning, bf16_warning, check_precision
@@ -38,6 +39,7 @@ from gush3r.stream.cameras import CAMERA_SOURCES, CameraConfig, CameraStage
 from gush3r.stream.config import ReconstructorConfig, reconstructor_config_from_dict
 from gush3r.stream.decode import FrameDecoder
 from gush3r.stream.oracle import OraclePrior
+from gush3r.stream.tracking import TrackerConfig
 
 __all__ = ["BODY_MODEL_NAMES", "DECODERS_FRESH", "DECODERS_SHIPPED", "DEFAULT_CAMERAS",
            "Gush3rModel", "ModelSpec", "load_body_model", "load_model"]
@@ -51,8 +53,9 @@ BODY_MODEL_NAMES = ("anny", "smplx")
 DEFAULT_CAMERAS = "track"
 
 
-#: the decoders' variants: the paper's (reading the prior's tokens) or prior-agnostic
-DECODER_VARIANTS = ("tokens", "geometry")
+#: the decoders' variants: the paper's (reading the prior's tokens) or prior-agnostic (the
+#: scene decoder's ``inputs``, which names them)
+DECODER_VARIANTS = SCENE_INPUTS
 
 
 @dataclass(frozen=True)
@@ -126,9 +129,8 @@ class ModelSpec:
         if self.variant not in DECODER_VARIANTS:
             raise ValueError(f"variant must be one of {list(DECODER_VARIANTS)}, got "
                              f"{self.variant!r}")
-        if self.confirm is not None and not 1 <= self.confirm[0] <= self.confirm[1]:
-            raise ValueError(f"confirm must be (hits, window) with 1 <= hits <= window, got "
-                             f"{self.confirm!r}")
+        if self.confirm is not None:  # the tracker's own check
+            TrackerConfig(confirm_hits=self.confirm[0], confirm_window=self.confirm[1])
         if self.cameras not in CAMERA_SOURCES:
             raise ValueError(f"cameras must be one of {list(CAMERA_SOURCES)}, got "
                              f"{self.cameras!r}")

@@ -13,10 +13,10 @@ to linear RGB albedo ``(N, 3)`` in ``[0, 1]``. Kinds:
   by value noise;
 - ``gradient``: linear blend along ``axis`` over ``[offset, offset + scale]``;
 - ``leaves``: a solid "dead leaves" texture, the classic model of natural images' statistics
-  (sharp occlusion edges, a power spectrum near ``1/f^2``, scale invariance): balls of
-  random radius at ``octaves`` scales from ``scale`` down by halves, finer ones lying on the
-  coarser, each ball a random mix of the two colours and a brightness of its own
-  (:func:`dead_leaves`).
+  (sharp occlusion edges, a power spectrum near ``1/f^2``, scale invariance): a Voronoi
+  mosaic at ``scale`` with balls of random radius at ``octaves`` scales from ``scale`` down
+  by halves lying on it, finer on coarser, each cell or ball a random mix of the two colours
+  and a brightness of its own (:func:`dead_leaves`).
 
 Every texture also multiplies a little fine noise (``grain``, per 2.5 cm cell) into its
 colour. All sampling
